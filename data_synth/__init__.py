@@ -1,0 +1,1 @@
+"""data_synth: synthetic scenes and targets with known ground truth."""

@@ -1,0 +1,51 @@
+"""difflight: the OpenGL fixed-function (Phong) lighting equation in JAX, differentiable."""
+
+import importlib.metadata
+
+from ._camera import Camera as Camera
+from ._color import (
+    apply_exposure as apply_exposure,
+    clamp_unit as clamp_unit,
+    srgb_decode as srgb_decode,
+    srgb_encode as srgb_encode,
+)
+from ._errors import InputError as InputError
+from ._gbuffer import GBuffer as GBuffer
+from ._implicit import sphere_gbuffer as sphere_gbuffer
+from ._light import (
+    AbstractLight as AbstractLight,
+    DirectionalLight as DirectionalLight,
+    PointLight as PointLight,
+    SpotLight as SpotLight,
+)
+from ._material import (
+    Material as Material,
+    stack_materials as stack_materials,
+    unstack_materials as unstack_materials,
+)
+from ._model import LightingModel as LightingModel
+from ._normals import (
+    face_normals as face_normals,
+    implicit_normal as implicit_normal,
+    vertex_normals as vertex_normals,
+)
+from ._phong import (
+    LightTerms as LightTerms,
+    Samples as Samples,
+    combine as combine,
+    shade_components as shade_components,
+    shade_samples as shade_samples,
+    stage as stage,
+)
+from ._safe import safe_normalize as safe_normalize
+from ._shade import (
+    Fragments as Fragments,
+    blend as blend,
+    fragments as fragments,
+    shade_fragments as shade_fragments,
+    shade_gbuffer as shade_gbuffer,
+    to_image as to_image,
+)
+
+
+__version__ = importlib.metadata.version("difflight")

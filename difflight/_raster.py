@@ -1,0 +1,380 @@
+"""Meshes in, G-buffer out: loading, primitives, placement and ray-cast rasterization.
+
+This is the only `difflight` module that imports trimesh (and, through it, embree). Everything
+here is NumPy float64; the shading core only ever sees the resulting `GBuffer`.
+"""
+
+import dataclasses
+import difflib
+import inspect
+import os
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import trimesh
+
+from ._camera import Camera
+from ._errors import InputError
+from ._gbuffer import GBuffer
+
+
+_MESH_FORMATS = ("obj", "ply", "stl", "off", "glb")
+_PRIMITIVES = ("icosphere", "uv_sphere", "torus", "box", "cylinder", "capsule")
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterObject:
+    """One object placed in the world: its world-space mesh and how to shade it.
+
+    **Arguments:**
+
+    - `mesh`: the triangle mesh, already in world space (see `transform_mesh`). Faces wind
+        counter-clockwise seen from outside, so face normals point outward.
+    - `material`: index of the material used on the front side.
+    - `back_material`: index of the material used on the back side; `None` means `material`.
+    - `flat`: shade with the face normal instead of interpolated vertex normals.
+    - `vertex_normals`: `(V, 3)` vertex normals overriding trimesh's angle-weighted ones; they
+        are normalised before use. Ignored when `flat`.
+    """
+
+    mesh: trimesh.Trimesh
+    material: int
+    back_material: int | None = None
+    flat: bool = False
+    vertex_normals: np.ndarray | None = None
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Load a triangle mesh from an OBJ, PLY, STL, OFF or GLB file.
+
+    The mesh is used as stored: no vertices are merged, dropped or reordered
+    (`process=False`), so vertex indices match the file. The geometry of a GLB scene is merged
+    into one mesh with its node transforms applied. STL stores unindexed triangles, so an STL
+    mesh has three vertices per face.
+
+    **Arguments:**
+
+    - `path`: the mesh file; the format is chosen by its extension.
+
+    **Returns:**
+
+    A `trimesh.Trimesh` with at least one face and finite vertices.
+
+    **Raises:**
+
+    `InputError` naming the path if the file is missing, a directory, of an unsupported format,
+    unreadable, has no faces, has NaN/inf vertices, or has face indices out of range.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such mesh file")
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a directory, not a mesh file")
+    ext = os.path.splitext(path)[1].lower().lstrip(".")
+    if ext not in _MESH_FORMATS:
+        expected = ", ".join("." + f for f in _MESH_FORMATS)
+        raise InputError(
+            f"{path}: unsupported mesh format {'.' + ext!r}; expected one of {expected}"
+        )
+    try:
+        mesh = trimesh.load_mesh(path, file_type=ext, process=False)
+    # trimesh's loaders raise whatever their parser hits (ValueError, IndexError, KeyError,
+    # struct.error, ...), so anything from here is reported as an unreadable file.
+    except Exception as e:
+        raise InputError(f"{path}: cannot read as {ext.upper()} ({_one_line(e)})") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{path}: the file holds no triangle faces")
+    vertices = np.asarray(mesh.vertices)
+    faces = np.asarray(mesh.faces)
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise InputError(
+            f"{path}: {int(bad.sum())} of {len(vertices)} vertices are NaN or inf "
+            f"(first is vertex {int(np.flatnonzero(bad)[0])})"
+        )
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputError(
+            f"{path}: face indices must lie in [0, {len(vertices) - 1}], "
+            f"got [{int(faces.min())}, {int(faces.max())}]"
+        )
+    return mesh
+
+
+def primitive_mesh(name: str, params: Mapping) -> trimesh.Trimesh:
+    """Build one of trimesh's primitive meshes, centred on the origin.
+
+    **Arguments:**
+
+    - `name`: one of `"icosphere"`, `"uv_sphere"`, `"torus"`, `"box"`, `"cylinder"`,
+        `"capsule"`.
+    - `params`: keyword arguments of `trimesh.creation.<name>`, e.g. `{"subdivisions": 4}`.
+
+    **Returns:**
+
+    The `trimesh.Trimesh`, outward-wound.
+
+    **Raises:**
+
+    `InputError` naming the primitive and the keyword for an unknown primitive (with a close
+    match if there is one), an unknown or missing keyword, or values trimesh rejects.
+    """
+    if name not in _PRIMITIVES:
+        close = difflib.get_close_matches(str(name), _PRIMITIVES, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise InputError(f"unknown primitive {name!r}; {hint}expected one of {list(_PRIMITIVES)}")
+    if not isinstance(params, Mapping):
+        raise InputError(f"primitive {name!r}: parameters must be a mapping, got {params!r}")
+    function = getattr(trimesh.creation, name)
+    # Every creation function also takes **kwargs (forwarded to `Trimesh`), so a misspelt keyword
+    # would be swallowed silently: accept only the named parameters.
+    parameters = [
+        p
+        for p in inspect.signature(function).parameters.values()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    ]
+    valid = [p.name for p in parameters]
+    for key in params:
+        if key not in valid:
+            close = difflib.get_close_matches(str(key), valid, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise InputError(
+                f"primitive {name!r}: unknown keyword {key!r}; {hint}valid keywords: {valid}"
+            )
+    for p in parameters:
+        if p.default is p.empty and p.name not in params:
+            raise InputError(f"primitive {name!r}: missing required keyword {p.name!r}")
+    try:
+        mesh = function(**params)
+    except Exception as e:
+        raise InputError(
+            f"primitive {name!r}: bad parameters {dict(params)} ({_one_line(e)})"
+        ) from e
+    if len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
+        raise InputError(f"primitive {name!r}: parameters {dict(params)} give an empty mesh")
+    return mesh
+
+
+def _vector3(value, what: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{what} must be 3 finite numbers, got {value!r}") from e
+    if array.shape != (3,) or not np.isfinite(array).all():
+        raise InputError(f"{what} must be 3 finite numbers, got {value!r}")
+    return array
+
+
+def _rotation(rotate_deg: np.ndarray) -> np.ndarray:
+    cx, cy, cz = np.cos(np.radians(rotate_deg))
+    sx, sy, sz = np.sin(np.radians(rotate_deg))
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
+
+
+def transform_mesh(
+    mesh: trimesh.Trimesh,
+    *,
+    scale: float | Sequence[float] = 1.0,
+    rotate_deg: Sequence[float] = (0.0, 0.0, 0.0),
+    translate: Sequence[float] = (0.0, 0.0, 0.0),
+) -> trimesh.Trimesh:
+    """Place a mesh in the world: scale, then rotate, then translate.
+
+    Each vertex maps to `R @ (s * v) + t` with `R = Rz @ Ry @ Rx`: the rotation about x is
+    applied first, then about y, then about z (right-handed, degrees).
+
+    A mirroring scale (an odd number of negative factors) would turn the mesh inside out, so the
+    winding of every face is flipped to keep face normals pointing outward.
+
+    **Arguments:**
+
+    - `mesh`: the mesh to place; it is not modified.
+    - `scale`: one factor, or three per-axis factors; none may be zero. Keyword only argument.
+    - `rotate_deg`: `[x, y, z]` rotation angles in degrees. Keyword only argument.
+    - `translate`: `[x, y, z]` offset. Keyword only argument.
+
+    **Returns:**
+
+    A new `trimesh.Trimesh` (`process=False`) with the same faces, in the same order.
+    """
+    if np.ndim(scale) == 0:
+        scale = [scale] * 3
+    scale = _vector3(scale, "`transform_mesh(scale=...)`")
+    if (scale == 0.0).any():
+        raise InputError(f"`transform_mesh(scale=...)` must be non-zero, got {scale.tolist()}")
+    matrix = _rotation(_vector3(rotate_deg, "`transform_mesh(rotate_deg=...)`")) * scale
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) @ matrix.T
+    vertices = vertices + _vector3(translate, "`transform_mesh(translate=...)`")
+    faces = np.asarray(mesh.faces)
+    if np.prod(scale) < 0.0:
+        faces = faces[:, [0, 2, 1]]
+    return trimesh.Trimesh(vertices=vertices, faces=faces.copy(), process=False)
+
+
+def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Normalise the rows of `v`; rows of (near) zero length become `fallback`'s rows."""
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    ok = norm > 1e-12
+    return np.where(ok, v / np.where(ok, norm, 1.0), fallback)
+
+
+def _empty_gbuffer(height: int, width: int) -> dict[str, np.ndarray]:
+    def f(*shape):
+        return np.zeros((height * width, *shape), np.float64)
+
+    def i():
+        return np.full(height * width, -1, np.int64)
+
+    return dict(
+        position=f(3),
+        normal=f(3),
+        face_normal=f(3),
+        barycentric=f(3),
+        corner_position=f(3, 3),
+        corner_normal=f(3, 3),
+        face=i(),
+        object=i(),
+        material=i(),
+        back_material=i(),
+        front_facing=np.zeros(height * width, bool),
+        mask=np.zeros(height * width, bool),
+        view=f(3),
+    )
+
+
+def rasterize(objects: Sequence[RasterObject], camera: Camera) -> GBuffer:
+    """Ray-cast the objects through every pixel centre of `camera` and record the nearest hit.
+
+    All objects go into one embree scene, so the nearest hit wins across objects. Per hit:
+
+    - `position`: the hit point, intersected in float64 with the plane of the hit face.
+    - `barycentric`: of the hit point in the hit face, renormalised to sum to 1 (not clipped,
+        so a hit just past an edge may carry a weight of about -1e-7).
+    - `face_normal`: `normalize((b - a) x (c - a))` of the face corners `a, b, c`; for a
+        degenerate face, the direction toward the viewer.
+    - `normal`: `normalize(sum_k barycentric_k * n_k)` of the corners' vertex normals `n_k`, or
+        the face normal for flat objects or if that sum is about zero.
+    - `corner_position`, `corner_normal`: the face's corners and their unit vertex normals (the
+        face normal at every corner for flat objects, and for a corner whose normal is zero).
+    - `front_facing`: `face_normal . view > 0`, where `view = -ray_direction` points from the
+        hit toward the viewer (for a perspective camera this is `normalize(eye - position)`).
+
+    **Arguments:**
+
+    - `objects`: the `RasterObject`s, in world space; `GBuffer.object` indexes this sequence
+        and `GBuffer.face` the faces of that object's mesh.
+    - `camera`: the `Camera` whose pixel-centre rays are cast.
+
+    **Returns:**
+
+    A `GBuffer` of float64/int64/bool NumPy arrays of shape `(camera.height, camera.width, ...)`.
+    Pixels that no ray hits are masked out and hold zeros, `-1` and `False`.
+
+    **Raises:**
+
+    `ValueError` for an empty `objects` or malformed normals; `InputError` for a mesh with NaN
+    or inf vertices (embree would silently miss every ray).
+    """
+    objects = tuple(objects)
+    if not objects:
+        raise ValueError("`rasterize(objects=...)` must hold at least one object, got none.")
+    vertices, faces, normals = [], [], []
+    face_offsets, vertex_offset = [0], 0
+    for k, obj in enumerate(objects):
+        if not isinstance(obj, RasterObject):
+            raise ValueError(f"`rasterize(objects=...)`[{k}] must be a RasterObject, got {obj!r}.")
+        v = np.asarray(obj.mesh.vertices, dtype=np.float64)
+        f = np.asarray(obj.mesh.faces, dtype=np.int64).reshape(-1, 3)
+        if not np.isfinite(v).all():
+            raise InputError(f"`rasterize(objects=...)`[{k}]: the mesh has NaN or inf vertices")
+        if f.size and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"`rasterize(objects=...)`[{k}]: face indices out of range.")
+        if obj.flat:
+            # Flat objects never read vertex normals; skip computing them.
+            n = np.zeros_like(v)
+        elif obj.vertex_normals is None:
+            n = np.asarray(obj.mesh.vertex_normals, dtype=np.float64)
+        else:
+            n = np.asarray(obj.vertex_normals, dtype=np.float64)
+            if n.shape != v.shape or not np.isfinite(n).all():
+                raise ValueError(
+                    f"`RasterObject(vertex_normals=...)` of object {k} must be finite with "
+                    f"shape {v.shape}, got shape {n.shape}."
+                )
+        vertices.append(v)
+        faces.append(f + vertex_offset)
+        normals.append(n)
+        vertex_offset += len(v)
+        face_offsets.append(face_offsets[-1] + len(f))
+    face_offsets = np.asarray(face_offsets)
+    vertices = np.concatenate(vertices)
+    faces = np.concatenate(faces)
+    normals = np.concatenate(normals)
+    material = np.array([o.material for o in objects], np.int64)
+    back_material = np.array(
+        [o.material if o.back_material is None else o.back_material for o in objects], np.int64
+    )
+    flat = np.array([o.flat for o in objects], bool)
+
+    height, width = camera.height, camera.width
+    out = _empty_gbuffer(height, width)
+    origins, directions = camera.rays()
+    if len(faces):
+        # A single object's own mesh keeps its embree scene cached between calls.
+        if len(objects) == 1:
+            scene = objects[0].mesh
+        else:
+            scene = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+        # Embree traces in float32 but trimesh re-intersects each hit with the face's plane in
+        # float64, so `location` lies on that plane to ~1e-16 (checked in the tests).
+        face, ray, location = scene.ray.intersects_id(
+            origins, directions, multiple_hits=False, return_locations=True
+        )
+        _fill_hits(
+            out, face, ray, location, directions[ray], vertices, faces, normals, face_offsets,
+            material, back_material, flat,
+        )  # fmt: skip
+    return GBuffer(**{k: v.reshape(height, width, *v.shape[1:]) for k, v in out.items()})
+
+
+def _fill_hits(
+    out, face, ray, location, direction, vertices, faces, normals, face_offsets, material,
+    back_material, flat,
+):  # fmt: skip
+    view = -direction
+    obj = np.searchsorted(face_offsets, face, side="right") - 1
+    corners = faces[face]
+    corner_position = vertices[corners]
+    a, b, c = corner_position[:, 0], corner_position[:, 1], corner_position[:, 2]
+    face_normal = _unit_rows(np.cross(b - a, c - a), view)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        barycentric = trimesh.triangles.points_to_barycentric(corner_position, location)
+        barycentric = barycentric / barycentric.sum(axis=1, keepdims=True)
+    # Only a (near) degenerate face gives non-finite weights; its centroid is as good as any.
+    barycentric = np.where(np.isfinite(barycentric).all(axis=1, keepdims=True), barycentric, 1 / 3)
+    is_flat = flat[obj][:, None]
+    corner_normal = _unit_rows(normals[corners], face_normal[:, None, :])
+    corner_normal = np.where(is_flat[..., None], face_normal[:, None, :], corner_normal)
+    normal = np.einsum("nc,ncd->nd", barycentric, corner_normal)
+    normal = np.where(is_flat, face_normal, _unit_rows(normal, face_normal))
+
+    out["position"][ray] = location
+    out["normal"][ray] = normal
+    out["face_normal"][ray] = face_normal
+    out["barycentric"][ray] = barycentric
+    out["corner_position"][ray] = corner_position
+    out["corner_normal"][ray] = corner_normal
+    out["face"][ray] = face - face_offsets[obj]
+    out["object"][ray] = obj
+    out["material"][ray] = material[obj]
+    out["back_material"][ray] = back_material[obj]
+    out["front_facing"][ray] = np.einsum("nd,nd->n", face_normal, view) > 0.0
+    out["mask"][ray] = True
+    out["view"][ray] = view

@@ -1,0 +1,51 @@
+"""Gradient-safe elementary operations (the double-`where` pattern).
+
+A single `jnp.where(ok, f(x), 0)` still differentiates `f` at the excluded points, and
+`0 * inf = nan` then leaks into the gradient. Every function here first replaces the excluded
+inputs by a harmless value, so value, gradient and Jacobian stay finite everywhere.
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+
+def _tiny(x: Array) -> float:
+    return float(jnp.finfo(x.dtype).tiny)
+
+
+def safe_norm(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B"]:
+    """Euclidean length over the last axis; 0 with a zero (not NaN) gradient at `v = 0`."""
+    v = jnp.asarray(v)
+    n2 = jnp.sum(v * v, axis=-1)
+    ok = n2 > _tiny(v)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
+
+
+def safe_normalize(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B 3"]:
+    """`v / |v|` over the last axis; exactly 0, with a finite Jacobian, for a zero vector.
+
+    Denormal and zero-length vectors (|v|^2 below the dtype's smallest normal) count as zero:
+    their direction is not representable anyway.
+    """
+    v = jnp.asarray(v)
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = n2 > _tiny(v)
+    return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, n2, 1.0)), 0.0)
+
+
+def safe_pow(x: Float[ArrayLike, "*B"], exponent: Float[ArrayLike, "*B"]) -> Float[Array, "*B"]:
+    """`max(x, 0) ** exponent` with GL's `0 ** 0 = 1`, finite gradients in `x` and `exponent`.
+
+    For `x <= 0` the value is 1 where `exponent == 0` and 0 elsewhere, with zero gradient.
+    """
+    x = jnp.asarray(x)
+    positive = x > 0
+    safe_x = jnp.where(positive, x, 1.0)
+    return jnp.where(positive, safe_x**exponent, jnp.where(exponent == 0, 1.0, 0.0))
+
+
+def safe_reciprocal(x: Float[ArrayLike, "*B"]) -> Float[Array, "*B"]:
+    """`1 / x` for `x > 0`, with `x` floored at the dtype's smallest normal so it stays finite."""
+    x = jnp.asarray(x)
+    return 1.0 / jnp.maximum(x, _tiny(x))

@@ -1,0 +1,1 @@
+"""fitting: recover materials from images with optimistix."""
