@@ -12,6 +12,12 @@ from ._color import (
 from ._errors import InputError as InputError
 from ._gbuffer import GBuffer as GBuffer
 from ._implicit import sphere_gbuffer as sphere_gbuffer
+from ._io import (
+    SUPPORTED_EXTENSIONS as SUPPORTED_EXTENSIONS,
+    Image as Image,
+    read_image as read_image,
+    write_image as write_image,
+)
 from ._light import (
     AbstractLight as AbstractLight,
     DirectionalLight as DirectionalLight,
@@ -33,11 +39,20 @@ from ._phong import (
     LightTerms as LightTerms,
     Samples as Samples,
     combine as combine,
+    light_colors as light_colors,
     shade_components as shade_components,
     shade_samples as shade_samples,
     stage as stage,
 )
 from ._safe import safe_normalize as safe_normalize
+from ._scene import (
+    Scene as Scene,
+    SceneObject as SceneObject,
+    View as View,
+    load_scene as load_scene,
+    material_to_dict as material_to_dict,
+    parse_scene as parse_scene,
+)
 from ._shade import (
     Fragments as Fragments,
     blend as blend,

@@ -83,7 +83,8 @@ def read_image(
     - `size`: the expected `(width, height)`, or `None` to accept any. Keyword only argument.
     - `encoding`: how the stored values are encoded: `"linear"`, `"srgb"`, or `None` to follow the
         file. `None` takes the file's own colour-space tag when it names linear Rec.709 or sRGB
-        (OpenImageIO reports one for PNG and HDR, and for EXR/TIFF written by `write_image`);
+        (OpenImageIO reports one for PNG, HDR and EXR written by `write_image`, but TIFF keeps
+        only an sRGB tag: read an integer TIFF written with `encoding="linear"` the same way);
         otherwise float files are linear and integer files sRGB. Keyword only argument.
     - `allow_nonfinite`: keep NaN/inf pixels instead of failing. Keyword only argument.
 
@@ -239,7 +240,7 @@ def write_image(
         )
     metadata = _check_metadata(metadata)
     fmt, bits = _output_format(ext, bits, half)
-    is_float = fmt in (oiio.FLOAT, oiio.HALF)
+    is_float = fmt.basetype in (oiio.FLOAT, oiio.HALF)
     if encoding is None:
         encoding = "linear" if is_float else "srgb"
 
@@ -288,7 +289,9 @@ def write_image(
         raise
 
 
-def _write_file(tmp: str, spec: oiio.ImageSpec, data: np.ndarray, path: str) -> None:
+# OpenImageIO types stay out of the annotations below: with the pytest jaxtyping/beartype hook
+# holding them, nanobind printed "leaked instances" warnings at every interpreter exit.
+def _write_file(tmp: str, spec, data: np.ndarray, path: str) -> None:
     out = oiio.ImageOutput.create(tmp)
     if out is None:
         raise OSError(f"{path}: cannot create an image writer ({_one_line(oiio.geterror())})")
@@ -316,7 +319,7 @@ def _quantize(encoded: np.ndarray, bits: int) -> np.ndarray:
     return np.rint(v * top).astype(np.uint8 if bits == 8 else np.uint16)
 
 
-def _output_format(ext: str, bits: int | None, half: bool) -> tuple[oiio.TypeDesc, int]:
+def _output_format(ext: str, bits: int | None, half: bool) -> tuple[object, int]:
     allowed = {
         ".exr": (32, 16),
         ".hdr": (32,),
@@ -337,10 +340,12 @@ def _output_format(ext: str, bits: int | None, half: bool) -> tuple[oiio.TypeDes
             f"`write_image(bits=...)` must be one of {allowed} for {ext}, got {bits!r}."
         )
     if ext == ".exr":
-        return (oiio.HALF if bits == 16 else oiio.FLOAT), bits
-    if bits == 32:
-        return oiio.FLOAT, bits
-    return (oiio.UINT8 if bits == 8 else oiio.UINT16), bits
+        base = oiio.HALF if bits == 16 else oiio.FLOAT
+    elif bits == 32:
+        base = oiio.FLOAT
+    else:
+        base = oiio.UINT8 if bits == 8 else oiio.UINT16
+    return oiio.TypeDesc(base), bits
 
 
 def _check_extension(path: str) -> str:
@@ -422,7 +427,7 @@ def _channel_layout(
     return tuple(color), alpha_idx
 
 
-def _tagged_encoding(spec: oiio.ImageSpec) -> str | None:
+def _tagged_encoding(spec) -> str | None:
     # A PNG always reports sRGB and HDR linear; EXR and TIFF report only what their writer tagged
     # (an untagged EXR reports None, LIBRARY_FACTS.md §3.3). Other spaces are not converted.
     name = spec.getattribute("oiio:ColorSpace")
@@ -436,7 +441,7 @@ def _tagged_encoding(spec: oiio.ImageSpec) -> str | None:
     return None
 
 
-def _read_metadata(spec: oiio.ImageSpec) -> dict[str, str]:
+def _read_metadata(spec) -> dict[str, str]:
     metadata: dict[str, str] = {}
     description = spec.getattribute("ImageDescription")
     if isinstance(description, str) and description.startswith("{"):

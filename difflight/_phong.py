@@ -138,7 +138,7 @@ def specular_lobe(terms: LightTerms, shininess: Float[Array, " N"]) -> Float[Arr
 def combine(
     terms: LightTerms,
     materials: Material,
-    lights: tuple[AbstractLight, ...],
+    colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]],
     global_ambient: Float[Array, "3"],
 ) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
     """Apply materials and light colours to staged geometry.
@@ -147,15 +147,15 @@ def combine(
 
     - `terms`: from `stage`.
     - `materials`: a stack of materials, `(M, 3)` colours; `terms.material` indexes it.
-    - `lights`: the same lights, in the same order, as given to `stage` (only their colours are
-      read here).
+    - `colors`: the lights' `(ambient, diffuse, specular)` colours, `(L, 3)` each, in the order
+      the lights were given to `stage` (see `light_colors`).
     - `global_ambient`: `(3,)`.
 
     **Returns:** `(primary, secondary)`, `(N, 3)` linear RGB each: emission, ambient and diffuse,
     and the specular sum (GL's separate specular colour). Their sum is the lit colour.
     """
     m = terms.material
-    ambient, diffuse, specular = light_colors(lights, terms.factor.dtype)
+    ambient, diffuse, specular = colors
     light_ambient = global_ambient[None, :] + terms.factor @ ambient
     primary = (
         materials.emission[m]
@@ -186,7 +186,8 @@ def shade_components(
     """The GL lighting equation at each sample, as `(primary, secondary)` linear RGB `(N, 3)`."""
     lights = tuple(lights)
     terms = stage(samples, lights, model)
-    return combine(terms, _as_stack(materials), lights, model.global_ambient)
+    colors = light_colors(lights, terms.factor.dtype)
+    return combine(terms, _as_stack(materials), colors, model.global_ambient)
 
 
 def shade_samples(

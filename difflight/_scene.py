@@ -1,0 +1,440 @@
+"""Scene files (JSON): a whole fitting setup loaded into typed objects.
+
+Every field is checked: unknown fields are errors (with a suggestion for a likely typo), values
+are range-checked, and each error is one line naming the file and the field's path, e.g.
+`scene.json: materials.red.shininess: must be >= 0, got -3`.
+"""
+
+import dataclasses
+import difflib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._camera import Camera
+from ._errors import InputError
+from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
+from ._material import Material, stack_materials
+from ._model import SHADING_MODES, SPECULAR_MODELS, LightingModel
+
+
+_TOP_FIELDS = {
+    "version", "camera", "objects", "materials", "lights", "global_ambient", "local_viewer",
+    "two_sided", "specular_model", "shading", "background", "views", "separate_specular",
+}
+_CAMERA_FIELDS = {
+    "eye", "look_at", "up", "fov_y_deg", "width", "height", "projection", "ortho_height",
+}
+_OBJECT_FIELDS = {
+    "name", "mesh", "translate", "rotate_deg", "scale", "material", "back_material", "normals",
+}
+_MATERIAL_FIELDS = {"ambient", "diffuse", "specular", "emission", "shininess"}
+_LIGHT_FIELDS = {
+    "directional": {"type", "direction", "ambient", "diffuse", "specular"},
+    "point": {"type", "position", "attenuation", "ambient", "diffuse", "specular"},
+    "spot": {
+        "type", "position", "direction", "cutoff_deg", "exponent", "attenuation", "ambient",
+        "diffuse", "specular",
+    },
+}
+_VIEW_FIELDS = {"camera", "lights", "global_ambient", "target"}
+_MATERIAL_DEFAULTS = {
+    "ambient": (0.2, 0.2, 0.2), "diffuse": (0.8, 0.8, 0.8), "specular": (0.0, 0.0, 0.0),
+    "emission": (0.0, 0.0, 0.0), "shininess": 0.0,
+}
+
+
+class _Reader:
+    """Typed access to a JSON value with its path, so every error names the field."""
+
+    def __init__(self, file: str):
+        self.file = file
+
+    def fail(self, where: str, message: str):
+        raise InputError(f"{self.file}: {where}: {message}")
+
+    def fields(self, value: Any, where: str, allowed: set[str], required=()) -> dict:
+        if not isinstance(value, dict):
+            self.fail(where, f"must be an object, got {type(value).__name__}")
+        for key in value:
+            if key not in allowed:
+                close = difflib.get_close_matches(str(key), sorted(allowed), n=1)
+                hint = f" (did you mean '{close[0]}'?)" if close else ""
+                self.fail(where, f"unknown field '{key}'{hint}")
+        for key in required:
+            if key not in value:
+                self.fail(where, f"missing required field '{key}'")
+        return value
+
+    def number(self, value: Any, where: str, *, low=None, high=None) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(where, f"must be a number, got {json.dumps(value)}")
+        if not math.isfinite(value):
+            self.fail(where, f"must be finite, got {value}")
+        if low is not None and value < low:
+            self.fail(where, f"must be >= {low}, got {value}")
+        if high is not None and value > high:
+            self.fail(where, f"must be <= {high}, got {value}")
+        return float(value)
+
+    def integer(self, value: Any, where: str, *, low: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            self.fail(where, f"must be an integer >= {low}, got {json.dumps(value)}")
+        return value
+
+    def vector(self, value: Any, where: str, *, nonnegative=False, nonzero=False):
+        if not isinstance(value, list) or len(value) != 3:
+            self.fail(where, f"must be a list of 3 numbers, got {json.dumps(value)}")
+        v = tuple(
+            self.number(x, f"{where}[{i}]", low=0.0 if nonnegative else None)
+            for i, x in enumerate(value)
+        )
+        if nonzero and not any(v):
+            self.fail(where, "must be a non-zero vector")
+        return v
+
+    def color(self, value: Any, where: str):
+        return self.vector(value, where, nonnegative=True)
+
+    def boolean(self, value: Any, where: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(where, f"must be true or false, got {json.dumps(value)}")
+        return value
+
+    def choice(self, value: Any, where: str, options) -> str:
+        if value not in options:
+            close = difflib.get_close_matches(str(value), options, n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            self.fail(where, f"must be one of {', '.join(options)}, got {json.dumps(value)}{hint}")
+        return value
+
+    def string(self, value: Any, where: str) -> str:
+        if not isinstance(value, str) or not value:
+            self.fail(where, f"must be a non-empty string, got {json.dumps(value)}")
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneObject:
+    """One object: its world-space mesh, material names and normal mode."""
+
+    name: str
+    mesh: Any  # trimesh.Trimesh, in world space
+    material: str
+    back_material: str | None
+    normals: str  # "smooth" or "flat"
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    """One capture: a camera, its lights and ambient, and optionally the target image's path."""
+
+    camera: Camera
+    lights: tuple[AbstractLight, ...]
+    model: LightingModel
+    target: Path | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A loaded scene file. `materials` is a stack in the order of `material_names`."""
+
+    path: Path | None
+    objects: tuple[SceneObject, ...]
+    material_names: tuple[str, ...]
+    materials: Material
+    views: tuple[View, ...]
+    background: tuple[float, float, float]
+
+    def material_index(self, name: str) -> int:
+        return self.material_names.index(name)
+
+    def raster_objects(self, *, shading: str = "phong") -> list:
+        """The objects as `RasterObject`s for `rasterize` (flat shading forces face normals)."""
+        from ._raster import RasterObject
+
+        out = []
+        for obj in self.objects:
+            back = obj.back_material
+            out.append(
+                RasterObject(
+                    mesh=obj.mesh,
+                    material=self.material_index(obj.material),
+                    back_material=None if back is None else self.material_index(back),
+                    flat=obj.normals == "flat" or shading == "flat",
+                )
+            )
+        return out
+
+    def gbuffers(self) -> list:
+        """One G-buffer per view (geometry only; materials and lights are not needed)."""
+        from ._raster import rasterize
+
+        return [
+            rasterize(self.raster_objects(shading=view.model.shading), view.camera)
+            for view in self.views
+        ]
+
+    def render(self, materials: Material | None = None) -> list[np.ndarray]:
+        """Render every view with `materials` (default: the scene's): `(H, W, 3)` linear HDR."""
+        from ._shade import shade_gbuffer
+
+        materials = self.materials if materials is None else materials
+        return [
+            np.asarray(
+                shade_gbuffer(
+                    g, view.camera, materials, view.lights, view.model, background=self.background
+                )
+            )
+            for g, view in zip(self.gbuffers(), self.views)
+        ]
+
+
+def _camera(r: _Reader, value, where: str) -> Camera:
+    r.fields(value, where, _CAMERA_FIELDS, required=("eye", "look_at", "width", "height"))
+    projection = r.choice(
+        value.get("projection", "perspective"), f"{where}.projection",
+        ("perspective", "orthographic"),
+    )
+    kwargs = dict(
+        eye=r.vector(value["eye"], f"{where}.eye"),
+        look_at=r.vector(value["look_at"], f"{where}.look_at"),
+        up=r.vector(value.get("up", [0, 1, 0]), f"{where}.up", nonzero=True),
+        width=r.integer(value["width"], f"{where}.width", low=1),
+        height=r.integer(value["height"], f"{where}.height", low=1),
+        projection=projection,
+    )
+    if "fov_y_deg" in value:
+        fov = r.number(value["fov_y_deg"], f"{where}.fov_y_deg", low=0.0, high=180.0)
+        if not 0.0 < fov < 180.0:
+            r.fail(f"{where}.fov_y_deg", f"must be in (0, 180), got {fov}")
+        kwargs["fov_y_deg"] = fov
+    if "ortho_height" in value:
+        kwargs["ortho_height"] = r.number(value["ortho_height"], f"{where}.ortho_height", low=0.0)
+    try:
+        return Camera(**kwargs)
+    except InputError as e:
+        r.fail(where, str(e))
+
+
+def _material(r: _Reader, value, where: str) -> Material:
+    r.fields(value, where, _MATERIAL_FIELDS)
+    fields = {}
+    for name, default in _MATERIAL_DEFAULTS.items():
+        if name == "shininess":
+            fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
+        else:
+            fields[name] = r.color(list(value.get(name, default)), f"{where}.{name}")
+    return Material(**{k: jnp.asarray(v) for k, v in fields.items()})
+
+
+def _light(r: _Reader, value, where: str, index: int) -> AbstractLight:
+    if not isinstance(value, dict):
+        r.fail(where, "must be an object")
+    kind = r.choice(value.get("type"), f"{where}.type", tuple(_LIGHT_FIELDS))
+    r.fields(value, where, _LIGHT_FIELDS[kind])
+    # GL's defaults: light 0 is white (diffuse and specular), every other light black.
+    white_default = [1.0, 1.0, 1.0] if index == 0 else [0.0, 0.0, 0.0]
+    colors = dict(
+        ambient=r.color(value.get("ambient", [0, 0, 0]), f"{where}.ambient"),
+        diffuse=r.color(value.get("diffuse", white_default), f"{where}.diffuse"),
+        specular=r.color(value.get("specular", white_default), f"{where}.specular"),
+    )
+    if kind == "directional":
+        if "direction" not in value:
+            r.fail(where, "missing required field 'direction'")
+        return DirectionalLight(
+            direction=r.vector(value["direction"], f"{where}.direction", nonzero=True), **colors
+        )
+    if "position" not in value:
+        r.fail(where, "missing required field 'position'")
+    position = r.vector(value["position"], f"{where}.position")
+    attenuation = r.vector(
+        value.get("attenuation", [1, 0, 0]), f"{where}.attenuation", nonnegative=True
+    )
+    if not any(attenuation):
+        r.fail(f"{where}.attenuation", "must not be all zero (the light would be infinite)")
+    if kind == "point":
+        return PointLight(position=position, attenuation=attenuation, **colors)
+    if "direction" not in value:
+        r.fail(where, "missing required field 'direction'")
+    cutoff = r.number(value.get("cutoff_deg", 180.0), f"{where}.cutoff_deg", low=0.0)
+    if not (cutoff <= 90.0 or cutoff == 180.0):
+        r.fail(f"{where}.cutoff_deg", f"must be in [0, 90] or exactly 180, got {cutoff}")
+    return SpotLight(
+        position=position,
+        direction=r.vector(value["direction"], f"{where}.direction", nonzero=True),
+        cutoff_deg=cutoff,
+        exponent=r.number(value.get("exponent", 0.0), f"{where}.exponent", low=0.0),
+        attenuation=attenuation,
+        **colors,
+    )
+
+
+def _lights(r: _Reader, value, where: str) -> tuple[AbstractLight, ...]:
+    if not isinstance(value, list):
+        r.fail(where, "must be a list of lights")
+    return tuple(_light(r, v, f"{where}[{i}]", i) for i, v in enumerate(value))
+
+
+def _mesh(r: _Reader, value, where: str, folder: Path):
+    from ._raster import load_mesh, primitive_mesh
+
+    if not isinstance(value, dict):
+        r.fail(where, "must be an object with 'primitive' or 'file'")
+    if ("primitive" in value) == ("file" in value):
+        r.fail(where, "needs exactly one of 'primitive' or 'file'")
+    if "file" in value:
+        r.fields(value, where, {"file"})
+        path = Path(r.string(value["file"], f"{where}.file"))
+        path = path if path.is_absolute() else folder / path
+        try:
+            return load_mesh(path)
+        except InputError as e:
+            r.fail(f"{where}.file", str(e))
+    params = {k: v for k, v in value.items() if k != "primitive"}
+    try:
+        return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params)
+    except InputError as e:
+        r.fail(where, str(e))
+
+
+def _object(r: _Reader, value, where: str, folder: Path, materials: dict) -> SceneObject:
+    from ._raster import transform_mesh
+
+    r.fields(value, where, _OBJECT_FIELDS, required=("mesh", "material"))
+    mesh = _mesh(r, value["mesh"], f"{where}.mesh", folder)
+    scale = value.get("scale", 1.0)
+    if isinstance(scale, list):
+        scale = r.vector(scale, f"{where}.scale")
+        if not all(s != 0 for s in scale):
+            r.fail(f"{where}.scale", "must not contain zero")
+    else:
+        scale = r.number(scale, f"{where}.scale")
+        if scale == 0:
+            r.fail(f"{where}.scale", "must not be zero")
+    mesh = transform_mesh(
+        mesh,
+        scale=scale,
+        rotate_deg=r.vector(value.get("rotate_deg", [0, 0, 0]), f"{where}.rotate_deg"),
+        translate=r.vector(value.get("translate", [0, 0, 0]), f"{where}.translate"),
+    )
+    names = {}
+    for key in ("material", "back_material"):
+        if key in value:
+            name = r.string(value[key], f"{where}.{key}")
+            if name not in materials:
+                close = difflib.get_close_matches(name, list(materials), n=1)
+                hint = f" (did you mean '{close[0]}'?)" if close else ""
+                r.fail(f"{where}.{key}", f"unknown material '{name}'{hint}")
+            names[key] = name
+    return SceneObject(
+        name=str(value.get("name", where)),
+        mesh=mesh,
+        material=names["material"],
+        back_material=names.get("back_material"),
+        normals=r.choice(value.get("normals", "smooth"), f"{where}.normals", ("smooth", "flat")),
+    )
+
+
+def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None) -> Scene:
+    """Build a `Scene` from already-parsed JSON `data` (see `load_scene`)."""
+    r = _Reader(file)
+    folder = Path(".") if folder is None else folder
+    r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
+    if "version" in data and data["version"] != 1:
+        r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
+    if not isinstance(data["materials"], dict) or not data["materials"]:
+        r.fail("materials", "must be an object naming at least one material")
+    materials = {
+        name: _material(r, value, f"materials.{name}") for name, value in data["materials"].items()
+    }
+    if not isinstance(data["objects"], list) or not data["objects"]:
+        r.fail("objects", "must be a non-empty list")
+    objects = tuple(
+        _object(r, v, f"objects[{i}]", folder, materials) for i, v in enumerate(data["objects"])
+    )
+    model = dict(
+        local_viewer=r.boolean(data.get("local_viewer", False), "local_viewer"),
+        two_sided=r.boolean(data.get("two_sided", False), "two_sided"),
+        separate_specular=r.boolean(data.get("separate_specular", False), "separate_specular"),
+        specular_model=r.choice(
+            data.get("specular_model", "blinn"), "specular_model", SPECULAR_MODELS
+        ),
+        shading=r.choice(data.get("shading", "phong"), "shading", SHADING_MODES),
+    )
+    camera = _camera(r, data["camera"], "camera")
+    lights = _lights(r, data.get("lights", []), "lights")
+    ambient = r.color(data.get("global_ambient", [0.2, 0.2, 0.2]), "global_ambient")
+    background = r.vector(data.get("background", [0, 0, 0]), "background")
+
+    def view(value, where):
+        value = r.fields(value, where, _VIEW_FIELDS)
+        target = None
+        if "target" in value:
+            target = Path(r.string(value["target"], f"{where}.target"))
+            target = target if target.is_absolute() else folder / target
+        return View(
+            camera=_camera(r, value["camera"], f"{where}.camera") if "camera" in value else camera,
+            lights=_lights(r, value["lights"], f"{where}.lights") if "lights" in value else lights,
+            model=LightingModel(
+                global_ambient=r.color(value["global_ambient"], f"{where}.global_ambient")
+                if "global_ambient" in value
+                else ambient,
+                **model,
+            ),
+            target=target,
+        )
+
+    if "views" in data:
+        if not isinstance(data["views"], list) or not data["views"]:
+            r.fail("views", "must be a non-empty list")
+        views = tuple(view(v, f"views[{i}]") for i, v in enumerate(data["views"]))
+    else:
+        views = (view({}, "scene"),)
+    return Scene(
+        path=None,
+        objects=objects,
+        material_names=tuple(materials),
+        materials=stack_materials(materials.values()),
+        views=views,
+        background=background,
+    )
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Load a JSON scene file (format in README). Relative paths resolve against its folder.
+
+    **Raises:** `InputError` with one line naming the file and the field for any problem.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such scene file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read scene file ({e})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        where = f"line {e.lineno} column {e.colno}"
+        raise InputError(f"{path}: invalid JSON at {where}: {e.msg}") from None
+    scene = parse_scene(data, file=str(path), folder=path.parent)
+    return dataclasses.replace(scene, path=path)
+
+
+def material_to_dict(material: Material) -> dict:
+    """A single material as the scene file's JSON object (plain floats)."""
+    as_list = lambda x: [float(v) for v in np.asarray(x)]
+    return {
+        "ambient": as_list(material.ambient),
+        "diffuse": as_list(material.diffuse),
+        "specular": as_list(material.specular),
+        "emission": as_list(material.emission),
+        "shininess": float(np.asarray(material.shininess)),
+    }
