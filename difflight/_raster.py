@@ -9,6 +9,7 @@ import difflib
 import inspect
 import os
 from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import trimesh
@@ -20,6 +21,9 @@ from ._gbuffer import GBuffer
 
 _MESH_FORMATS = ("obj", "ply", "stl", "off", "glb")
 _PRIMITIVES = ("icosphere", "uv_sphere", "torus", "box", "cylinder", "capsule")
+# A number or three numbers, as they come from a scene file (ints included: the runtime type
+# checker does not apply PEP 484's int-is-a-float rule).
+_Numbers = int | float | Sequence[int | float] | np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,9 +185,9 @@ def _rotation(rotate_deg: np.ndarray) -> np.ndarray:
 def transform_mesh(
     mesh: trimesh.Trimesh,
     *,
-    scale: float | Sequence[float] = 1.0,
-    rotate_deg: Sequence[float] = (0.0, 0.0, 0.0),
-    translate: Sequence[float] = (0.0, 0.0, 0.0),
+    scale: _Numbers = 1.0,
+    rotate_deg: _Numbers = (0.0, 0.0, 0.0),
+    translate: _Numbers = (0.0, 0.0, 0.0),
 ) -> trimesh.Trimesh:
     """Place a mesh in the world: scale, then rotate, then translate.
 
@@ -220,7 +224,8 @@ def transform_mesh(
 
 def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """Normalise the rows of `v`; rows of (near) zero length become `fallback`'s rows."""
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    # einsum rather than np.linalg.norm: about 3x faster on (N, 3) rows.
+    norm = np.sqrt(np.einsum("...d,...d->...", v, v))[..., None]
     ok = norm > 1e-12
     return np.where(ok, v / np.where(ok, norm, 1.0), fallback)
 
@@ -282,7 +287,35 @@ def rasterize(objects: Sequence[RasterObject], camera: Camera) -> GBuffer:
     `ValueError` for an empty `objects` or malformed normals; `InputError` for a mesh with NaN
     or inf vertices (embree would silently miss every ray).
     """
-    objects = tuple(objects)
+    scene = _concatenate(tuple(objects))
+    height, width = camera.height, camera.width
+    out = _empty_gbuffer(height, width)
+    origins, directions = camera.rays()
+    if len(scene.faces):
+        # Embree traces in float32 but trimesh re-intersects each hit with the face's plane in
+        # float64, so `location` lies on that plane to ~1e-16 (checked in the tests).
+        face, ray, location = scene.mesh.ray.intersects_id(
+            origins, directions, multiple_hits=False, return_locations=True
+        )
+        _fill_hits(out, scene, face, ray, location, directions[ray])
+    return GBuffer(**{k: v.reshape(height, width, *v.shape[1:]) for k, v in out.items()})
+
+
+class _Scene(NamedTuple):
+    """All objects' triangles in one index space, and per-object tables to map hits back."""
+
+    mesh: trimesh.Trimesh
+    vertices: np.ndarray  # (V, 3)
+    faces: np.ndarray  # (F, 3), into `vertices`
+    normals: np.ndarray  # (V, 3) unit vertex normals; zero rows for flat objects, zero normals
+    no_normal: np.ndarray  # (V,) the vertex's `normals` row is zero: use the face normal
+    face_offsets: np.ndarray  # (objects + 1,): object k owns faces [offsets[k], offsets[k+1])
+    material: np.ndarray  # (objects,)
+    back_material: np.ndarray  # (objects,)
+    flat: np.ndarray  # (objects,)
+
+
+def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
     if not objects:
         raise ValueError("`rasterize(objects=...)` must hold at least one object, got none.")
     vertices, faces, normals = [], [], []
@@ -313,57 +346,57 @@ def rasterize(objects: Sequence[RasterObject], camera: Camera) -> GBuffer:
         normals.append(n)
         vertex_offset += len(v)
         face_offsets.append(face_offsets[-1] + len(f))
-    face_offsets = np.asarray(face_offsets)
     vertices = np.concatenate(vertices)
     faces = np.concatenate(faces)
+    # Normalised once per vertex rather than once per hit corner.
     normals = np.concatenate(normals)
-    material = np.array([o.material for o in objects], np.int64)
-    back_material = np.array(
-        [o.material if o.back_material is None else o.back_material for o in objects], np.int64
+    normals = _unit_rows(normals, np.zeros(3))
+    if len(objects) == 1:
+        # The object's own mesh keeps its embree scene cached between calls.
+        mesh = objects[0].mesh
+    else:
+        mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    return _Scene(
+        mesh=mesh,
+        vertices=vertices,
+        faces=faces,
+        normals=normals,
+        no_normal=~normals.any(axis=1),
+        face_offsets=np.asarray(face_offsets),
+        material=np.array([o.material for o in objects], np.int64),
+        back_material=np.array(
+            [o.material if o.back_material is None else o.back_material for o in objects],
+            np.int64,
+        ),
+        flat=np.array([o.flat for o in objects], bool),
     )
-    flat = np.array([o.flat for o in objects], bool)
-
-    height, width = camera.height, camera.width
-    out = _empty_gbuffer(height, width)
-    origins, directions = camera.rays()
-    if len(faces):
-        # A single object's own mesh keeps its embree scene cached between calls.
-        if len(objects) == 1:
-            scene = objects[0].mesh
-        else:
-            scene = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-        # Embree traces in float32 but trimesh re-intersects each hit with the face's plane in
-        # float64, so `location` lies on that plane to ~1e-16 (checked in the tests).
-        face, ray, location = scene.ray.intersects_id(
-            origins, directions, multiple_hits=False, return_locations=True
-        )
-        _fill_hits(
-            out, face, ray, location, directions[ray], vertices, faces, normals, face_offsets,
-            material, back_material, flat,
-        )  # fmt: skip
-    return GBuffer(**{k: v.reshape(height, width, *v.shape[1:]) for k, v in out.items()})
 
 
-def _fill_hits(
-    out, face, ray, location, direction, vertices, faces, normals, face_offsets, material,
-    back_material, flat,
-):  # fmt: skip
+def _fill_hits(out, scene: _Scene, face, ray, location, direction):
+    """Write the hits (`face` of the scene, pixel `ray`, float64 `location`) into `out`."""
     view = -direction
-    obj = np.searchsorted(face_offsets, face, side="right") - 1
-    corners = faces[face]
-    corner_position = vertices[corners]
+    obj = np.searchsorted(scene.face_offsets, face, side="right") - 1
+    corners = scene.faces[face]
+    corner_position = scene.vertices[corners]
     a, b, c = corner_position[:, 0], corner_position[:, 1], corner_position[:, 2]
-    face_normal = _unit_rows(np.cross(b - a, c - a), view)
+    # np.cross is several times slower than spelling it out on (N, 3) rows.
+    (ux, uy, uz), (vx, vy, vz) = (b - a).T, (c - a).T
+    cross = np.stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx], axis=1)
+    face_normal = _unit_rows(cross, view)
     with np.errstate(divide="ignore", invalid="ignore"):
         barycentric = trimesh.triangles.points_to_barycentric(corner_position, location)
         barycentric = barycentric / barycentric.sum(axis=1, keepdims=True)
     # Only a (near) degenerate face gives non-finite weights; its centroid is as good as any.
     barycentric = np.where(np.isfinite(barycentric).all(axis=1, keepdims=True), barycentric, 1 / 3)
-    is_flat = flat[obj][:, None]
-    corner_normal = _unit_rows(normals[corners], face_normal[:, None, :])
-    corner_normal = np.where(is_flat[..., None], face_normal[:, None, :], corner_normal)
-    normal = np.einsum("nc,ncd->nd", barycentric, corner_normal)
-    normal = np.where(is_flat, face_normal, _unit_rows(normal, face_normal))
+    corner_normal = scene.normals[corners]
+    # Flat objects' vertices, and vertices without a normal, take the face normal at the corner.
+    no_normal = scene.no_normal[corners]
+    if no_normal.any():
+        corner_normal = np.where(no_normal[..., None], face_normal[:, None, :], corner_normal)
+    normal = _unit_rows(np.einsum("nc,ncd->nd", barycentric, corner_normal), face_normal)
+    if scene.flat.any():
+        # Exactly the face normal, not its barycentric average rounded.
+        normal = np.where(scene.flat[obj][:, None], face_normal, normal)
 
     out["position"][ray] = location
     out["normal"][ray] = normal
@@ -371,10 +404,10 @@ def _fill_hits(
     out["barycentric"][ray] = barycentric
     out["corner_position"][ray] = corner_position
     out["corner_normal"][ray] = corner_normal
-    out["face"][ray] = face - face_offsets[obj]
+    out["face"][ray] = face - scene.face_offsets[obj]
     out["object"][ray] = obj
-    out["material"][ray] = material[obj]
-    out["back_material"][ray] = back_material[obj]
+    out["material"][ray] = scene.material[obj]
+    out["back_material"][ray] = scene.back_material[obj]
     out["front_facing"][ray] = np.einsum("nd,nd->n", face_normal, view) > 0.0
     out["mask"][ray] = True
     out["view"][ray] = view
