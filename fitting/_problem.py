@@ -1,0 +1,314 @@
+"""The staged fitting problem: geometry computed once, materials applied per iteration.
+
+`build_problem` turns a scene and its targets into `Problem`, a pytree of arrays: for each view
+the covered pixels' `LightTerms` (light vectors, cosines, attenuation, spot, the specular
+cosine's logarithm), the targets and the residual weights. `residuals` then costs a few
+multiply-adds per pixel and one `exp` per pixel-light.
+"""
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+import difflight as dl
+
+
+MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
+LIGHT_FIELDS = ("ambient", "diffuse", "specular")
+DEFAULT_FREE = ("ambient", "diffuse", "specular", "shininess")
+# Below this, 1 - x is not representable in float32: LDR values this close to 1 are clipped.
+_CLIP_MARGIN = 1e-6
+
+
+class ViewData(eqx.Module):
+    """One view's staged data: `N` covered pixels, `K` samples per pixel, `L` lights."""
+
+    terms: dl.LightTerms
+    blend: Float[Array, "N K"]
+    target: Float[Array, "N 3"]
+    sqrt_weight: Float[Array, "N 3"]
+    light_colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]]
+    global_ambient: Float[Array, "3"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeSet:
+    """Which parameters are free: per material field, the indices of the materials; and which
+    light colours (per view, light and field) are free."""
+
+    materials: tuple[tuple[str, tuple[int, ...]], ...]
+    lights: tuple[tuple[int, int, str], ...] = ()
+
+    def names(self, material_names: Sequence[str]) -> list[str]:
+        """Flat names of the free scalars, in `ravel_pytree` order of the parameter dict."""
+        by_key: dict[str, list[str]] = {}
+        for field, indices in self.materials:
+            if field == "shininess":
+                by_key[field] = [f"{material_names[i]}.shininess" for i in indices]
+            else:
+                by_key[field] = [
+                    f"{material_names[i]}.{field}[{c}]" for i in indices for c in "rgb"
+                ]
+        if self.lights:
+            by_key["lights"] = [
+                f"views[{v}].lights[{l}].{field}[{c}]" for v, l, field in self.lights for c in "rgb"
+            ]
+        # A dict flattens in sorted key order, each leaf row-major: match it.
+        return [name for key in sorted(by_key) for name in by_key[key]]
+
+
+class Problem(eqx.Module):
+    """Everything the residual needs: staged views, fixed values and the free set."""
+
+    views: tuple[ViewData, ...]
+    fixed: dl.Material
+    free: FreeSet = eqx.field(static=True)
+
+    @property
+    def residual_count(self) -> int:
+        return sum(int(np.prod(v.target.shape)) for v in self.views)
+
+
+def resolve_free(
+    free: Sequence[str] | Mapping[str, Sequence[str]],
+    material_names: Sequence[str],
+    *,
+    free_lights: Sequence[str] = (),
+    light_counts: Sequence[int] = (),
+    used: Sequence[int] | None = None,
+) -> FreeSet:
+    """Turn a user's free set into a `FreeSet`.
+
+    `free` is a list of material fields freed for every material, or a mapping from material
+    name to its free fields. Materials no pixel shows (`used`) are left fixed.
+    """
+    if isinstance(free, str):
+        raise dl.InputError("free: must be a list of fields, e.g. ['diffuse', 'shininess']")
+    if isinstance(free, Mapping):
+        per_material = {}
+        for name, fields in free.items():
+            if name not in material_names:
+                raise dl.InputError(f"free: unknown material '{name}'")
+            per_material[name] = tuple(fields)
+    else:
+        per_material = {name: tuple(free) for name in material_names}
+    for fields in per_material.values():
+        for field in fields:
+            if field not in MATERIAL_FIELDS:
+                raise dl.InputError(
+                    f"free: unknown material field '{field}' (choose from "
+                    f"{', '.join(MATERIAL_FIELDS)})"
+                )
+    for field in free_lights:
+        if field not in LIGHT_FIELDS:
+            choices = ", ".join(LIGHT_FIELDS)
+            raise dl.InputError(
+                f"free_lights: unknown light field '{field}' (choose from {choices})"
+            )
+    used = set(range(len(material_names))) if used is None else set(used)
+    materials = tuple(
+        (
+            field,
+            tuple(
+                i for i, name in enumerate(material_names)
+                if field in per_material.get(name, ()) and i in used
+            ),
+        )
+        for field in MATERIAL_FIELDS
+    )
+    lights = tuple(
+        (v, l, field)
+        for v, count in enumerate(light_counts)
+        for l in range(count)
+        for field in LIGHT_FIELDS
+        if field in free_lights
+    )
+    return FreeSet(tuple((f, ix) for f, ix in materials if ix), lights)
+
+
+def initial_params(problem: Problem, light_colors) -> dict:
+    """Unconstrained start `y0`: colours as themselves (see `natural`), log-shininess."""
+    y = {}
+    for field, indices in problem.free.materials:
+        value = getattr(problem.fixed, field)[jnp.asarray(indices)]
+        # A zero start would make the colour's |y| kink the first step; nudge it into the open.
+        y[field] = (
+            jnp.log(jnp.maximum(value, 1e-3)) if field == "shininess" else jnp.maximum(value, 1e-3)
+        )
+    if problem.free.lights:
+        y["lights"] = jnp.stack(
+            [light_colors[v][LIGHT_FIELDS.index(f)][l] for v, l, f in problem.free.lights]
+        )
+    return y
+
+
+def natural(y: dict) -> dict:
+    """Map unconstrained `y` to physical values: colours `|y|` (>= 0, with unit slope, so no
+    gradient shrinks near the solution as sigmoid or softplus would), shininess `exp(y)`."""
+    return {k: jnp.exp(v) if k == "shininess" else jnp.abs(v) for k, v in y.items()}
+
+
+def unnatural(theta: dict) -> dict:
+    """Inverse of `natural` on its range."""
+    return {k: jnp.log(v) if k == "shininess" else v for k, v in theta.items()}
+
+
+def assemble(problem: Problem, theta: dict) -> tuple[dl.Material, tuple]:
+    """Materials and per-view light colours with the free values `theta` (physical) put in."""
+    fields = [field for field, _ in problem.free.materials]
+    values = [
+        getattr(problem.fixed, field).at[jnp.asarray(indices)].set(theta[field])
+        for field, indices in problem.free.materials
+    ]
+    # tree_at swaps leaves without re-running `Material.__check_init__` (values may be tracers).
+    materials = eqx.tree_at(
+        lambda m: [getattr(m, f) for f in fields], problem.fixed, values
+    )
+    colors = [list(v.light_colors) for v in problem.views]
+    for row, (v, l, field) in enumerate(problem.free.lights):
+        k = LIGHT_FIELDS.index(field)
+        colors[v][k] = colors[v][k].at[l].set(theta["lights"][row])
+    return materials, tuple(tuple(c) for c in colors)
+
+
+def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, "N 3"]:
+    """The covered pixels' linear colours from staged terms."""
+    primary, secondary = dl.combine(view.terms, materials, colors, view.global_ambient)
+    n, k = view.blend.shape
+    return jnp.sum((primary + secondary).reshape(n, k, 3) * view.blend[:, :, None], axis=1)
+
+
+def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
+    """Weighted residuals `sqrt(w) * (render - target)` of all views, flattened."""
+    materials, colors = assemble(problem, theta)
+    return jnp.concatenate(
+        [
+            ((render_view(view, materials, c) - view.target) * view.sqrt_weight).reshape(-1)
+            for view, c in zip(problem.views, colors)
+        ]
+    )
+
+
+def residuals(y: dict, problem: Problem) -> Float[Array, " R"]:
+    """The optimistix residual function `fn(y, args)` over unconstrained parameters."""
+    return residuals_natural(natural(y), problem)
+
+
+def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
+    """Linear target pixels and the per-channel mask of usable entries."""
+    where = f"views[{view_index}] target"
+    if isinstance(target, dl.Image):
+        pixels, alpha, name = target.pixels, target.alpha, target.path
+        if clip_level is None and not target.is_float:
+            clip_level = 1.0  # An LDR file saturates at its top code.
+        if clip_level is None and "clip_level" in target.metadata:
+            clip_level = float(target.metadata["clip_level"])
+    else:
+        pixels, alpha, name = np.asarray(target, np.float64), None, where
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise dl.InputError(f"{name}: target must be (H, W, 3), got shape {pixels.shape}")
+    if pixels.shape[:2] != (camera.height, camera.width):
+        raise dl.InputError(
+            f"{name}: image is {pixels.shape[1]}x{pixels.shape[0]} but {where[:-7]}camera is "
+            f"{camera.width}x{camera.height}"
+        )
+    bad = int(np.sum(~np.isfinite(pixels)))
+    if bad:
+        raise dl.InputError(f"{name}: {bad} pixel values are NaN or inf")
+    usable = np.ones(pixels.shape, bool)
+    if clip_level is not None:
+        usable &= pixels < clip_level - _CLIP_MARGIN
+    if alpha is not None:
+        usable &= (alpha > 0)[:, :, None]
+    return np.asarray(pixels, np.float64), usable, name
+
+
+def build_problem(
+    scene: dl.Scene,
+    targets: Sequence,
+    *,
+    free: Sequence[str] | Mapping[str, Sequence[str]] = DEFAULT_FREE,
+    free_lights: Sequence[str] = (),
+    init: dl.Material | None = None,
+    weights: Sequence | None = None,
+    clip_level: float | None = None,
+    gbuffers: Sequence[dl.GBuffer] | None = None,
+) -> Problem:
+    """Stage a scene's views against their targets (in the current default float dtype).
+
+    **Arguments:**
+
+    - `scene`: geometry, lights, cameras; its materials are the starting guess unless `init`.
+    - `targets`: one per view: a `difflight.Image` (from `read_image`: LDR files have their
+      clipped pixels left out automatically), or a linear `(H, W, 3)` array.
+    - `free`: keyword only; material fields to fit, for all materials or per material name.
+    - `free_lights`: keyword only; light colour fields (`ambient`, `diffuse`, `specular`) to fit
+      as well, per view and light.
+    - `init`: keyword only; the starting materials (a stack like `scene.materials`).
+    - `weights`: keyword only; per view `(H, W)` or `(H, W, 3)` non-negative residual weights.
+    - `clip_level`: keyword only; leave out target values at or above it (for clipped float
+      targets; LDR files use 1 automatically).
+    - `gbuffers`: keyword only; precomputed `scene.gbuffers()` to reuse.
+    """
+    if len(targets) != len(scene.views):
+        raise dl.InputError(
+            f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
+        )
+    gbuffers = scene.gbuffers() if gbuffers is None else gbuffers
+    used = sorted(
+        {int(m) for g in gbuffers for m in np.unique(g.material[g.mask])}
+        | {
+            int(m)
+            for g, view in zip(gbuffers, scene.views)
+            if view.model.two_sided
+            for m in np.unique(g.back_material[g.mask & ~g.front_facing])
+        }
+    )
+    views = []
+    for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
+        pixels, usable, name = _target_array(target, i, view.camera, clip_level)
+        if not g.mask.any():
+            raise dl.InputError(f"views[{i}]: no pixel of the image is covered by an object")
+        index = g.pixel_index
+        target_flat = pixels.reshape(-1, 3)[index]
+        usable_flat = usable.reshape(-1, 3)[index]
+        if not np.any(target_flat[usable_flat] > 0):
+            raise dl.InputError(f"{name}: target is black (or clipped) on every covered pixel")
+        weight = np.ones_like(target_flat)
+        if weights is not None and weights[i] is not None:
+            w = np.asarray(weights[i], np.float64)
+            w = np.broadcast_to(w[..., None] if w.ndim == 2 else w, pixels.shape)
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise dl.InputError(f"weights[{i}]: must be finite and >= 0")
+            weight = w.reshape(-1, 3)[index]
+        sqrt_weight = np.sqrt(weight) * usable_flat
+        frags = dl.fragments(g, view.camera, view.model)
+        terms = dl.stage(frags.samples, view.lights, view.model)
+        views.append(
+            ViewData(
+                terms=terms,
+                blend=frags.weights,
+                target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)),
+                sqrt_weight=jnp.asarray(sqrt_weight),
+                light_colors=dl.light_colors(view.lights, terms.factor.dtype),
+                global_ambient=jnp.asarray(view.model.global_ambient, terms.factor.dtype),
+            )
+        )
+    fixed = scene.materials if init is None else init
+    dtype = views[0].terms.factor.dtype
+    fixed = jax.tree.map(lambda x: jnp.asarray(x, dtype), fixed)
+    free_set = resolve_free(
+        free,
+        scene.material_names,
+        free_lights=free_lights,
+        light_counts=[len(v.lights) for v in scene.views],
+        used=used,
+    )
+    if not free_set.materials and not free_set.lights:
+        raise dl.InputError("free: nothing to fit (no free parameter of a material in view)")
+    return Problem(tuple(views), fixed, free_set)
