@@ -51,6 +51,7 @@ from ._scene import (
     View as View,
     load_scene as load_scene,
     material_to_dict as material_to_dict,
+    parse_materials as parse_materials,
     parse_scene as parse_scene,
 )
 from ._shade import (

@@ -233,6 +233,17 @@ def _material(r: _Reader, value, where: str) -> Material:
     return Material(**{k: jnp.asarray(v) for k, v in fields.items()})
 
 
+def _materials(r: _Reader, value, where: str) -> dict[str, Material]:
+    if not isinstance(value, dict) or not value:
+        r.fail(where, "must be an object naming at least one material")
+    return {name: _material(r, v, f"{where}.{name}") for name, v in value.items()}
+
+
+def parse_materials(block: Any, *, file: str = "<materials>") -> dict[str, Material]:
+    """A scene file's `materials` block (name -> fields) as `Material`s, GL defaults filled in."""
+    return _materials(_Reader(file), block, "materials")
+
+
 def _light(r: _Reader, value, where: str, index: int) -> AbstractLight:
     if not isinstance(value, dict):
         r.fail(where, "must be an object")
@@ -349,11 +360,7 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None)
     r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
     if "version" in data and data["version"] != 1:
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
-    if not isinstance(data["materials"], dict) or not data["materials"]:
-        r.fail("materials", "must be an object naming at least one material")
-    materials = {
-        name: _material(r, value, f"materials.{name}") for name, value in data["materials"].items()
-    }
+    materials = _materials(r, data["materials"], "materials")
     if not isinstance(data["objects"], list) or not data["objects"]:
         r.fail("objects", "must be a non-empty list")
     objects = tuple(

@@ -39,6 +39,66 @@ def _render(args) -> int:
     return 0
 
 
+def _fit(args) -> int:
+    from ._fit import fit
+    from ._report import comparison_image, convergence_plot, load_truth, parameter_table
+
+    out = Path(args.output)
+    if not out.parent.is_dir():
+        raise dl.InputError(f"{out}: output folder {out.parent} does not exist")
+    for extra in (args.plot, args.convergence):
+        if extra is not None:
+            _check_output(Path(extra))
+    scene = dl.load_scene(args.scene)
+    if args.target:
+        if len(args.target) != len(scene.views):
+            raise dl.InputError(
+                f"--target: {len(args.target)} target(s) given but {args.scene} has "
+                f"{len(scene.views)} view(s)"
+            )
+        paths = [Path(t) for t in args.target]
+    else:
+        paths = [view.target for view in scene.views]
+        for i, path in enumerate(paths):
+            if path is None:
+                raise dl.InputError(
+                    f"{args.scene}: views[{i}] has no 'target' and no --target was given"
+                )
+    targets = [
+        dl.read_image(p, size=(v.camera.width, v.camera.height))
+        for p, v in zip(paths, scene.views)
+    ]
+    free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else None
+    kwargs = {} if free is None else {"free": free}
+    result = fit(
+        scene, targets, solver=args.solver, max_steps=args.max_steps, rtol=args.rtol,
+        atol=args.atol, dtype=args.dtype, noise_sigma=args.noise_sigma,
+        history=args.convergence is not None, progress=True, **kwargs,
+    )
+    print(parameter_table(result, load_truth(paths)))
+    print(
+        f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
+        f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
+        f"(+{result.compile_seconds:.2f} s compile)"
+    )
+    result.save(out)
+    print(f"wrote {out}")
+    if args.plot:
+        fitted = scene.render(dl.stack_materials(result.materials.values()))
+        for path, target, image in zip(
+            _output_paths(Path(args.plot), len(fitted)), targets, fitted
+        ):
+            dl.write_image(path, comparison_image(target.pixels, image))
+            print(f"wrote {path}")
+    if args.convergence:
+        convergence_plot(result, Path(args.convergence))
+        print(f"wrote {args.convergence}")
+    if not result.converged:
+        print(f"difflight: fit did not converge: {result.reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _demo(args) -> int:
     from ._demo import run_demo
 
@@ -55,6 +115,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene JSON file")
     p.add_argument("-o", "--output", required=True, help="output image (.exr .hdr .tif .png)")
     p.set_defaults(run=_render)
+
+    p = sub.add_parser("fit", help="fit materials of a scene to target images")
+    p.add_argument("scene", help="scene JSON file (its materials are the starting guess)")
+    p.add_argument("--target", nargs="+", help="target images, paired with the views in order")
+    p.add_argument("-o", "--output", required=True, help="result JSON file")
+    p.add_argument("--solver", default="lm", help="lm (default), gauss_newton, dogleg, varpro, "
+                   "bfgs, lbfgs, ncg, adam")
+    p.add_argument("--free", help="comma-separated material fields to fit "
+                   "(default: ambient,diffuse,specular,shininess)")
+    p.add_argument("--plot", help="write a target | fit | residual picture (PNG or any format)")
+    p.add_argument("--convergence", help="write a plot of loss against step and time (PNG)")
+    p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--rtol", type=float, default=None)
+    p.add_argument("--atol", type=float, default=None)
+    p.add_argument("--noise-sigma", type=float, default=None,
+                   help="known noise level: a fit far above it counts as not converged")
+    p.set_defaults(run=_fit)
 
     p = sub.add_parser("demo", help="the main job on the built-in default scene")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

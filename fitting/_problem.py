@@ -150,7 +150,12 @@ def initial_params(problem: Problem, light_colors) -> dict:
 def natural(y: dict) -> dict:
     """Map unconstrained `y` to physical values: colours `|y|` (>= 0, with unit slope, so no
     gradient shrinks near the solution as sigmoid or softplus would), shininess `exp(y)`."""
-    return {k: jnp.exp(v) if k == "shininess" else jnp.abs(v) for k, v in y.items()}
+    # The clip only guards trial steps: exp of a huge log-shininess overflows to inf, and
+    # inf * log(1) = NaN at a mirror-aligned pixel. e^25 = 7e10 is far past any real lobe.
+    return {
+        k: jnp.exp(jnp.clip(v, -25.0, 25.0)) if k == "shininess" else jnp.abs(v)
+        for k, v in y.items()
+    }
 
 
 def unnatural(theta: dict) -> dict:
