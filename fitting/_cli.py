@@ -99,6 +99,42 @@ def _fit(args) -> int:
     return 0
 
 
+def _synth(args) -> int:
+    import data_synth
+
+    if args.list:
+        for name, description in data_synth.PRESETS.items():
+            print(f"{name:12s} {description}")
+        return 0
+    if args.out is None or (args.preset is None) == (args.random is None):
+        raise dl.InputError(
+            "synth: give --list, or --out DIR with one of --preset NAME, --random N"
+        )
+    if args.preset is not None and args.preset not in data_synth.PRESETS:
+        raise dl.InputError(
+            f"--preset: unknown preset '{args.preset}' "
+            f"(choose from {', '.join(data_synth.PRESETS)})"
+        )
+    try:
+        capture = data_synth.Capture(
+            noise_sigma=args.noise_sigma, photons=args.photons, bits=args.bits
+        )
+    except ValueError as e:
+        raise dl.InputError(f"synth: {e}") from None
+    size = tuple(args.size) if args.size else None
+    if args.preset is not None:
+        folders = [data_synth.write_preset(
+            args.preset, args.out, capture=capture, seed=args.seed, size=size
+        )]
+    else:
+        folders = data_synth.write_random(
+            args.random, args.out, seed=args.seed, capture=capture, size=size
+        )
+    for folder in folders:
+        print(f"wrote {folder}")
+    return 0
+
+
 def _demo(args) -> int:
     from ._demo import run_demo
 
@@ -133,6 +169,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
     p.set_defaults(run=_fit)
+
+    p = sub.add_parser("synth", help="write synthetic targets with known ground truth")
+    p.add_argument("--list", action="store_true", help="list the presets")
+    p.add_argument("--preset", help="preset name (see --list)")
+    p.add_argument("--random", type=int, metavar="N", help="write N random scenes")
+    p.add_argument("--out", help="output folder")
+    p.add_argument("--noise-sigma", type=float, default=0.0, help="Gaussian read noise sigma")
+    p.add_argument("--photons", type=float, default=None, help="photon count at white (shot noise)")
+    p.add_argument("--bits", type=int, choices=(8, 16), default=None, help="sRGB quantization")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"))
+    p.set_defaults(run=_synth)
 
     p = sub.add_parser("demo", help="the main job on the built-in default scene")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

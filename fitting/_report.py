@@ -26,7 +26,7 @@ def load_truth(target_paths) -> dict[str, dl.Material] | None:
 
 
 def _fmt(x) -> str:
-    return "   n/a   " if x is None or not np.isfinite(x) else f"{x:9.6f}"
+    return "   n/a   " if x is None or not np.isfinite(x) else f"{x:9.2e}"
 
 
 def parameter_table(result: FitResult, truth: dict | None = None) -> str:
