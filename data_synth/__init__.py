@@ -1,1 +1,16 @@
 """data_synth: synthetic scenes and targets with known ground truth."""
+
+from ._capture import Capture as Capture, quantize_srgb as quantize_srgb
+from ._dataset import (
+    write_dataset as write_dataset,
+    write_preset as write_preset,
+    write_random as write_random,
+)
+from ._presets import (
+    PRESETS as PRESETS,
+    preset_capture as preset_capture,
+    preset_files as preset_files,
+    preset_scene as preset_scene,
+    with_size as with_size,
+)
+from ._random import random_scene as random_scene, scene_seed as scene_seed

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -25,14 +26,14 @@ class Camera:
     plane; row 0 is the top of the image.
     """
 
-    eye: tuple[float, float, float] = (0.0, 0.0, 5.0)
-    look_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    eye: Sequence[float | int] = (0.0, 0.0, 5.0)
+    look_at: Sequence[float | int] = (0.0, 0.0, 0.0)
+    up: Sequence[float | int] = (0.0, 1.0, 0.0)
     width: int = 128
     height: int = 128
-    fov_y_deg: float = 40.0
+    fov_y_deg: float | int = 40.0
     projection: str = "perspective"
-    ortho_height: float = 2.0
+    ortho_height: float | int = 2.0
 
     def __post_init__(self):
         for name in ("eye", "look_at", "up"):

@@ -265,6 +265,8 @@ def write_image(
     # Tag the encoding with canonical names; never "scene_linear", which means ACEScg.
     space = "lin_rec709_scene" if encoding == "linear" else "srgb_rec709_scene"
     spec.attribute("oiio:ColorSpace", space)
+    # OpenImageIO stamps the write time otherwise: the same pixels would give different bytes.
+    spec.attribute("DateTime", "")
     if alpha is not None:
         # Without this the PNG writer divides colour by alpha (and stores 0 where alpha is 0).
         spec.attribute("oiio:UnassociatedAlpha", 1)

@@ -152,6 +152,16 @@ def primitive_mesh(name: str, params: Mapping) -> trimesh.Trimesh:
     for p in parameters:
         if p.default is p.empty and p.name not in params:
             raise InputError(f"primitive {name!r}: missing required keyword {p.name!r}")
+    counts = ("subdivisions", "sections", "count", "major_sections", "minor_sections")
+    for key, value in params.items():
+        # trimesh coerces silently ("2" -> 2, 1.5 -> 1, true -> 1.0): accept only JSON numbers
+        # (or lists of them), and whole numbers where trimesh counts something.
+        flat = value if isinstance(value, list) else [value]
+        what = f"primitive {name!r}: keyword {key!r}"
+        if not flat or any(isinstance(v, bool) or not isinstance(v, int | float) for v in flat):
+            raise InputError(f"{what} must be a number, got {value!r}")
+        if key in counts and any(isinstance(v, float) and not v.is_integer() for v in flat):
+            raise InputError(f"{what} must be an integer, got {value!r}")
     try:
         mesh = function(**params)
     except Exception as e:

@@ -34,7 +34,9 @@ def safe_normalize(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B 3"]:
     return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, n2, 1.0)), 0.0)
 
 
-def safe_pow(x: Float[ArrayLike, "*B"], exponent: Float[ArrayLike, "*B"]) -> Float[Array, "*B"]:
+def safe_pow(
+    x: Float[ArrayLike, "*#B"], exponent: Float[ArrayLike, "*#B"]
+) -> Float[Array, "*#B"]:
     """`max(x, 0) ** exponent` with GL's `0 ** 0 = 1`, finite gradients in `x` and `exponent`.
 
     For `x <= 0` the value is 1 where `exponent == 0` and 0 elsewhere, with zero gradient.

@@ -56,7 +56,9 @@ class _Reader:
         self.file = file
 
     def fail(self, where: str, message: str):
-        raise InputError(f"{self.file}: {where}: {message}")
+        # Names come from the file and may hold newlines: keep the error on one line.
+        text = f"{self.file}: {where}: {message}"
+        raise InputError(text.replace("\r", "\\r").replace("\n", "\\n"))
 
     def fields(self, value: Any, where: str, allowed: set[str], required=()) -> dict:
         if not isinstance(value, dict):
@@ -65,7 +67,7 @@ class _Reader:
             if key not in allowed:
                 close = difflib.get_close_matches(str(key), sorted(allowed), n=1)
                 hint = f" (did you mean '{close[0]}'?)" if close else ""
-                self.fail(where, f"unknown field '{key}'{hint}")
+                self.fail(where, f"unknown field {key!r}{hint}")
         for key in required:
             if key not in value:
                 self.fail(where, f"missing required field '{key}'")
@@ -74,6 +76,10 @@ class _Reader:
     def number(self, value: Any, where: str, *, low=None, high=None) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(where, f"must be a number, got {json.dumps(value)}")
+        try:
+            value = float(value)
+        except OverflowError:
+            self.fail(where, "must be finite, got a number too large for a float")
         if not math.isfinite(value):
             self.fail(where, f"must be finite, got {value}")
         if low is not None and value < low:
@@ -229,7 +235,8 @@ def _material(r: _Reader, value, where: str) -> Material:
         if name == "shininess":
             fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
         else:
-            fields[name] = r.color(list(value.get(name, default)), f"{where}.{name}")
+            given = value[name] if name in value else list(default)
+            fields[name] = r.color(given, f"{where}.{name}")
     return Material(**{k: jnp.asarray(v) for k, v in fields.items()})
 
 
@@ -358,7 +365,7 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None)
     r = _Reader(file)
     folder = Path(".") if folder is None else folder
     r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
-    if "version" in data and data["version"] != 1:
+    if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
     materials = _materials(r, data["materials"], "materials")
     if not isinstance(data["objects"], list) or not data["objects"]:
@@ -378,7 +385,7 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None)
     camera = _camera(r, data["camera"], "camera")
     lights = _lights(r, data.get("lights", []), "lights")
     ambient = r.color(data.get("global_ambient", [0.2, 0.2, 0.2]), "global_ambient")
-    background = r.vector(data.get("background", [0, 0, 0]), "background")
+    background = r.color(data.get("background", [0, 0, 0]), "background")
 
     def view(value, where):
         value = r.fields(value, where, _VIEW_FIELDS)

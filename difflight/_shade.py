@@ -3,9 +3,10 @@
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, Float, Int
 
 from ._camera import Camera
+from ._custom_types import ColorLike
 from ._gbuffer import GBuffer
 from ._light import AbstractLight
 from ._material import Material
@@ -85,7 +86,7 @@ def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N
 def to_image(
     fragments: Fragments,
     colors: Float[Array, "N 3"],
-    background: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
+    background: ColorLike = (0.0, 0.0, 0.0),
 ) -> Float[Array, "H W 3"]:
     """Scatter per-pixel colours into a full frame; uncovered pixels get `background`."""
     h, w = fragments.shape
@@ -110,7 +111,7 @@ def shade_gbuffer(
     lights: tuple[AbstractLight, ...],
     model: LightingModel,
     *,
-    background: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
+    background: ColorLike = (0.0, 0.0, 0.0),
 ) -> Float[Array, "H W 3"]:
     """Render a G-buffer: linear HDR RGB `(H, W, 3)`, `background` where nothing was hit.
 

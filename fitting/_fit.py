@@ -244,6 +244,9 @@ def _fit_problem(scene, problem, solver, solver_name, *, rtol, atol, max_steps, 
 
 def _quantization_rms(targets) -> float:
     bits = [t.bits for t in targets if isinstance(t, dl.Image) and not t.is_float]
+    # A float file can hold an LDR capture (data_synth records its bits in the header).
+    bits += [int(t.metadata["bits"]) for t in targets if isinstance(t, dl.Image)
+             and t.metadata.get("bits") in ("8", "16")]
     # A uniform quantizer of step q has RMS error q / sqrt(12); sRGB's slope is at most 12.92.
     return max((12.92 / (2**b - 1)) / math.sqrt(12) for b in bits) if bits else 0.0
 

@@ -293,14 +293,20 @@ def build_problem(
             weight = w.reshape(-1, 3)[index]
         sqrt_weight = np.sqrt(weight) * usable_flat
         frags = dl.fragments(g, view.camera, view.model)
-        terms = dl.stage(frags.samples, view.lights, view.model)
+        dtype = frags.samples.position.dtype
+        # Lights built under another x64 mode carry another float dtype: match the samples'.
+        lights = jax.tree.map(
+            lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+            view.lights,
+        )
+        terms = dl.stage(frags.samples, lights, view.model)
         views.append(
             ViewData(
                 terms=terms,
                 blend=frags.weights,
                 target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)),
                 sqrt_weight=jnp.asarray(sqrt_weight),
-                light_colors=dl.light_colors(view.lights, terms.factor.dtype),
+                light_colors=dl.light_colors(lights, dtype),
                 global_ambient=jnp.asarray(view.model.global_ambient, terms.factor.dtype),
             )
         )

@@ -1,0 +1,111 @@
+"""Hand-built meshes the presets write as OBJ files (plain numpy; parametric grids)."""
+
+import numpy as np
+
+
+def _grid_faces(nu: int, nv: int, *, wrap_u: bool, wrap_v: bool) -> np.ndarray:
+    """Two triangles per cell of an `nu x nv` vertex grid, counter-clockwise in (u, v)."""
+    cu = nu if wrap_u else nu - 1
+    cv = nv if wrap_v else nv - 1
+    i, j = np.meshgrid(np.arange(cu), np.arange(cv), indexing="ij")
+    i1, j1 = (i + 1) % nu, (j + 1) % nv
+    a, b, c, d = i * nv + j, i1 * nv + j, i1 * nv + j1, i * nv + j1
+    return np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+
+
+def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flip the winding of a closed mesh whose faces point inward (negative signed volume)."""
+    if _signed_volume(vertices, faces) < 0:
+        faces = faces[:, ::-1]
+    return vertices, np.ascontiguousarray(faces)
+
+
+def open_cylinder(
+    *, radius: float, height: float, sections: int = 96, rings: int = 16
+) -> tuple[np.ndarray, np.ndarray]:
+    """A tube along y without caps, faces wound so the outside is the front.
+
+    **Returns:** `(vertices, faces)`, `(V, 3)` float64 and `(F, 3)` int64.
+    """
+    theta = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
+    y = np.linspace(-height / 2, height / 2, rings + 1)
+    t, yy = np.meshgrid(theta, y, indexing="ij")
+    vertices = np.stack([radius * np.sin(t), yy, radius * np.cos(t)], -1).reshape(-1, 3)
+    faces = _grid_faces(sections, rings + 1, wrap_u=True, wrap_v=False)
+    # An open surface has no volume to orient by: make face normals point away from the axis.
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    radial = (a + b + c) / 3.0
+    radial[:, 1] = 0.0
+    if np.einsum("ij,ij->i", normal, radial).mean() < 0:
+        faces = faces[:, ::-1]
+    return vertices, np.ascontiguousarray(faces)
+
+
+def torus_knot(
+    *, p: int = 2, q: int = 3, tube: float = 0.22, sections: int = 384, sides: int = 24
+) -> tuple[np.ndarray, np.ndarray]:
+    """A closed tube of radius `tube` around the `(p, q)` torus knot (a trefoil by default).
+
+    **Returns:** `(vertices, faces)`, outward-wound.
+    """
+    t = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
+
+    def curve(t):
+        r = 2.0 + np.cos(q * t)
+        return np.stack([r * np.cos(p * t), r * np.sin(p * t), -np.sin(q * t)], -1) / 3.0
+
+    centre = curve(t)
+    tangent = curve(t + 1e-4) - curve(t - 1e-4)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    # A frame from the curve's acceleration (never parallel to the tangent for a torus knot).
+    accel = curve(t + 1e-3) - 2 * centre + curve(t - 1e-3)
+    normal = accel - np.einsum("ij,ij->i", accel, tangent)[:, None] * tangent
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    binormal = np.cross(tangent, normal)
+    phi = np.linspace(0.0, 2.0 * np.pi, sides, endpoint=False)
+    ring = np.cos(phi)[None, :, None] * normal[:, None] + np.sin(phi)[None, :, None] * binormal[
+        :, None
+    ]
+    vertices = (centre[:, None] + tube * ring).reshape(-1, 3)
+    return _outward(vertices, _grid_faces(sections, sides, wrap_u=True, wrap_v=True))
+
+
+def blob(
+    *, radius: float = 1.0, bumps: float = 0.12, lobes: int = 3, segments: int = 128
+) -> tuple[np.ndarray, np.ndarray]:
+    """A closed, smoothly bumpy sphere `r = radius * (1 + bumps * Y(theta, phi))`.
+
+    **Returns:** `(vertices, faces)`, outward-wound; one vertex at each pole.
+    """
+    rings = segments // 2
+    phi = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    theta = np.linspace(0.0, np.pi, rings + 1)[1:-1]  # without the poles
+    f, t = np.meshgrid(phi, theta, indexing="ij")
+    r = radius * (1.0 + bumps * np.sin(lobes * f) * np.sin(t) ** 2 * np.cos(2 * t))
+    body = np.stack([r * np.sin(t) * np.cos(f), r * np.cos(t), r * np.sin(t) * np.sin(f)], -1)
+    vertices = np.concatenate([body.reshape(-1, 3), [[0, radius, 0], [0, -radius, 0]]])
+    nv = rings - 1
+    faces = [_grid_faces(segments, nv, wrap_u=True, wrap_v=False)]
+    top, bottom = len(vertices) - 2, len(vertices) - 1
+    i = np.arange(segments)
+    i1 = (i + 1) % segments
+    faces.append(np.stack([np.full(segments, top), i1 * nv, i * nv], -1))
+    faces.append(np.stack([np.full(segments, bottom), i * nv + nv - 1, i1 * nv + nv - 1], -1))
+    # Both fans are outward as written (checked against the grid's winding in the tests).
+    return _outward(vertices, np.concatenate(faces))
+
+
+def obj_text(vertices: np.ndarray, faces: np.ndarray, *, comment: str = "") -> str:
+    """A Wavefront OBJ file's text: `v` and `f` lines only (normals are computed on load)."""
+    lines = [f"# {line}" for line in comment.splitlines()]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(vertices, np.float64)]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces, np.int64)]
+    return "\n".join(lines) + "\n"
