@@ -39,6 +39,8 @@ from ._phong import (
     LightTerms as LightTerms,
     Samples as Samples,
     combine as combine,
+    incoming_light as incoming_light,
+    incoming_specular as incoming_specular,
     light_colors as light_colors,
     shade_components as shade_components,
     shade_samples as shade_samples,

@@ -135,11 +135,34 @@ def specular_lobe(terms: LightTerms, shininess: Float[Array, " N"]) -> Float[Arr
     return jnp.where(terms.lobe_visible, power, jnp.where(zero_exponent, 1.0, 0.0))
 
 
+def incoming_light(
+    terms: LightTerms,
+    colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]],
+    global_ambient: Float[Array, "3"],
+) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
+    """Ambient and diffuse light reaching each sample, summed over lights, before the material:
+    `a_global + sum_i att_i spot_i a_i` and `sum_i att_i spot_i (n . l_i)+ d_i`, `(N, 3)` each.
+
+    Neither depends on the material, so a fitter with fixed light colours computes them once.
+    """
+    ambient, diffuse, _ = colors
+    return global_ambient[None, :] + terms.factor @ ambient, terms.diffuse @ diffuse
+
+
+def incoming_specular(
+    terms: LightTerms, shininess: Float[Array, " N"], specular: Float[Array, "L 3"]
+) -> Float[Array, "N 3"]:
+    """Specular light reaching each sample through its lobe: `sum_i att_i spot_i f_i cos^s s_i`."""
+    return (terms.specular * specular_lobe(terms, shininess)) @ specular
+
+
 def combine(
     terms: LightTerms,
     materials: Material,
     colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]],
     global_ambient: Float[Array, "3"],
+    *,
+    light_in: tuple[Float[Array, "N 3"], Float[Array, "N 3"]] | None = None,
 ) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
     """Apply materials and light colours to staged geometry.
 
@@ -150,20 +173,24 @@ def combine(
     - `colors`: the lights' `(ambient, diffuse, specular)` colours, `(L, 3)` each, in the order
       the lights were given to `stage` (see `light_colors`).
     - `global_ambient`: `(3,)`.
+    - `light_in`: keyword only; `incoming_light(terms, colors, global_ambient)` if already
+      computed (a fitter with fixed light colours stages it once).
 
     **Returns:** `(primary, secondary)`, `(N, 3)` linear RGB each: emission, ambient and diffuse,
     and the specular sum (GL's separate specular colour). Their sum is the lit colour.
     """
     m = terms.material
-    ambient, diffuse, specular = colors
-    light_ambient = global_ambient[None, :] + terms.factor @ ambient
+    ambient_in, diffuse_in = (
+        incoming_light(terms, colors, global_ambient) if light_in is None else light_in
+    )
     primary = (
         materials.emission[m]
-        + materials.ambient[m] * light_ambient
-        + materials.diffuse[m] * (terms.diffuse @ diffuse)
+        + materials.ambient[m] * ambient_in
+        + materials.diffuse[m] * diffuse_in
     )
-    lobe = terms.specular * specular_lobe(terms, materials.shininess[m])
-    secondary = materials.specular[m] * (lobe @ specular)
+    secondary = materials.specular[m] * incoming_specular(
+        terms, materials.shininess[m], colors[2]
+    )
     return primary, secondary
 
 

@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -190,11 +191,12 @@ class Scene:
         """Render every view with `materials` (default: the scene's): `(H, W, 3)` linear HDR."""
         from ._shade import shade_gbuffer
 
-        materials = self.materials if materials is None else materials
+        materials = as_default_float(self.materials if materials is None else materials)
         return [
             np.asarray(
                 shade_gbuffer(
-                    g, view.camera, materials, view.lights, view.model, background=self.background
+                    g, view.camera, materials, as_default_float(view.lights),
+                    as_default_float(view.model), background=self.background,
                 )
             )
             for g, view in zip(self.gbuffers(), self.views)
@@ -248,7 +250,17 @@ def _materials(r: _Reader, value, where: str) -> dict[str, Material]:
 
 def parse_materials(block: Any, *, file: str = "<materials>") -> dict[str, Material]:
     """A scene file's `materials` block (name -> fields) as `Material`s, GL defaults filled in."""
-    return _materials(_Reader(file), block, "materials")
+    with jax.enable_x64(True):
+        return _materials(_Reader(file), block, "materials")
+
+
+def as_default_float(tree):
+    """Cast a pytree's floating arrays to the current default float (float32 unless x64)."""
+    dtype = jnp.result_type(float)
+    return jax.tree.map(
+        lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x,
+        tree,
+    )
 
 
 def _light(r: _Reader, value, where: str, index: int) -> AbstractLight:
@@ -361,7 +373,16 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict) -> Sce
 
 
 def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None) -> Scene:
-    """Build a `Scene` from already-parsed JSON `data` (see `load_scene`)."""
+    """Build a `Scene` from already-parsed JSON `data` (see `load_scene`).
+
+    Materials and lights hold float64 values whatever the caller's x64 mode, so the file's
+    numbers are kept exactly; rendering and fitting cast them to the dtype they compute in.
+    """
+    with jax.enable_x64(True):
+        return _parse_scene(data, file=file, folder=folder)
+
+
+def _parse_scene(data: Any, *, file: str, folder: Path | None) -> Scene:
     r = _Reader(file)
     folder = Path(".") if folder is None else folder
     r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))

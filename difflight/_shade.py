@@ -125,4 +125,8 @@ def shade_gbuffer(
     - `background`: keyword only; linear RGB of uncovered pixels.
     """
     frags = fragments(gbuffer, camera, model)
-    return to_image(frags, shade_fragments(frags, materials, tuple(lights), model), background)
+    return to_image(frags, _shade_fragments_jit(frags, materials, tuple(lights), model), background)
+
+
+# One compiled kernel per (pixel count, light types, switches) instead of ~70 eager ops.
+_shade_fragments_jit = eqx.filter_jit(shade_fragments)

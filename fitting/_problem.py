@@ -34,6 +34,7 @@ class ViewData(eqx.Module):
     sqrt_weight: Float[Array, "N 3"]
     light_colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]]
     global_ambient: Float[Array, "3"]
+    light_in: tuple[Float[Array, "NK 3"], Float[Array, "NK 3"]]  # staged `incoming_light`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,9 +182,14 @@ def assemble(problem: Problem, theta: dict) -> tuple[dl.Material, tuple]:
     return materials, tuple(tuple(c) for c in colors)
 
 
-def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, "N 3"]:
+def render_view(
+    view: ViewData, materials: dl.Material, colors, *, colors_free: bool
+) -> Float[Array, "N 3"]:
     """The covered pixels' linear colours from staged terms."""
-    primary, secondary = dl.combine(view.terms, materials, colors, view.global_ambient)
+    light_in = None if colors_free else view.light_in
+    primary, secondary = dl.combine(
+        view.terms, materials, colors, view.global_ambient, light_in=light_in
+    )
     n, k = view.blend.shape
     return jnp.sum((primary + secondary).reshape(n, k, 3) * view.blend[:, :, None], axis=1)
 
@@ -193,7 +199,10 @@ def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
     materials, colors = assemble(problem, theta)
     return jnp.concatenate(
         [
-            ((render_view(view, materials, c) - view.target) * view.sqrt_weight).reshape(-1)
+            (
+                (render_view(view, materials, c, colors_free=bool(problem.free.lights))
+                 - view.target) * view.sqrt_weight
+            ).reshape(-1)
             for view, c in zip(problem.views, colors)
         ]
     )
@@ -300,14 +309,17 @@ def build_problem(
             view.lights,
         )
         terms = dl.stage(frags.samples, lights, view.model)
+        colors = dl.light_colors(lights, dtype)
+        ambient = jnp.asarray(view.model.global_ambient, dtype)
         views.append(
             ViewData(
                 terms=terms,
                 blend=frags.weights,
                 target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)),
                 sqrt_weight=jnp.asarray(sqrt_weight),
-                light_colors=dl.light_colors(lights, dtype),
-                global_ambient=jnp.asarray(view.model.global_ambient, terms.factor.dtype),
+                light_colors=colors,
+                global_ambient=ambient,
+                light_in=dl.incoming_light(terms, colors, ambient),
             )
         )
     fixed = scene.materials if init is None else init
