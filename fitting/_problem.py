@@ -35,6 +35,8 @@ class ViewData(eqx.Module):
     light_colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]]
     global_ambient: Float[Array, "3"]
     light_in: tuple[Float[Array, "NK 3"], Float[Array, "NK 3"]]  # staged `incoming_light`
+    # Pixels are sorted by material: `(material, start, stop)` slices of the pixel axis.
+    segments: tuple[tuple[int, int, int], ...] = eqx.field(static=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,15 +313,29 @@ def build_problem(
         terms = dl.stage(frags.samples, lights, view.model)
         colors = dl.light_colors(lights, dtype)
         ambient = jnp.asarray(view.model.global_ambient, dtype)
+        # Sort the pixels by the material that shades them: each material's pixels are then one
+        # static slice, so per-material sums are slices, not scatters (see `_varpro`).
+        k = frags.corners
+        pixel_material = np.asarray(terms.material).reshape(-1, k)[:, 0]
+        order = np.argsort(pixel_material, kind="stable")
+        by_pixel = lambda x: x.reshape(-1, k, *x.shape[1:])[order].reshape(x.shape)
+        terms = jax.tree.map(by_pixel, terms)
+        sorted_material = pixel_material[order]
+        bounds = np.flatnonzero(np.diff(sorted_material)) + 1
+        starts = np.concatenate([[0], bounds])
+        stops = np.concatenate([bounds, [sorted_material.size]])
         views.append(
             ViewData(
                 terms=terms,
-                blend=frags.weights,
-                target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)),
-                sqrt_weight=jnp.asarray(sqrt_weight),
+                blend=frags.weights[order],
+                target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order]),
+                sqrt_weight=jnp.asarray(sqrt_weight[order]),
                 light_colors=colors,
                 global_ambient=ambient,
                 light_in=dl.incoming_light(terms, colors, ambient),
+                segments=tuple(
+                    (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
+                ),
             )
         )
     fixed = scene.materials if init is None else init

@@ -7,10 +7,11 @@ shows, per channel `c`,
 
 with the incoming ambient, diffuse and specular light `A, D, S` (`incoming_light`,
 `incoming_specular`). The best colours at given shininess are then `M x 3` independent 4x4
-linear least-squares problems, whose normal equations are accumulated with one segment sum over
-the pixels. Levenberg-Marquardt (optimistix) works on the projected residual over
-log-shininess alone and differentiates through the small solves. With light colours and
-material colours both free the model is bilinear, and variable projection does not apply.
+linear least-squares problems, whose normal equations are sums over each material's pixels (a
+static slice: `build_problem` sorts the pixels by material). Levenberg-Marquardt (optimistix)
+works on the projected residual over log-shininess alone and differentiates through the small
+solves. With light colours and material colours both free the model is bilinear, and variable
+projection does not apply.
 """
 
 import time
@@ -28,31 +29,57 @@ from ._problem import Problem, initial_params, natural
 _LINEAR = ("emission", "ambient", "diffuse", "specular")
 
 
-def _free_mask(problem: Problem, count: int, dtype) -> jax.Array:
-    """`(M, 4)`: 1 where a material's colour field (in `_LINEAR` order) is free."""
-    mask = jnp.zeros((count, len(_LINEAR)), dtype)
+def _free_fields(problem: Problem, count: int) -> list[tuple[int, ...]]:
+    """Per material, the positions in `_LINEAR` of its free colour fields (static)."""
+    free = [set() for _ in range(count)]
     for field, indices in problem.free.materials:
         if field in _LINEAR:
-            mask = mask.at[jnp.asarray(indices), _LINEAR.index(field)].set(1.0)
-    return mask
+            for i in indices:
+                free[i].add(_LINEAR.index(field))
+    return [tuple(sorted(f)) for f in free]
 
 
-def _bases(view, shininess):
-    """Per covered pixel, `(N, 4, 3)`: what a unit of each linear colour field adds (weighted),
-    and the pixel's material `(N,)`."""
-    terms = view.terms
-    m = terms.material
-    ambient_in, diffuse_in = view.light_in
-    specular_in = dl.incoming_specular(terms, shininess[m], view.light_colors[2])
-    per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in, specular_in], 1)
+def _blend(view, per_sample):
     n, k = view.blend.shape
-    blended = jnp.sum(per_sample.reshape(n, k, 4, 3) * view.blend[:, :, None, None], axis=1)
-    # All corners of a Gouraud pixel lie on one face, so they share its material.
-    return blended * view.sqrt_weight[:, None, :], m.reshape(n, k)[:, 0]
+    x = per_sample.reshape(n, k, *per_sample.shape[1:])
+    w = view.blend.reshape(n, k, *([1] * (per_sample.ndim - 1)))
+    return jnp.sum(x * w, axis=1)
 
 
-def project(log_shininess, problem: Problem):
+class _Static(eqx.Module):
+    """The parts of the projection that do not depend on shininess, computed once per solve:
+    per view the weighted emission/ambient/diffuse bases `(N, 3 fields, 3 channels)` and the
+    weighted target, per material the Gram block and right-hand side of those three fields."""
+
+    bases: tuple
+    targets: tuple
+    gram: tuple
+    rhs: tuple
+
+
+def _static(problem: Problem, count: int) -> _Static:
+    bases, targets = [], []
+    gram = [0.0] * count
+    rhs = [0.0] * count
+    for view in problem.views:
+        ambient_in, diffuse_in = view.light_in
+        per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in], axis=1)
+        basis = _blend(view, per_sample) * view.sqrt_weight[:, None, :]
+        target = view.target * view.sqrt_weight
+        for m, a, b in view.segments:
+            gram[m] = gram[m] + jnp.einsum("nfc,ngc->cfg", basis[a:b], basis[a:b])
+            rhs[m] = rhs[m] + jnp.einsum("nfc,nc->cf", basis[a:b], target[a:b])
+        bases.append(basis)
+        targets.append(target)
+    return _Static(tuple(bases), tuple(targets), tuple(gram), tuple(rhs))
+
+
+def project(log_shininess, problem: Problem, static: _Static):
     """The best colours at these shininess values, and the weighted residual they leave.
+
+    Per material and channel the 4x4 normal equations of (emission, ambient, diffuse,
+    specular) are the static 3x3 block plus the specular row, which is the only part that
+    changes with shininess: five dot products per material, channel and iteration.
 
     **Returns:** `(colours, residual)`: `{field: (M, 3)}` for the four colour fields, `(R,)`.
     """
@@ -64,53 +91,63 @@ def project(log_shininess, problem: Problem):
                 natural({"shininess": log_shininess})["shininess"]
             )
     count, dtype = shininess.shape[0], shininess.dtype
-    free = _free_mask(problem, count, dtype)  # (M, 4)
-    fixed_colors = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=1)  # (M, 4, 3)
-    gram = jnp.zeros((count, 3, 4, 4), dtype)
-    rhs = jnp.zeros((count, 3, 4), dtype)
-    cached = []
-    for view in problem.views:
-        basis, material = _bases(view, shininess)  # (N, 4, 3), (N,)
-        target = view.target * view.sqrt_weight
-        free_px = free[material]  # (N, 4)
-        known = jnp.sum(basis * ((1.0 - free_px)[:, :, None] * fixed_colors[material]), axis=1)
-        active = basis * free_px[:, :, None]
-        gram += jax.ops.segment_sum(
-            jnp.einsum("nfc,ngc->ncfg", active, active), material, num_segments=count
-        )
-        rhs += jax.ops.segment_sum(
-            jnp.einsum("nfc,nc->ncf", active, target - known), material, num_segments=count
-        )
-        cached.append((basis, material, target))
-    # Fixed fields get an identity row, so their solution is exactly 0 and the fixed value
-    # (put back below) stands. A whisker of ridge keeps the factorisation alive when a trial
-    # step makes a column vanish (a huge shininess leaves no highlight in view).
-    off = (1.0 - free)[:, None, :]  # (M, 1, 4)
-    scale = jnp.max(jnp.diagonal(gram, axis1=-2, axis2=-1), axis=-1, keepdims=True)  # (M, 3, 1)
-    ridge = jnp.finfo(dtype).eps * 16 * jnp.maximum(scale, jnp.finfo(dtype).tiny)
-    system = gram + (off + ridge)[..., :, None] * jnp.eye(4, dtype=dtype)[None, None]
-    solved = jnp.linalg.solve(system, rhs[..., None])[..., 0]  # (M, 3, 4)
-    colors = jnp.where(free[:, :, None] > 0, jnp.swapaxes(solved, 1, 2), fixed_colors)
-    residual = jnp.concatenate([
-        (jnp.sum(basis * colors[material], axis=1) - target).reshape(-1)
-        for basis, material, target in cached
-    ])
-    return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, residual
+    free = _free_fields(problem, count)
+    colors = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=1)  # (M, 4, 3)
+    cross = [0.0] * count  # (3 channels, 3 fields): static basis . specular basis
+    square = [0.0] * count  # (3,): specular basis . itself
+    spec_rhs = [0.0] * count  # (3,): specular basis . target
+    specular = []
+    for view, basis, target in zip(problem.views, static.bases, static.targets):
+        terms = view.terms
+        spec = _blend(view, dl.incoming_specular(
+            terms, shininess[terms.material], view.light_colors[2]
+        )) * view.sqrt_weight
+        for m, a, b in view.segments:
+            cross[m] = cross[m] + jnp.einsum("nfc,nc->cf", basis[a:b], spec[a:b])
+            square[m] = square[m] + jnp.sum(spec[a:b] ** 2, axis=0)
+            spec_rhs[m] = spec_rhs[m] + jnp.sum(spec[a:b] * target[a:b], axis=0)
+        specular.append(spec)
+    for m in range(count):
+        if not free[m] or isinstance(static.gram[m], float):
+            continue
+        gram = jnp.zeros((3, 4, 4), dtype)
+        gram = gram.at[:, :3, :3].set(static.gram[m]).at[:, :3, 3].set(cross[m])
+        gram = gram.at[:, 3, :3].set(cross[m]).at[:, 3, 3].set(square[m])
+        rhs = jnp.concatenate([static.rhs[m], spec_rhs[m][:, None]], axis=1)  # (3, 4)
+        f_idx, x_idx = list(free[m]), [f for f in range(4) if f not in free[m]]
+        known = jnp.einsum("cfx,xc->cf", gram[:, f_idx][:, :, x_idx], colors[m, x_idx])
+        system = gram[:, f_idx][:, :, f_idx]
+        # A whisker of ridge keeps the factorisation alive when a trial step makes a column
+        # vanish (a huge shininess leaves no highlight in view).
+        scale = jnp.max(jnp.diagonal(system, axis1=-2, axis2=-1), axis=-1)
+        ridge = jnp.finfo(dtype).eps * 16 * jnp.maximum(scale, jnp.finfo(dtype).tiny)
+        system = system + ridge[:, None, None] * jnp.eye(len(f_idx), dtype=dtype)[None]
+        solved = jnp.linalg.solve(system, (rhs[:, f_idx] - known)[..., None])[..., 0]
+        colors = colors.at[m, f_idx].set(solved.T)
+    residual = []
+    for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
+        for m, a, b in view.segments:
+            image = jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3]) + spec[a:b] * colors[m, 3]
+            residual.append((image - target[a:b]).reshape(-1))
+    return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual)
 
 
-def _outer_residual(y, problem):
-    return project(y.get("shininess"), problem)[1]
+def _outer_residual(y, args):
+    problem, static = args
+    return project(y.get("shininess"), problem, static)[1]
 
 
 def _solve_and_project(y0, problem, solver, max_steps):
+    static = _static(problem, problem.fixed.shininess.shape[0])
     if not y0:  # No free shininess: one projection is the whole fit.
         y, result, steps = y0, optx.RESULTS.successful, jnp.array(0, jnp.int32)
     else:
         sol = optx.least_squares(
-            _outer_residual, solver, y0, args=problem, max_steps=max_steps, throw=False
+            _outer_residual, solver, y0, args=(problem, static), max_steps=max_steps,
+            throw=False,
         )
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
-    return y, result, steps, project(y.get("shininess"), problem)[0]
+    return y, result, steps, project(y.get("shininess"), problem, static)[0]
 
 
 _solve_jit = eqx.filter_jit(_solve_and_project)
