@@ -27,7 +27,8 @@ def srgb_encode(linear: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
     # The inner where keeps the 1/2.4 power away from 0, whose derivative is infinite.
     high = x > 0.0031308
     safe = jnp.where(high, x, 1.0)
-    return jnp.where(high, 1.055 * safe ** (1.0 / 2.4) - 0.055, 12.92 * x)
+    # 1 + 1.055 (x^(1/2.4) - 1) is the standard curve rearranged so that x = 1 maps to exactly 1.
+    return jnp.where(high, 1.0 + 1.055 * (safe ** (1.0 / 2.4) - 1.0), 12.92 * x)
 
 
 def srgb_decode(encoded: Float[ArrayLike, "..."]) -> Float[Array, "..."]:

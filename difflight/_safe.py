@@ -48,6 +48,12 @@ def safe_pow(
 
 
 def safe_reciprocal(x: Float[ArrayLike, "*B"]) -> Float[Array, "*B"]:
-    """`1 / x` for `x > 0`, with `x` floored at the dtype's smallest normal so it stays finite."""
+    """`1 / x` for `x > 0`, floored at `sqrt(tiny)` so value and derivative stay finite.
+
+    The floor is `sqrt` of the smallest normal: `1 / floor^2` (the derivative there) must
+    itself be finite, and the double `where` keeps the excluded branch out of the gradient.
+    """
     x = jnp.asarray(x)
-    return 1.0 / jnp.maximum(x, _tiny(x))
+    floor = _tiny(x) ** 0.5
+    ok = x > floor
+    return jnp.where(ok, 1.0 / jnp.where(ok, x, 1.0), 1.0 / floor)

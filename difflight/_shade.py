@@ -80,7 +80,7 @@ def fragments(gbuffer: GBuffer, camera: Camera, model: LightingModel) -> Fragmen
 def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N C"]:
     """Blend per-sample colours into per-pixel colours with the fragments' weights."""
     n, k = fragments.weights.shape
-    return jnp.sum(colors.reshape(n, k, -1) * fragments.weights[:, :, None], axis=1)
+    return jnp.sum(colors.reshape(n, k, colors.shape[-1]) * fragments.weights[:, :, None], axis=1)
 
 
 def to_image(

@@ -45,7 +45,8 @@ class FitResult:
     - `iterations`, `result` (optimistix's message, "" for success), `seconds` (run, after
       compile), `compile_seconds`.
     - `light_colors`: fitted light colours, when any were free: `{"views[v].lights[l].field": rgb}`.
-    - `history`: `(step, seconds, loss)` per solver step, when asked for.
+    - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
+      solver's unconstrained parameters at each of those steps.
     """
 
     materials: dict[str, dl.Material]
@@ -64,6 +65,7 @@ class FitResult:
     light_colors: dict[str, list[float]] = dataclasses.field(default_factory=dict)
     history: list[tuple[int, float, float]] = dataclasses.field(default_factory=list)
     identifiability: Identifiability | None = None
+    iterates: list[dict] = dataclasses.field(default_factory=list, repr=False)
 
     def to_dict(self) -> dict:
         """The JSON form; its `materials` block can be pasted into a scene file."""
@@ -120,19 +122,21 @@ class _History:
 
     def __init__(self, progress: bool):
         self.rows: list[tuple[int, float, float]] = []
+        self.iterates: list[dict] = []  # unconstrained `y` per step (for the benchmark)
         self.progress = progress
         self.start = time.perf_counter()
         self.last_print = 0.0
 
-    def record(self, loss):
+    def record(self, loss, y):
         now = time.perf_counter() - self.start
         self.rows.append((len(self.rows), now, float(loss)))
+        self.iterates.append(jax.tree.map(np.asarray, y))
         if self.progress and now > 1.0 and now - self.last_print > 0.5:
             self.last_print = now
             print(f"  step {len(self.rows):5d}  loss {float(loss):.6e}  {now:6.1f} s", flush=True)
 
     def __call__(self, **kwargs):
-        jax.debug.callback(self.record, kwargs["loss_this_step"][1])
+        jax.debug.callback(self.record, kwargs["loss_this_step"][1], kwargs["y"][1])
 
 
 def fit(
@@ -239,6 +243,7 @@ def _fit_problem(scene, problem, solver, solver_name, *, rtol, atol, max_steps, 
         scene, problem, natural(y), result=optx.RESULTS[result], iterations=int(steps),
         solver_name=solver_name, seconds=seconds, compile_seconds=compile_seconds, dtype=dtype,
         noise_sigma=noise_sigma, history=recorder.rows if recorder else [], targets=targets,
+        iterates=recorder.iterates if recorder else [],
     )
 
 
@@ -253,7 +258,7 @@ def _quantization_rms(targets) -> float:
 
 def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int,
            solver_name: str, seconds: float, compile_seconds: float, dtype: str,
-           noise_sigma: float | None, history, targets) -> FitResult:
+           noise_sigma: float | None, history, targets, iterates=()) -> FitResult:
     """Analyse a solution `theta` (physical values): loss, identifiability, the verdict."""
     # The analysis always runs in float64: singular values of a float32 Jacobian bottom out
     # at ~1e-7 and would hide real null directions.
@@ -324,6 +329,7 @@ def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int
         dtype=dtype,
         light_colors=light_colors,
         history=list(history),
+        iterates=list(iterates),
         identifiability=ident,
     )
 

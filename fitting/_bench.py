@@ -1,0 +1,357 @@
+"""`difflight bench`: run time against error for every solver, and the cost floor.
+
+Each (preset, size) runs in its own process so its peak memory is its own. Per solver the fit
+is compiled once and run `runs` times (the median is reported); a separate run with the
+optimistix `verbose` callback records every iterate, whose parameter error gives the time to
+reach each accuracy as (steps needed) x (median time per step). The "naive" row is what most
+users write: the unstaged full-frame Phong model driven by Adam in a `lax.scan`, at the best
+learning rate of a small sweep.
+"""
+
+import json
+import math
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+import difflight as dl
+
+from ._fit import _solve_jit
+from ._problem import build_problem, initial_params, natural, residuals
+from ._solvers import DEFAULT_MAX_STEPS, make_solver
+
+
+SOLVERS = ("lm", "gauss_newton", "dogleg", "varpro", "bfgs", "lbfgs", "adam")
+LEVELS = (1e-2, 1e-4, 1e-6)
+ADAM_RATES = (0.01, 0.03, 0.1, 0.3)
+
+
+def _median_ms(fn, runs: int) -> float:
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def _truth_vector(problem, truth, names):
+    values = {}
+    for field, indices in problem.free.materials:
+        for i in indices:
+            mat = names[i]
+            v = np.atleast_1d(np.asarray(getattr(truth[mat], field), np.float64))
+            values[(field, i)] = v
+    return values
+
+
+def _max_error(theta, problem, truth_values) -> float:
+    worst = 0.0
+    for field, indices in problem.free.materials:
+        fitted = np.asarray(theta[field], np.float64).reshape(len(indices), -1)
+        for row, i in enumerate(indices):
+            true = truth_values[(field, i)]
+            worst = max(worst, float(np.max(np.abs(fitted[row] - true) / np.maximum(
+                np.abs(true), 1e-3))))
+    return worst
+
+
+def _times_to_reach(errors, per_step_ms):
+    out = {}
+    for level in LEVELS:
+        hit = next((k for k, e in enumerate(errors) if e <= level), None)
+        out[level] = None if hit is None else (hit + 1) * per_step_ms
+    return out
+
+
+def _full_frame_residual(theta, args):
+    """The unstaged model users write: every term recomputed over the whole frame each call."""
+    samples, mask, target, lights, model, fixed, free = args
+    fields = {f: getattr(fixed, f) for f in ("ambient", "diffuse", "specular", "emission",
+                                             "shininess")}
+    for field, indices in free:
+        fields[field] = fields[field].at[jnp.asarray(indices)].set(theta[field])
+    image = dl.shade_samples(samples, dl.Material(**fields), lights, model)
+    return jnp.where(mask[:, None], image - target, 0.0).reshape(-1)
+
+
+def _bench_one(preset: str, size: int, runs: int, solvers) -> dict:
+    import data_synth
+
+    from ._demo import neutral_scene
+    from ._report import load_truth
+
+    folder = data_synth.write_preset(preset, Path(tempfile.mkdtemp()) / preset, size=(size, size))
+    scene = neutral_scene(folder / "scene.json")
+    truth_scene = dl.load_scene(folder / "scene.json")
+    truth = load_truth([v.target for v in truth_scene.views])
+    out = {"preset": preset, "size": size, "solvers": {}}
+    with jax.enable_x64(True):
+        targets = [np.asarray(t) for t in truth_scene.render()]
+        problem = build_problem(scene, targets)
+        truth_values = _truth_vector(problem, truth, scene.material_names)
+        y0 = initial_params(problem, [v.light_colors for v in problem.views])
+        view = problem.views[0]
+        out["pixels"] = int(view.target.shape[0])
+        out["lights"] = int(view.terms.factor.shape[1])
+        out["parameters"] = int(sum(np.size(v) for v in y0.values()))
+        pixel_lights = view.terms.factor.size
+        x = jnp.linspace(-3.0, 0.0, pixel_lights)
+        exp = jax.jit(jnp.exp)
+        out["exp_floor_ms"] = _median_ms(lambda: exp(x), 50)
+        res = jax.jit(residuals)
+        out["residual_ms"] = _median_ms(lambda: res(y0, problem), 30)
+        jac = jax.jit(jax.jacfwd(residuals))
+        out["jacobian_ms"] = _median_ms(lambda: jac(y0, problem), 5)
+        from ._varpro import _outer_residual, _static
+
+        static = jax.jit(_static, static_argnums=1)(problem, problem.fixed.shininess.shape[0])
+        outer = jax.jit(_outer_residual)
+        s0 = {"shininess": y0["shininess"]}
+        out["varpro_residual_ms"] = _median_ms(lambda: outer(s0, (problem, static)), 30)
+        outer_jac = jax.jit(jax.jacfwd(_outer_residual))
+        out["varpro_jacobian_ms"] = _median_ms(lambda: outer_jac(s0, (problem, static)), 10)
+        # The unstaged full-frame path: all pixels, geometry recomputed on every call.
+        gbuffer = scene.gbuffers()[0]
+        full = _full_frame(gbuffer, scene.views[0], targets[0], problem)
+        full_res = eqx.filter_jit(_full_frame_residual)
+        theta0 = natural(y0)
+        out["unstaged_residual_ms"] = _median_ms(lambda: full_res(theta0, full), 10)
+        for name in solvers:
+            out["solvers"][name] = _bench_solver(name, scene, problem, y0, truth_values, runs)
+        out["solvers"]["naive adam"] = _bench_naive(full, theta0, problem, truth_values)
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def _full_frame(gbuffer, view, target, problem):
+    model = view.model
+    h, w = gbuffer.shape
+    normal = gbuffer.face_normal if model.shading == "flat" else gbuffer.normal
+    axis = np.broadcast_to(view.camera.view_axis, (h * w, 3))
+    samples = dl.Samples(
+        position=jnp.asarray(gbuffer.position.reshape(-1, 3)),
+        normal=jnp.asarray(normal.reshape(-1, 3)),
+        view=jnp.asarray(gbuffer.view.reshape(-1, 3) if model.local_viewer else axis),
+        front_facing=jnp.asarray(gbuffer.front_facing.reshape(-1)),
+        material=jnp.asarray(np.maximum(gbuffer.material.reshape(-1), 0), jnp.int32),
+        back_material=jnp.asarray(np.maximum(gbuffer.back_material.reshape(-1), 0), jnp.int32),
+    )
+    lights = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64)
+                          if jnp.issubdtype(x.dtype, jnp.floating) else x, view.lights)
+    return (samples, jnp.asarray(gbuffer.mask.reshape(-1)), jnp.asarray(target.reshape(-1, 3)),
+            lights, model, problem.fixed, problem.free.materials)
+
+
+def _bench_solver(name, scene, problem, y0, truth_values, runs):
+    from ._fit import _History
+
+    max_steps = DEFAULT_MAX_STEPS[name]
+    if name == "varpro":
+        from ._varpro import _solve_jit as varpro_jit, _static, project
+
+        solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+        y0v = {"shininess": y0["shininess"]}
+        start = time.perf_counter()
+        compiled = varpro_jit.lower(y0v, problem, solver, max_steps).compile()
+        compile_s = time.perf_counter() - start
+        run = lambda: compiled(y0v, problem, solver, max_steps)
+        recorder = _History(False)
+        traced = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10, verbose=recorder)
+        _, _, steps, _ = varpro_jit(y0v, problem, traced, max_steps)
+        jax.effects_barrier()
+        static = _static(problem, problem.fixed.shininess.shape[0])
+        errors = []
+        for y in recorder.iterates:
+            colors, _ = project(jnp.asarray(y["shininess"]), problem, static)
+            theta = natural({"shininess": jnp.asarray(y["shininess"])})
+            for field, indices in problem.free.materials:
+                if field != "shininess":
+                    theta[field] = colors[field][jnp.asarray(indices)]
+            errors.append(_max_error(theta, problem, truth_values))
+    else:
+        kwargs = dict(rtol=1e-10, atol=1e-10, learning_rate=0.05, max_steps=max_steps)
+        if name == "adam":
+            kwargs["learning_rate"] = _best_adam_rate(problem, y0, truth_values, max_steps)
+        solver = make_solver(name, **kwargs)
+        start = time.perf_counter()
+        compiled = _solve_jit.lower(y0, problem, solver, max_steps).compile()
+        compile_s = time.perf_counter() - start
+        run = lambda: compiled(y0, problem, solver, max_steps)
+        recorder = _History(False)
+        traced = make_solver(name, **kwargs, verbose=recorder)
+        _solve_jit(y0, problem, traced, max_steps)
+        jax.effects_barrier()
+        errors = [_max_error(natural({k: jnp.asarray(v) for k, v in y.items()}), problem,
+                             truth_values) for y in recorder.iterates]
+    run_ms = _median_ms(run, runs)
+    result = run()
+    steps = max(int(result[2]), 1)
+    per_step = run_ms / steps
+    final = errors[-1] if errors else math.nan
+    rmse = math.nan
+    if name != "varpro":
+        r = residuals(result[0], problem)
+        rmse = float(jnp.sqrt(jnp.mean(r**2)))
+    return {
+        "compile_s": compile_s, "run_ms": run_ms, "steps": steps, "final_error": final,
+        "rmse": rmse, "reach_ms": {str(k): v for k, v in _times_to_reach(errors, per_step).items()},
+        "curve": [((k + 1) * per_step, e) for k, e in enumerate(errors)],
+    }
+
+
+def _best_adam_rate(problem, y0, truth_values, max_steps):
+    best, best_error = ADAM_RATES[0], math.inf
+    for rate in ADAM_RATES:
+        solver = make_solver("adam", rtol=1e-10, atol=1e-10, learning_rate=rate,
+                             max_steps=max_steps)
+        y = _solve_jit(y0, problem, solver, max_steps)[0]
+        error = _max_error(natural(y), problem, truth_values)
+        if error < best_error:
+            best, best_error = rate, error
+    return best
+
+
+def _bench_naive(full, theta0, problem, truth_values, steps: int = 1000):
+    """Adam on the unstaged full-frame model, colours raw (clipped at 0), a cosine schedule."""
+    def loss(theta):
+        r = _full_frame_residual(theta, full)
+        return 0.5 * jnp.sum(r * r)
+
+    def run(rate):
+        optimizer = optax.adam(optax.cosine_decay_schedule(rate, steps))
+        params = {k: (jnp.log(v) if k == "shininess" else v) for k, v in theta0.items()}
+
+        def step(carry, _):
+            params, state = carry
+            physical = {k: (jnp.exp(v) if k == "shininess" else jnp.maximum(v, 0.0))
+                        for k, v in params.items()}
+            grads = jax.grad(lambda p: loss({k: (jnp.exp(v) if k == "shininess" else v)
+                                             for k, v in p.items()}))(params)
+            updates, state = optimizer.update(grads, state)
+            return (optax.apply_updates(params, updates), state), physical
+
+        (_, _), trajectory = jax.lax.scan(step, (params, optimizer.init(params)), None, steps)
+        return trajectory
+
+    best = None
+    for rate in ADAM_RATES:
+        compiled = jax.jit(run).lower(rate).compile()
+        start = time.perf_counter()
+        trajectory = jax.block_until_ready(compiled(rate))
+        seconds = time.perf_counter() - start
+        errors = [_max_error({k: v[i] for k, v in trajectory.items()}, problem, truth_values)
+                  for i in range(0, steps, 10)]
+        if best is None or errors[-1] < best[1][-1]:
+            best = (rate, errors, seconds)
+    rate, errors, seconds = best
+    per_step = 1e3 * seconds / steps
+    dense = [e for e in errors for _ in range(10)]
+    return {
+        "compile_s": math.nan, "run_ms": 1e3 * seconds, "steps": steps,
+        "final_error": errors[-1], "rmse": math.nan, "learning_rate": rate,
+        "reach_ms": {str(k): v for k, v in _times_to_reach(dense, per_step).items()},
+        "curve": [((k + 1) * per_step, e) for k, e in enumerate(dense)],
+    }
+
+
+def _fmt_ms(x):
+    return "never" if x is None else f"{x:.1f}"
+
+
+def render_markdown(results: list[dict]) -> str:
+    lines = ["| preset | size | solver | compile s | run ms (median) | steps | max rel error "
+             "| RMSE | ms to 1e-2 | ms to 1e-4 | ms to 1e-6 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        for name, s in r["solvers"].items():
+            reach = s["reach_ms"]
+            label = name + (f" (lr {s['learning_rate']})" if "learning_rate" in s else "")
+            lines.append(
+                f"| {r['preset']} | {r['size']}² | {label} | {s['compile_s']:.2f} | "
+                f"{s['run_ms']:.1f} | {s['steps']} | {s['final_error']:.1e} | "
+                f"{s['rmse']:.1e} | {_fmt_ms(reach['0.01'])} | {_fmt_ms(reach['0.0001'])} | "
+                f"{_fmt_ms(reach['1e-06'])} |"
+            )
+    lines += ["", "| preset | size | pixels × lights | params | exp floor ms | staged residual ms "
+              "(× floor) | staged Jacobian ms | varpro residual / Jacobian ms | unstaged "
+              "full-frame residual ms (× staged) | peak RSS MiB |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        floor = r["exp_floor_ms"]
+        lines.append(
+            f"| {r['preset']} | {r['size']}² | {r['pixels']} × {r['lights']} | {r['parameters']} "
+            f"| {floor:.3f} | {r['residual_ms']:.3f} ({r['residual_ms'] / floor:.1f}×) | "
+            f"{r['jacobian_ms']:.2f} | {r['varpro_residual_ms']:.3f} / "
+            f"{r['varpro_jacobian_ms']:.2f} | {r['unstaged_residual_ms']:.2f} "
+            f"({r['unstaged_residual_ms'] / r['residual_ms']:.1f}×) | {r['peak_rss_mib']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    chosen = [r for r in results if r["preset"] == "default"] or results
+    r = max(chosen, key=lambda r: r["size"] if r["size"] <= 256 else 0)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, s in r["solvers"].items():
+        curve = np.array(s["curve"])
+        if curve.size:
+            ax.loglog(curve[:, 0], np.maximum(curve[:, 1], 1e-16), label=name)
+    for level in LEVELS:
+        ax.axhline(level, color="gray", lw=0.5, ls=":")
+    ax.set_xlabel("milliseconds after compile")
+    ax.set_ylabel("max relative parameter error")
+    ax.set_title(f"{r['preset']} preset, {r['size']}×{r['size']}, float64, 2-core CPU")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
+    """Run every configuration in a child process each; write JSON, the table and the plot."""
+    out.mkdir(parents=True, exist_ok=True)
+    if quick:
+        configs = [("default", 128), ("default", 256)]
+        solvers = ("lm", "varpro", "adam")
+    else:
+        configs = [(p, s) for p in ("default", "glossy", "spot") for s in (128, 256, 512)]
+        solvers = SOLVERS
+    results = []
+    for preset, size in configs:
+        print(f"bench {preset} {size}x{size} ...", flush=True)
+        cmd = [sys.executable, "-m", "fitting._bench", preset, str(size), str(runs),
+               ",".join(solvers)]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"bench {preset} {size}: {done.stderr.strip().splitlines()[-1]}")
+        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(render_markdown(results[-1:]).splitlines()[-1], flush=True)
+    (out / "bench.json").write_text(json.dumps(results, indent=1))
+    table = render_markdown(results)
+    (out / "bench.md").write_text(table + "\n")
+    plot(results, out / "error_vs_time.png")
+    print(table)
+    return results
+
+
+if __name__ == "__main__":
+    preset, size, runs, solvers = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    print(json.dumps(_bench_one(preset, size, runs, solvers.split(","))))
