@@ -1,6 +1,7 @@
 """Shading a G-buffer: Phong, Gouraud and flat shading over the covered pixels only."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -112,6 +113,7 @@ def shade_gbuffer(
     model: LightingModel,
     *,
     background: ColorLike = (0.0, 0.0, 0.0),
+    chunk_pixels: int | None = None,
 ) -> Float[Array, "H W 3"]:
     """Render a G-buffer: linear HDR RGB `(H, W, 3)`, `background` where nothing was hit.
 
@@ -123,9 +125,31 @@ def shade_gbuffer(
     - `lights`: any number of lights, mixed types.
     - `model`: lighting switches, including the shading mode.
     - `background`: keyword only; linear RGB of uncovered pixels.
+    - `chunk_pixels`: keyword only; shade at most this many covered pixels at a time (bounded
+      memory for large frames; the result is the same).
     """
     frags = fragments(gbuffer, camera, model)
-    return to_image(frags, _shade_fragments_jit(frags, materials, tuple(lights), model), background)
+    lights = tuple(lights)
+    n = frags.pixel_index.shape[0]
+    if chunk_pixels is None or n <= chunk_pixels:
+        return to_image(frags, _shade_fragments_jit(frags, materials, lights, model), background)
+    # Bounded memory: shade fixed-size chunks of pixels (the last one padded by repeating its
+    # final pixel), so one compiled kernel serves every chunk and peak memory is one chunk's.
+    k = frags.corners
+    pad = -n % chunk_pixels
+    index = jnp.concatenate([jnp.arange(n), jnp.full((pad,), n - 1)])
+    colors = []
+    for start in range(0, n + pad, chunk_pixels):
+        rows = index[start:start + chunk_pixels]
+        corner_rows = (rows[:, None] * k + jnp.arange(k)[None, :]).reshape(-1)
+        chunk = Fragments(
+            jax.tree.map(lambda x: x[corner_rows], frags.samples),
+            frags.weights[rows],
+            frags.pixel_index[rows],
+            frags.shape,
+        )
+        colors.append(_shade_fragments_jit(chunk, materials, lights, model))
+    return to_image(frags, jnp.concatenate(colors)[:n], background)
 
 
 # One compiled kernel per (pixel count, light types, switches) instead of ~70 eager ops.

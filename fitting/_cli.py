@@ -135,6 +135,14 @@ def _synth(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from ._bench import run_bench
+
+    run_bench(quick=args.quick, out=Path(args.out), runs=args.runs)
+    print(f"wrote {Path(args.out) / 'bench.md'}, bench.json and error_vs_time.png")
+    return 0
+
+
 def _demo(args) -> int:
     from ._demo import run_demo
 
@@ -181,6 +189,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"))
     p.set_defaults(run=_synth)
+
+    p = sub.add_parser("bench", help="run time against error for every solver (BENCHMARKS.md)")
+    p.add_argument("--quick", action="store_true", help="a reduced set, under a minute")
+    p.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
+    p.add_argument("--runs", type=int, default=5, help="timed runs per solver (median)")
+    p.set_defaults(run=_bench)
 
     p = sub.add_parser("demo", help="the main job on the built-in default scene")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

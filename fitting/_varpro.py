@@ -127,7 +127,8 @@ def project(log_shininess, problem: Problem, static: _Static):
     residual = []
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
         for m, a, b in view.segments:
-            image = jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3]) + spec[a:b] * colors[m, 3]
+            image = (jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3])
+                     + spec[a:b] * colors[m, 3][None, :])
             residual.append((image - target[a:b]).reshape(-1))
     return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual)
 

@@ -1,0 +1,188 @@
+"""`fit_many`: many independent fits in one compiled, vmapped and sharded solve.
+
+Each scene is staged alone (`build_problem`), then padded to a common shape so one compiled
+solver serves them all: pixel counts up to a bucket size (a power of two, so a catalogue
+compiles a handful of times rather than once per scene), lights and materials up to the
+batch's largest. Padded pixels have zero weight, padded lights zero factor, padded materials
+no pixels, so each padded problem has the same minimiser as the original. The batch axis is
+sharded over all devices with `jax.sharding` (a `Mesh` with `Auto` axes: the default
+`Explicit` axes break optimistix's linear solves, LIBRARY_FACTS 5) and solved with
+`jax.vmap`. Each result is then analysed (standard errors, identifiability) on its own.
+"""
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+import difflight as dl
+
+from ._fit import FitResult, _default_tolerance, finish
+from ._problem import (
+    DEFAULT_FREE,
+    FreeSet,
+    Problem,
+    ViewData,
+    build_problem,
+    initial_params,
+    natural,
+    residuals,
+)
+
+
+def bucket(n: int, *, minimum: int = 256) -> int:
+    """The padded pixel count for `n` pixels: the next power of two (at least `minimum`)."""
+    return max(minimum, 1 << max(n - 1, 0).bit_length())
+
+
+def _pad_rows(x, rows: int):
+    pad = [(0, rows - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+    return jnp.pad(x, pad)
+
+
+def _pad_view(view: ViewData, pixels: int, lights: int) -> ViewData:
+    n, k = view.blend.shape
+    terms = view.terms
+    pad_l = lambda x: jnp.pad(x, [(0, 0), (0, lights - x.shape[1])])
+    terms = dl.LightTerms(
+        material=_pad_rows(terms.material, pixels * k),
+        factor=_pad_rows(pad_l(terms.factor), pixels * k),
+        diffuse=_pad_rows(pad_l(terms.diffuse), pixels * k),
+        specular=_pad_rows(pad_l(terms.specular), pixels * k),
+        log_cos=_pad_rows(pad_l(terms.log_cos), pixels * k),
+        lobe_visible=_pad_rows(pad_l(terms.lobe_visible), pixels * k),
+    )
+    return ViewData(
+        terms=terms,
+        blend=_pad_rows(view.blend, pixels),
+        target=_pad_rows(view.target, pixels),
+        sqrt_weight=_pad_rows(view.sqrt_weight, pixels),  # zero weight: no residual
+        light_colors=tuple(_pad_rows(c, lights) for c in view.light_colors),
+        global_ambient=view.global_ambient,
+        light_in=tuple(_pad_rows(x, pixels * k) for x in view.light_in),
+        segments=(),
+    )
+
+
+def _pad_problem(problem: Problem, pixels, lights, materials: int, free_fields) -> Problem:
+    views = tuple(_pad_view(v, p, l) for v, p, l in zip(problem.views, pixels, lights))
+    extra = materials - problem.fixed.shininess.shape[0]
+    fixed = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, 0)]),
+                         problem.fixed)
+    free = FreeSet(tuple((f, tuple(range(materials))) for f in free_fields))
+    return Problem(views, fixed, free)
+
+
+def _structure(problem: Problem):
+    return tuple(v.blend.shape[1] for v in problem.views)
+
+
+def _solve_one(y0, problem, solver, max_steps):
+    sol = optx.least_squares(residuals, solver, y0, args=problem, max_steps=max_steps,
+                             throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _solve_batch(y0, problems, solver, max_steps):
+    return jax.vmap(_solve_one, in_axes=(0, 0, None, None))(y0, problems, solver, max_steps)
+
+
+def batch_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis (`"batch"`) mesh over `devices` (default: all, across hosts when
+    `jax.distributed.initialize()` has been called), with `Auto` axes."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.make_mesh((len(devices),), ("batch",), axis_types=(AxisType.Auto,),
+                         devices=devices)
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchTiming:
+    compile_seconds: float
+    seconds: float
+    groups: int
+
+
+def fit_many(
+    scenes: Sequence[dl.Scene],
+    targets: Sequence[Sequence] | None = None,
+    *,
+    free: Sequence[str] = DEFAULT_FREE,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 256,
+    dtype: str = "float64",
+    devices=None,
+) -> tuple[list[FitResult], BatchTiming]:
+    """Fit many independent scenes at once with Levenberg-Marquardt.
+
+    **Arguments:**
+
+    - `scenes`: the scenes (starting guesses in their materials).
+    - `targets`: per scene, one target per view (default: the views' `target` files).
+    - `free`: keyword only; material fields freed in every material of every scene.
+    - `rtol`, `atol`, `max_steps`, `dtype`: keyword only; as in `fit`.
+    - `devices`: keyword only; the devices to shard the batch over (default: all).
+
+    **Returns:** `(results, timing)`: one `FitResult` per scene, in order (its `seconds` is the
+    batch's run time divided by the batch size), and the batch's compile and run time.
+    """
+    if not scenes:
+        return [], BatchTiming(0.0, 0.0, 0)
+    targets = [[v.target for v in s.views] for s in scenes] if targets is None else targets
+    rtol = _default_tolerance(dtype) if rtol is None else rtol
+    atol = _default_tolerance(dtype) if atol is None else atol
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    mesh = batch_mesh(devices)
+    results: list[FitResult | None] = [None] * len(scenes)
+    compile_total = run_total = 0.0
+    with jax.enable_x64(dtype == "float64"):
+        loaded = [[dl.read_image(t) if isinstance(t, str) or hasattr(t, "__fspath__") else t
+                   for t in ts] for ts in targets]
+        problems = [build_problem(s, t, free=free) for s, t in zip(scenes, loaded)]
+        groups: dict = {}
+        for i, p in enumerate(problems):
+            key = (_structure(p), tuple(bucket(v.blend.shape[0]) for v in p.views))
+            groups.setdefault(key, []).append(i)
+        for (_, pixels), members in groups.items():
+            lights = [max(problems[i].views[v].terms.factor.shape[1] for i in members)
+                      for v in range(len(pixels))]
+            materials = max(problems[i].fixed.shininess.shape[0] for i in members)
+            padded = [_pad_problem(problems[i], pixels, lights, materials, free)
+                      for i in members]
+            # Pad the batch to a multiple of the device count with copies of its last problem.
+            count = len(padded)
+            size = math.ceil(count / len(mesh.devices.flat)) * len(mesh.devices.flat)
+            padded += [padded[-1]] * (size - count)
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
+            y0 = jax.tree.map(lambda *xs: jnp.stack(xs),
+                              *[initial_params(p, None) for p in padded])
+            sharding = NamedSharding(mesh, PartitionSpec("batch"))
+            stacked, y0 = jax.device_put((stacked, y0), sharding)
+            start = time.perf_counter()
+            compiled = _solve_batch.lower(y0, stacked, solver, max_steps).compile()
+            compile_total += time.perf_counter() - start
+            start = time.perf_counter()
+            y, result, steps = jax.block_until_ready(compiled(y0, stacked, solver, max_steps))
+            seconds = time.perf_counter() - start
+            run_total += seconds
+            for row, i in enumerate(members):
+                problem = problems[i]
+                theta = {}
+                for field, indices in problem.free.materials:
+                    value = natural({field: y[field][row]})[field]
+                    theta[field] = value[jnp.asarray(indices)]
+                results[i] = finish(
+                    scenes[i], problem, theta,
+                    result=optx.RESULTS[jax.tree.map(lambda r: r[row], result)],
+                    iterations=int(steps[row]), solver_name="lm (batched)",
+                    seconds=seconds / count, compile_seconds=0.0, dtype=dtype,
+                    noise_sigma=None, history=[], targets=loaded[i],
+                )
+    return results, BatchTiming(compile_total, run_total, len(groups))
