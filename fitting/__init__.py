@@ -2,12 +2,19 @@
 
 import importlib.metadata
 
+from ._batch import batch_mesh as batch_mesh, bucket as bucket, fit_many as fit_many
+from ._demo import neutral_scene as neutral_scene
 from ._fit import FitResult as FitResult, fit as fit, relative_errors as relative_errors
 from ._problem import (
     DEFAULT_FREE as DEFAULT_FREE,
     Problem as Problem,
     build_problem as build_problem,
     residuals as residuals,
+)
+from ._report import (
+    comparison_image as comparison_image,
+    load_truth as load_truth,
+    parameter_table as parameter_table,
 )
 from ._solvers import SOLVERS as SOLVERS, make_solver as make_solver
 

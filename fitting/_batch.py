@@ -18,8 +18,9 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
-from jax.sharding import AxisType, NamedSharding, PartitionSpec
+from jax.sharding import AxisType
 
 import difflight as dl
 
@@ -91,7 +92,16 @@ def _solve_one(y0, problem, solver, max_steps):
 
 @eqx.filter_jit
 def _solve_batch(y0, problems, solver, max_steps):
-    return jax.vmap(_solve_one, in_axes=(0, 0, None, None))(y0, problems, solver, max_steps)
+    y, result, steps = jax.vmap(_solve_one, in_axes=(0, 0, None, None))(
+        y0, problems, solver, max_steps
+    )
+    return y, result._value, steps
+
+
+def _message(code) -> str:
+    """optimistix's message for a result code that crossed `shard_map` as a plain integer."""
+    item = eqx.tree_at(lambda r: r._value, optx.RESULTS.successful, jnp.asarray(code))
+    return optx.RESULTS[item]
 
 
 def batch_mesh(devices=None) -> jax.sharding.Mesh:
@@ -156,22 +166,34 @@ def fit_many(
             materials = max(problems[i].fixed.shininess.shape[0] for i in members)
             padded = [_pad_problem(problems[i], pixels, lights, materials, free)
                       for i in members]
-            # Pad the batch to a multiple of the device count with copies of its last problem.
+            # The fits are independent: each device solves an equal slice of the batch with no
+            # communication, all slices dispatched before any is awaited so the devices run
+            # at once. (Partitioning one vmapped solve with jit on sharded inputs ran for
+            # minutes on two CPU devices, and `shard_map` breaks lineax's QR inside optimistix
+            # 0.1.0 with "pytree does not match out_structure".)
+            devices = list(mesh.devices.flat)
             count = len(padded)
-            size = math.ceil(count / len(mesh.devices.flat)) * len(mesh.devices.flat)
-            padded += [padded[-1]] * (size - count)
-            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
-            y0 = jax.tree.map(lambda *xs: jnp.stack(xs),
-                              *[initial_params(p, None) for p in padded])
-            sharding = NamedSharding(mesh, PartitionSpec("batch"))
-            stacked, y0 = jax.device_put((stacked, y0), sharding)
+            per_device = math.ceil(count / len(devices))
+            padded += [padded[-1]] * (per_device * len(devices) - count)
+            slices = []
+            for d, device in enumerate(devices):
+                part = padded[d * per_device:(d + 1) * per_device]
+                stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *part)
+                y0 = jax.tree.map(lambda *xs: jnp.stack(xs),
+                                  *[initial_params(p, None) for p in part])
+                slices.append(jax.device_put((y0, stacked), device))
             start = time.perf_counter()
-            compiled = _solve_batch.lower(y0, stacked, solver, max_steps).compile()
+            # One executable per device: a compiled program is bound to its inputs' device.
+            compiled = [_solve_batch.lower(y0, stacked, solver, max_steps).compile()
+                        for y0, stacked in slices]
             compile_total += time.perf_counter() - start
             start = time.perf_counter()
-            y, result, steps = jax.block_until_ready(compiled(y0, stacked, solver, max_steps))
+            outputs = [run(y0, stacked, solver, max_steps)
+                       for run, (y0, stacked) in zip(compiled, slices)]
+            outputs = jax.block_until_ready(outputs)
             seconds = time.perf_counter() - start
             run_total += seconds
+            y, result, steps = jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
             for row, i in enumerate(members):
                 problem = problems[i]
                 theta = {}
@@ -180,7 +202,7 @@ def fit_many(
                     theta[field] = value[jnp.asarray(indices)]
                 results[i] = finish(
                     scenes[i], problem, theta,
-                    result=optx.RESULTS[jax.tree.map(lambda r: r[row], result)],
+                    result=_message(result[row]),
                     iterations=int(steps[row]), solver_name="lm (batched)",
                     seconds=seconds / count, compile_seconds=0.0, dtype=dtype,
                     noise_sigma=None, history=[], targets=loaded[i],

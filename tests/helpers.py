@@ -9,8 +9,7 @@ import numpy as np
 
 import data_synth
 import difflight as dl
-from fitting._demo import neutral_scene
-from fitting._report import load_truth
+from fitting import load_truth, neutral_scene
 
 
 SMALL = (48, 48)

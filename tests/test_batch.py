@@ -1,0 +1,75 @@
+"""Batched, sharded fitting agrees with fitting each scene alone, on one device or two."""
+
+import jax
+import numpy as np
+import pytest
+from helpers import problem
+
+import difflight as dl
+import fitting
+
+
+FIELDS = ("ambient", "diffuse", "specular", "shininess")
+
+
+def _cases():
+    """Scenes of different sizes (so different pixel buckets) and different materials."""
+    cases = [problem("default", size) for size in ((32, 32), (40, 40), (48, 48))]
+    cases += [problem("spot", (32, 32)), problem("glossy", (40, 40))]
+    return [c[0] for c in cases], [c[1] for c in cases], [c[3] for c in cases]
+
+
+def _max_difference(a: fitting.FitResult, b: fitting.FitResult) -> float:
+    return max(
+        float(np.max(np.abs(np.asarray(getattr(a.materials[k], f), np.float64)
+                            - np.asarray(getattr(b.materials[k], f), np.float64))
+                     / np.maximum(np.abs(np.asarray(getattr(b.materials[k], f))), 1e-3)))
+        for k in a.materials for f in FIELDS
+    )
+
+
+def test_two_cpu_devices_are_available():
+    assert jax.device_count() == 2  # tests/conftest.py forces two host devices
+
+
+def test_bucket_sizes():
+    assert fitting.bucket(1) == 256 and fitting.bucket(256) == 256
+    assert fitting.bucket(257) == 512 and fitting.bucket(5000) == 8192
+
+
+def test_batch_matches_each_fit_alone():
+    scenes, targets, truths = _cases()
+    batched, timing = fitting.fit_many(scenes, targets)
+    assert timing.groups >= 2  # several pixel buckets were compiled and solved
+    for scene, target, truth, result in zip(scenes, targets, truths, batched):
+        alone = fitting.fit(scene, target)
+        assert result.converged and alone.converged
+        assert _max_difference(result, alone) <= 1e-8
+        assert max(fitting.relative_errors(result, truth).values()) <= 1e-6
+
+
+def test_sharded_batch_matches_one_device():
+    scenes, targets, _ = _cases()
+    two, _ = fitting.fit_many(scenes, targets)
+    one, _ = fitting.fit_many(scenes, targets, devices=jax.devices()[:1])
+    for a, b in zip(two, one):
+        assert _max_difference(a, b) <= 1e-12
+        assert a.iterations == b.iterations
+
+
+def test_batch_mesh_uses_auto_axes():
+    mesh = fitting.batch_mesh()
+    assert mesh.shape == {"batch": 2}
+    assert all(t == jax.sharding.AxisType.Auto for t in mesh.axis_types)
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+def test_chunked_shading_equals_whole_frame(shading):
+    camera = dl.Camera(width=40, height=40)
+    gbuffer = dl.sphere_gbuffer(camera)
+    args = (gbuffer, camera, dl.Material(specular=(0.5, 0.4, 0.3), shininess=50.0),
+            (dl.PointLight(position=(2.0, 3.0, 4.0)),),
+            dl.LightingModel(local_viewer=True, shading=shading))
+    whole = np.asarray(dl.shade_gbuffer(*args))
+    chunked = np.asarray(dl.shade_gbuffer(*args, chunk_pixels=97))
+    np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-15)
