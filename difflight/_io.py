@@ -18,10 +18,12 @@ OpenImageIO reports failure by returning `None`/`False`, never by raising (LIBRA
 so every call below is checked by hand.
 """
 
+import contextlib
 import dataclasses
 import json
 import os
 import secrets
+import sys
 
 import numpy as np
 import OpenImageIO as oiio
@@ -66,6 +68,21 @@ class Image:
     bits: int
     is_float: bool
     encoding: str
+
+
+@contextlib.contextmanager
+def _c_stderr_silenced():
+    """Silence file descriptor 2 for C code: libpng prints its own line for a truncated file
+    besides the error OpenImageIO returns (which `read_image` reports, on one line)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def read_image(
@@ -125,7 +142,8 @@ def read_image(
                 f"{path}: image is {width}x{height} but {size[0]}x{size[1]} was expected"
             )
         color_idx, alpha_idx = _channel_layout(path, tuple(spec.channelnames), spec.alpha_channel)
-        raw = inp.read_image(oiio.FLOAT)
+        with _c_stderr_silenced():
+            raw = inp.read_image(oiio.FLOAT)
         if raw is None:
             # The open above succeeded on a file cut short: only this read notices. geterror()
             # clears the message, so it is read exactly once.

@@ -45,6 +45,9 @@ def _check_attenuation(value):
 def _check_colors(light):
     for name in ("ambient", "diffuse", "specular"):
         _check_vector(getattr(light, name), name)
+        value = _concrete(getattr(light, name))
+        if value is not None and np.any(value < 0):
+            raise InputError(f"light {name} must be >= 0, got {value.tolist()}")
 
 
 class AbstractLight(eqx.Module):

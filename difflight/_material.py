@@ -52,8 +52,11 @@ class Material(eqx.Module):
             if not np.all(np.isfinite(s)) or np.any(s < 0):
                 raise InputError(f"material shininess must be finite and >= 0, got {s.tolist()}")
             for name in ("ambient", "diffuse", "specular", "emission"):
-                if not np.all(np.isfinite(np.asarray(getattr(self, name)))):
-                    raise InputError(f"material {name} must be finite")
+                value = np.asarray(getattr(self, name))
+                if not np.all(np.isfinite(value)) or np.any(value < 0):
+                    raise InputError(
+                        f"material {name} must be finite and >= 0, got {value.tolist()}"
+                    )
 
     @property
     def count(self) -> int:

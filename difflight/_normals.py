@@ -30,8 +30,12 @@ def _corner_angles(corners: Float[Array, "F 3 3"]) -> Float[Array, "F 3"]:
     for k in range(3):
         a = corners[:, (k + 1) % 3] - corners[:, k]
         b = corners[:, (k + 2) % 3] - corners[:, k]
-        # atan2(|a x b|, a.b) is accurate at all angles, unlike acos of a normalised dot.
-        angles.append(jnp.arctan2(safe_norm(jnp.cross(a, b)), jnp.sum(a * b, axis=-1)))
+        # atan2(|a x b|, a.b) is accurate at all angles, unlike acos of a normalised dot; the
+        # double where keeps atan2(0, 0) (a zero-length edge) out of the gradient.
+        sin, cos = safe_norm(jnp.cross(a, b)), jnp.sum(a * b, axis=-1)
+        ok = (sin != 0) | (cos != 0)
+        angle = jnp.arctan2(jnp.where(ok, sin, 1.0), jnp.where(ok, cos, 1.0))
+        angles.append(jnp.where(ok, angle, 0.0))
     return jnp.stack(angles, axis=1)
 
 

@@ -5,7 +5,6 @@ A single `jnp.where(ok, f(x), 0)` still differentiates `f` at the excluded point
 inputs by a harmless value, so value, gradient and Jacobian stay finite everywhere.
 """
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -14,24 +13,30 @@ def _tiny(x: Array) -> float:
     return float(jnp.finfo(x.dtype).tiny)
 
 
+def _scaled(v: Array):
+    # Dividing by the largest component first keeps |v|^2 from overflowing (|v| > 1e154 in
+    # float64, 1.8e19 in float32) or underflowing, and the derivative 1/|v| finite.
+    scale = jnp.max(jnp.abs(v), axis=-1, keepdims=True)
+    ok = scale > _tiny(v)
+    unit_ish = v / jnp.where(ok, scale, 1.0)
+    n2 = jnp.where(ok, jnp.sum(unit_ish * unit_ish, axis=-1, keepdims=True), 1.0)
+    return scale, ok, n2, unit_ish
+
+
 def safe_norm(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B"]:
     """Euclidean length over the last axis; 0 with a zero (not NaN) gradient at `v = 0`."""
-    v = jnp.asarray(v)
-    n2 = jnp.sum(v * v, axis=-1)
-    ok = n2 > _tiny(v)
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
+    scale, ok, n2, _ = _scaled(jnp.asarray(v))
+    return jnp.where(ok, scale * jnp.sqrt(n2), 0.0)[..., 0]
 
 
 def safe_normalize(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B 3"]:
     """`v / |v|` over the last axis; exactly 0, with a finite Jacobian, for a zero vector.
 
-    Denormal and zero-length vectors (|v|^2 below the dtype's smallest normal) count as zero:
-    their direction is not representable anyway.
+    Vectors whose largest component is below the dtype's smallest normal count as zero: their
+    direction is not representable anyway. Huge vectors normalise without overflow.
     """
-    v = jnp.asarray(v)
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = n2 > _tiny(v)
-    return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, n2, 1.0)), 0.0)
+    _, ok, n2, unit_ish = _scaled(jnp.asarray(v))
+    return jnp.where(ok, unit_ish / jnp.sqrt(n2), 0.0)
 
 
 def safe_pow(

@@ -24,6 +24,8 @@ from ._material import Material, stack_materials
 from ._model import SHADING_MODES, SPECULAR_MODELS, LightingModel
 
 
+# Rendering and float32 fits compute in float32: a larger number would become inf there.
+_FLOAT32_MAX = 3.4028234663852886e38
 _TOP_FIELDS = {
     "version", "camera", "objects", "materials", "lights", "global_ambient", "local_viewer",
     "two_sided", "specular_model", "shading", "background", "views", "separate_specular",
@@ -83,6 +85,8 @@ class _Reader:
             self.fail(where, "must be finite, got a number too large for a float")
         if not math.isfinite(value):
             self.fail(where, f"must be finite, got {value}")
+        if abs(value) > _FLOAT32_MAX:
+            self.fail(where, f"must be within the float32 range (|x| <= 3.4e38), got {value}")
         if low is not None and value < low:
             self.fail(where, f"must be >= {low}, got {value}")
         if high is not None and value > high:

@@ -10,6 +10,7 @@ learning rate of a small sweep.
 
 import json
 import math
+import os
 import resource
 import subprocess
 import sys
@@ -306,6 +307,7 @@ def plot(results: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    results = [r for r in results if "preset" in r]
     chosen = [r for r in results if r["preset"] == "default"] or results
     r = max(chosen, key=lambda r: r["size"] if r["size"] <= 256 else 0)
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -344,14 +346,68 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
             raise RuntimeError(f"bench {preset} {size}: {done.stderr.strip().splitlines()[-1]}")
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(render_markdown(results[-1:]).splitlines()[-1], flush=True)
-    (out / "bench.json").write_text(json.dumps(results, indent=1))
     table = render_markdown(results)
+    if not quick:
+        print("bench fit_many: 64 random scenes, 1 and 2 devices ...", flush=True)
+        many = run_many()
+        table += "\n\n" + render_many(many)
+        results.append({"fit_many": many})
+    (out / "bench.json").write_text(json.dumps(results, indent=1))
     (out / "bench.md").write_text(table + "\n")
     plot(results, out / "error_vs_time.png")
     print(table)
     return results
 
 
+def _bench_many(count: int, size: int) -> dict:
+    """Throughput of `fit_many` on `count` random data_synth scenes (in this process's
+    devices: the parent sets `--xla_force_host_platform_device_count`)."""
+    import data_synth
+
+    from ._batch import fit_many
+    from ._demo import neutral_scene
+
+    folders = data_synth.write_random(count, Path(tempfile.mkdtemp()), seed=7, size=(size, size))
+    scenes = [neutral_scene(f / "scene.json") for f in folders]
+    start = time.perf_counter()
+    results, timing = fit_many(scenes)
+    total = time.perf_counter() - start
+    return {
+        "devices": jax.device_count(), "scenes": count, "size": size,
+        "compile_s": timing.compile_seconds, "solve_s": timing.seconds, "groups": timing.groups,
+        "total_s": total, "scenes_per_s": count / timing.seconds,
+        "converged": sum(r.converged for r in results),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def run_many(*, count: int = 64, size: int = 64) -> list[dict]:
+    rows = []
+    for devices in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        cmd = [sys.executable, "-m", "fitting._bench", "many", str(count), str(size)]
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if done.returncode != 0:
+            raise RuntimeError(f"bench many: {done.stderr.strip().splitlines()[-1]}")
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def render_many(rows: list[dict]) -> str:
+    lines = ["| devices | scenes | size | buckets compiled | compile s | solve s | scenes / s "
+             "(solve) | converged | peak RSS MiB |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['devices']} | {r['scenes']} | {r['size']}² | {r['groups']} | "
+            f"{r['compile_s']:.1f} | {r['solve_s']:.2f} | {r['scenes_per_s']:.1f} | "
+            f"{r['converged']}/{r['scenes']} | {r['peak_rss_mib']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
-    preset, size, runs, solvers = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-    print(json.dumps(_bench_one(preset, size, runs, solvers.split(","))))
+    if sys.argv[1] == "many":
+        print(json.dumps(_bench_many(int(sys.argv[2]), int(sys.argv[3]))))
+    else:
+        preset, size, runs, solvers = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+        print(json.dumps(_bench_one(preset, size, runs, solvers.split(","))))

@@ -157,6 +157,7 @@ def fit(
     noise_sigma: float | None = None,
     history: bool = False,
     progress: bool = False,
+    multistart: bool = True,
 ) -> FitResult:
     """Fit materials (and optionally light colours) of `scene` to its targets.
 
@@ -178,11 +179,20 @@ def fit(
     - `noise_sigma`: keyword only; the targets' known noise level: a fit whose RMSE is far above
       it (> 3 sigma plus quantization) is reported as not converged.
     - `history`, `progress`: keyword only; record the loss per step / print it on long fits.
+    - `multistart`: keyword only; start each material from the best of its given shininess
+      and a log grid (1 to 16384), judged by the loss with the colours projected in closed form
+      (see `fitting._varpro.multistart`). A start 100x off can otherwise leave a lobe on no
+      pixel, where a local solver stops. Skipped when light colours are free.
 
     **Returns:** a `FitResult`.
     """
     if dtype not in ("float64", "float32"):
         raise dl.InputError(f"dtype: must be 'float64' or 'float32', got {dtype!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
+        raise dl.InputError(f"max_steps: must be an integer >= 1, got {max_steps}")
+    for name, value in (("rtol", rtol), ("atol", atol), ("noise_sigma", noise_sigma)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise dl.InputError(f"{name}: must be a finite number >= 0, got {value}")
     if targets is None:
         targets = [view.target for view in scene.views]
         missing = [i for i, t in enumerate(targets) if t is None]
@@ -201,6 +211,10 @@ def fit(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
             clip_level=clip_level,
         )
+        if multistart:
+            from ._varpro import multistart as better_start
+
+            problem = better_start(problem)
         if solver_name == "varpro":
             from ._varpro import fit_varpro
 
@@ -283,10 +297,14 @@ def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int
     theta_flat = np.asarray(flat)
     scale = np.array([theta_flat[i] if n.endswith(".shininess") else 1.0
                       for i, n in enumerate(names)])
-    ident = identify(
-        jac, r, float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
-        np.maximum(scale, 1e-12), usable=usable,
-    )
+    if np.all(np.isfinite(jac)) and np.all(np.isfinite(r)):
+        ident = identify(
+            jac, r, float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
+            np.maximum(scale, 1e-12), usable=usable,
+        )
+    else:  # A diverged solve: nothing is determined, and the verdict below says why.
+        ident = Identifiability(tuple(names), np.full(len(names), np.nan), (), math.nan,
+                                np.full(len(names), np.nan))
     reason = ""
     if result:
         reason = f"solver: {result}"

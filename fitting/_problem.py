@@ -290,7 +290,10 @@ def build_problem(
     for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
         pixels, usable, name = _target_array(target, i, view.camera, clip_level)
         if not g.mask.any():
-            raise dl.InputError(f"views[{i}]: no pixel of the image is covered by an object")
+            raise dl.InputError(
+                f"{scene.path or 'scene'}: views[{i}]: no pixel of the image is covered by an "
+                "object"
+            )
         index = g.pixel_index
         target_flat = pixels.reshape(-1, 3)[index]
         usable_flat = usable.reshape(-1, 3)[index]

@@ -81,7 +81,9 @@ def project(log_shininess, problem: Problem, static: _Static):
     specular) are the static 3x3 block plus the specular row, which is the only part that
     changes with shininess: five dot products per material, channel and iteration.
 
-    **Returns:** `(colours, residual)`: `{field: (M, 3)}` for the four colour fields, `(R,)`.
+    **Returns:** `(colours, residual, losses)`: `{field: (M, 3)}` for the four colour fields,
+    the residual `(R,)`, and each material's share of the loss `(M,)` (materials are
+    independent given the lights, so each can pick its own shininess).
     """
     fixed = problem.fixed
     shininess = fixed.shininess
@@ -125,12 +127,14 @@ def project(log_shininess, problem: Problem, static: _Static):
         solved = jnp.linalg.solve(system, (rhs[:, f_idx] - known)[..., None])[..., 0]
         colors = colors.at[m, f_idx].set(solved.T)
     residual = []
+    losses = jnp.zeros((count,), dtype)
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
         for m, a, b in view.segments:
             image = (jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3])
                      + spec[a:b] * colors[m, 3][None, :])
             residual.append((image - target[a:b]).reshape(-1))
-    return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual)
+            losses = losses.at[m].add(0.5 * jnp.sum(residual[-1] ** 2))
+    return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual), losses
 
 
 def _outer_residual(y, args):
@@ -149,6 +153,50 @@ def _solve_and_project(y0, problem, solver, max_steps):
         )
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
     return y, result, steps, project(y.get("shininess"), problem, static)[0]
+
+
+# The multi-start grid of shininess values, beside the given start: from broad to mirror-like.
+START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0)
+
+
+def _best_starts(problem: Problem):
+    count = problem.fixed.shininess.shape[0]
+    static = _static(problem, count)
+    start = initial_params(problem, None)["shininess"]
+    grid = jnp.log(jnp.asarray(START_GRID, start.dtype))
+    candidates = jnp.concatenate([start[None], jnp.broadcast_to(grid[:, None],
+                                                                (grid.size, start.size))])
+    colors, _, losses = jax.vmap(lambda c: project(c, problem, static))(candidates)
+    indices = dict(problem.free.materials)["shininess"]
+    best = jnp.argmin(losses[:, jnp.asarray(indices)], axis=0)  # per free shininess
+    chosen = candidates[best, jnp.arange(len(indices))]
+    # Materials without a free shininess see the same value in every row: take row 0.
+    rows = jnp.zeros((count,), best.dtype).at[jnp.asarray(indices)].set(best)
+    picked = {f: c[rows, jnp.arange(count)] for f, c in colors.items()}
+    return chosen, picked
+
+
+_best_starts_jit = eqx.filter_jit(_best_starts)
+
+
+def multistart(problem: Problem) -> Problem:
+    """The problem with a better start: per material, the shininess (the given one or one of
+    `START_GRID`) whose projected loss is least, and the colours projected there.
+
+    A start far off in shininess can leave a material's lobe on no pixel, where d/ds = 0 and
+    a local solver stops on the spot; the projected loss sees every candidate at once.
+    """
+    if problem.free.lights or "shininess" not in dict(problem.free.materials):
+        return problem
+    chosen, picked = _best_starts_jit(problem)
+    fields, values = [], []
+    for field, indices in problem.free.materials:
+        ix = jnp.asarray(indices)
+        value = jnp.exp(chosen) if field == "shininess" else jnp.maximum(picked[field][ix], 0.0)
+        fields.append(field)
+        values.append(getattr(problem.fixed, field).at[ix].set(value))
+    start = eqx.tree_at(lambda m: [getattr(m, f) for f in fields], problem.fixed, values)
+    return eqx.tree_at(lambda p: p.fixed, problem, start)
 
 
 _solve_jit = eqx.filter_jit(_solve_and_project)

@@ -219,10 +219,6 @@ def test_bad_scene_field(capfd, folder, case, command, existing):
                    existing=existing)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_scene.py `_Reader.number` accepts any finite float64, but `render` shades in "
-    "float32 (and `fit --dtype float32` fits in it): a colour of 1e39 becomes inf and the "
-    "written image holds inf pixels, exit 0 (suggest a float32-range check, |x| <= 3.4e38)"))
 @pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
 def test_number_beyond_float32_in_scene(capfd, folder):
     """A material colour of 1e39 (finite in float64, inf in float32): exit 2 naming the field."""
@@ -302,10 +298,6 @@ def _target(kind: str, folder: Path) -> Path:
     raise AssertionError(kind)
 
 
-_LIBPNG = pytest.mark.xfail(strict=True, reason=(
-    "difflight/_io.py `read_image`: on a truncated PNG libpng itself prints "
-    "'libpng error: IDAT: Read error: hit end of file in png reader' to file descriptor 2 "
-    "(besides OpenImageIO's message, which read_image reports), so stderr has two lines"))
 TARGET_CASES = {
     "missing": ["nope.exr", "no such file"],
     "zero-byte": ["empty.exr", "empty"],
@@ -326,8 +318,6 @@ TARGET_CASES = {
 
 def _target_param(kind):
     marks = []
-    if kind == "truncated png":
-        marks.append(_LIBPNG)
     if kind == "unreadable":
         marks.append(pytest.mark.skipif(ROOT, reason="root reads a file of mode 000"))
     return pytest.param(kind, marks=marks, id=kind)
@@ -372,9 +362,6 @@ def test_target_count_mismatch(capfd, folder, existing):
                    existing=existing)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fitting/_problem.py `build_problem`: the message is 'views[0]: no pixel of the image is "
-    "covered by an object', without the scene file (suggest f\"{scene.path}: views[{i}]: ...\")"))
 @pytest.mark.parametrize("existing", [False, True], ids=["fresh", "existing-output"])
 def test_target_with_no_covered_pixel(capfd, folder, existing):
     """A camera that sees no object: exit 2, one line naming the scene file and the view."""
@@ -400,11 +387,8 @@ OPTION_CASES = {
 
 
 def _option_param(name):
-    """Options argparse accepts but `fit` does not check: each runs a whole fit and writes."""
-    return pytest.param(name, id=name, marks=pytest.mark.xfail(strict=True, reason=(
-        "fitting/_cli.py / fitting/_fit.py `fit`: max_steps < 1, a negative or NaN "
-        "noise_sigma (NaN silently disables the noise check) and a NaN rtol are not "
-        "validated; the fit runs, writes out.json and exits 0 or 1 instead of 2")))
+    """Options argparse accepts but `fit` must check itself (a regression of a fixed bug)."""
+    return pytest.param(name, id=name)
 
 
 OPTION_CASES_UNCHECKED = {
@@ -506,10 +490,6 @@ def test_constructors_reject_bad_values(make):
     assert "\n" not in str(info.value)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_material.py `Material.__check_init__` and difflight/_light.py `_check_colors` "
-    "check colours for finiteness only: a negative colour is accepted through the API (the "
-    "scene parser rejects it)"))
 @pytest.mark.parametrize("make", [
     lambda: dl.Material(diffuse=(-0.1, 0.5, 0.5)),
     lambda: dl.DirectionalLight(direction=(0, 0, -1), diffuse=(1.0, -1.0, 1.0)),

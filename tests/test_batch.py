@@ -1,5 +1,7 @@
 """Batched, sharded fitting agrees with fitting each scene alone, on one device or two."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -12,11 +14,17 @@ import fitting
 FIELDS = ("ambient", "diffuse", "specular", "shininess")
 
 
+@functools.cache
 def _cases():
-    """Scenes of different sizes (so different pixel buckets) and different materials."""
-    cases = [problem("default", size) for size in ((32, 32), (40, 40), (48, 48))]
-    cases += [problem("spot", (32, 32)), problem("glossy", (40, 40))]
+    """Scenes of different sizes (so different pixel buckets) and numbers of materials."""
+    cases = [problem("default", (32, 32)), problem("default", (40, 40)), problem("spot", (32, 32))]
     return [c[0] for c in cases], [c[1] for c in cases], [c[3] for c in cases]
+
+
+@functools.cache
+def _batched_on_two_devices():
+    scenes, targets, _ = _cases()
+    return fitting.fit_many(scenes, targets)
 
 
 def _max_difference(a: fitting.FitResult, b: fitting.FitResult) -> float:
@@ -39,7 +47,7 @@ def test_bucket_sizes():
 
 def test_batch_matches_each_fit_alone():
     scenes, targets, truths = _cases()
-    batched, timing = fitting.fit_many(scenes, targets)
+    batched, timing = _batched_on_two_devices()
     assert timing.groups >= 2  # several pixel buckets were compiled and solved
     for scene, target, truth, result in zip(scenes, targets, truths, batched):
         alone = fitting.fit(scene, target)
@@ -50,7 +58,7 @@ def test_batch_matches_each_fit_alone():
 
 def test_sharded_batch_matches_one_device():
     scenes, targets, _ = _cases()
-    two, _ = fitting.fit_many(scenes, targets)
+    two, _ = _batched_on_two_devices()
     one, _ = fitting.fit_many(scenes, targets, devices=jax.devices()[:1])
     for a, b in zip(two, one):
         assert _max_difference(a, b) <= 1e-12

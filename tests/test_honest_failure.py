@@ -104,11 +104,6 @@ def test_diverging_solve_exits_1(tmp_path, capfd):
     assert saved["converged"] is False and "non-finite" in saved["reason"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fitting/_fit.py `finish` -> fitting/_identify.py `identify` line ~86: np.linalg.svd of the "
-    "non-finite Jacobian at a diverged solution raises numpy.linalg.LinAlgError('SVD did not "
-    "converge') instead of returning converged=False (suggest: skip identify, NaN standard "
-    "errors, when the Jacobian or residual is not finite)"))
 def test_diverging_solver_instance_reports_not_converged():
     """Gradient descent with a step of 1e3 diverges: `fit` returns `converged=False` with a
     reason (it does not raise)."""
@@ -154,14 +149,10 @@ def test_residual_far_above_noise_api():
     assert not result.converged and "far above the noise level" in result.reason
 
 
-_STUCK = pytest.mark.xfail(strict=True, reason=(
-    "at 32x32 the glaze's lobe from shininess 15000 covers no pixel, so d/ds = 0 and LM stops "
-    "there with converged=True (glaze colours 100% off, RMSE 1.3e-2 on noise-free data); only "
-    "a given noise_sigma flags it. 48x48 and 64x64 recover. Needs a multi-start in shininess"))
-
-
 @pytest.mark.parametrize("size,factor", [
-    pytest.param((32, 32), 100.0, marks=_STUCK, id="32x32-100x too high"),
+    # Without the multi-start this case stopped at shininess 15000 (its lobe on no pixel,
+    # d/ds = 0) reporting converged=True with the colours 100% off.
+    pytest.param((32, 32), 100.0, id="32x32-100x too high"),
     pytest.param((32, 32), 0.01, id="32x32-100x too low"),
     pytest.param((48, 48), 100.0, id="48x48-100x too high"),
     pytest.param((48, 48), 0.01, id="48x48-100x too low"),

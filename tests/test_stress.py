@@ -12,7 +12,7 @@ forward Jacobian, not the reverse gradient.
 Shapes are fixed (`N` samples, one directional, one point and one spot light, two materials), so
 each (dtype, lighting model) pair compiles `_evaluate` once and every example reuses it.
 
-Known bugs are pinned at the end as `xfail(strict=True)` tests with concrete inputs.
+Bugs found by these properties are pinned at the end as regression tests with concrete inputs.
 """
 
 import functools
@@ -594,15 +594,9 @@ def test_denormal_attenuation_is_finite(dtype):
         assert np.all(np.isfinite(np.asarray(color)))
 
 
-# ------------------------------------------------------------------ known bugs, pinned
+# ------------------------------------------------------- regressions of fixed bugs
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_light.py `_positional`: |offset|^2 overflows to inf beyond ~1.8e19 (float32) "
-    "or ~1.3e154 (float64); the direction becomes 0 (`safe_normalize`), and `k1 * distance` "
-    "with k1 = 0 is 0 * inf = NaN, which `safe_reciprocal` maps to its ceiling 1/sqrt(tiny) "
-    "(9.2e18 / 6.7e153): the light's diffuse is lost and its ambient 0.1 gives a colour of "
-    "1.8e17 (float32) / 1.3e152 (float64). Fix: scale by max|offset| before squaring"))
 @pytest.mark.parametrize("dtype,distance", [("float32", 1e20), ("float64", 1e155)])
 def test_far_point_light_matches_directional(dtype, distance):
     """A point light very far away with GL's default attenuation [1, 0, 0] shades like the
@@ -619,10 +613,6 @@ def test_far_point_light_matches_directional(dtype, distance):
         np.testing.assert_allclose(colors[0], colors[1], rtol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_safe.py `safe_normalize`: |v|^2 overflows for |v| > ~1.8e19 (float32) or "
-    "~1.3e154 (float64) and the vector is returned as zero; face normals of float32 meshes "
-    "with edges > ~4e9 vanish"))
 @pytest.mark.parametrize("dtype,length,edge", [("float32", 1e20, 1e10),
                                                ("float64", 1e160, 1e80)])
 def test_large_vectors_normalize(dtype, length, edge):
@@ -635,10 +625,6 @@ def test_large_vectors_normalize(dtype, length, edge):
         assert np.allclose(normal, [[0.0, 0.0, 1.0]])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_safe.py `safe_normalize`: `v * rsqrt(n2)` differentiates rsqrt as -n2^-1.5 / 2, "
-    "which overflows for |v| below ~1e-103 (float64) / ~1.4e-13 (float32) while |v|^2 is still "
-    "above `tiny`; the gradient is 0 * inf = NaN. `v / sqrt(n2)` has finite derivatives there"))
 @pytest.mark.parametrize("dtype,length", [("float64", 1e-120), ("float32", 1e-14)])
 def test_small_vector_normalize_gradient(dtype, length):
     """A short but normal-range vector (a normal, a view vector, a light offset) has a finite
@@ -658,9 +644,6 @@ def test_small_vector_normalize_gradient(dtype, length):
         assert np.all(np.isfinite(np.asarray(jax.grad(shade)(v))))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "difflight/_normals.py `_corner_angles`: arctan2(|a x b|, a.b) at a zero-length edge is "
-    "atan2(0, 0), whose derivative is 0/0 = NaN; the vertex-normal Jacobian is NaN"))
 def test_angle_weighted_jacobian_at_coincident_vertices():
     """Angle-weighted vertex normals of a mesh with two coincident vertices have a finite
     Jacobian (the area and unweighted rules do)."""
