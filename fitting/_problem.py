@@ -135,34 +135,33 @@ def resolve_free(
 
 
 def initial_params(problem: Problem, light_colors) -> dict:
-    """Unconstrained start `y0`: square-root colours (see `natural`), log-shininess."""
+    """Unconstrained start `y0`: colours as themselves (see `natural`), log-shininess."""
     y = {}
     for field, indices in problem.free.materials:
         value = getattr(problem.fixed, field)[jnp.asarray(indices)]
-        # A zero start would sit where y^2 has no slope; nudge it into the open.
+        # A zero start would put the colour on the kink of |y| for the first step.
         y[field] = (
-            jnp.log(jnp.maximum(value, 1e-3)) if field == "shininess"
-            else jnp.sqrt(jnp.maximum(value, 1e-6))
+            jnp.log(jnp.maximum(value, 1e-3)) if field == "shininess" else jnp.maximum(value, 1e-3)
         )
     if problem.free.lights:
-        y["lights"] = jnp.sqrt(jnp.maximum(jnp.stack(
+        y["lights"] = jnp.maximum(jnp.stack(
             [light_colors[v][LIGHT_FIELDS.index(f)][l] for v, l, f in problem.free.lights]
-        ), 1e-6))
+        ), 1e-3)
     return y
 
 
 def natural(y: dict) -> dict:
-    """Map unconstrained `y` to physical values: colours `y^2` (>= 0), shininess `exp(y)`.
+    """Map unconstrained `y` to physical values: colours `|y|` (>= 0), shininess `exp(y)`.
 
-    `y^2` is smooth: `|y|` (unit slope) had a kink at 0 along which Levenberg-Marquardt crawled
-    (256 steps) when a colour of true value 0 traded off against a confounded one (emission
-    against ambient). Its slope `2y` shrinks only at 0, which costs a second-order solver a few
-    halving steps for a zero truth; unlike a sigmoid it never flattens a nonzero optimum.
+    `|y|` keeps unit slope, so no gradient shrinks near the solution as with a sigmoid or
+    softplus (or `y^2` near 0: that made multi_light take 377 LM steps instead of 16). Its kink
+    at 0 slows LM only along an undetermined direction (emission against ambient from one
+    image), where the fit then reports the step limit rather than a wrong answer.
     """
     # The clip only guards trial steps: exp of a huge log-shininess overflows to inf, and
     # inf * log(1) = NaN at a mirror-aligned pixel. e^25 = 7e10 is far past any real lobe.
     return {
-        k: jnp.exp(jnp.clip(v, -25.0, 25.0)) if k == "shininess" else v * v
+        k: jnp.exp(jnp.clip(v, -25.0, 25.0)) if k == "shininess" else jnp.abs(v)
         for k, v in y.items()
     }
 

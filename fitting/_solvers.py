@@ -11,7 +11,7 @@ SOLVERS = ("lm", "gauss_newton", "dogleg", "bfgs", "lbfgs", "ncg", "adam", "varp
 # gradient of 0.5 |r|^2 and need many more, cheaper, steps.
 DEFAULT_MAX_STEPS = {
     "lm": 256, "gauss_newton": 256, "dogleg": 256, "varpro": 256,
-    "bfgs": 2000, "lbfgs": 2000, "ncg": 5000, "adam": 3000,
+    "bfgs": 2000, "lbfgs": 2000, "ncg": 20000, "adam": 3000,
 }
 
 

@@ -174,11 +174,12 @@ def test_poor_starting_shininess_still_converges(size, factor):
 
 
 def test_stuck_shininess_is_flagged_given_the_noise_level():
-    """The stuck 32x32 fit above is reported as not converged once the noise level is known:
-    its residual is far above a stated noise_sigma of 1e-4."""
+    """Without the multi-start the 32x32 fit from 100x too high a shininess gets stuck; it
+    is then reported as not converged once the noise level is known: its residual is far
+    above a stated noise_sigma of 1e-4."""
     _, exact, _, _ = problem("default", SIZE)
     data = json.loads((dataset("default", SIZE) / "scene.json").read_text())
     data["materials"] = {name: dict(NEUTRAL, shininess=m["shininess"] * 100.0)
                          for name, m in data["materials"].items()}
-    result = fitting.fit(dl.parse_scene(data), exact, noise_sigma=1e-4)
+    result = fitting.fit(dl.parse_scene(data), exact, noise_sigma=1e-4, multistart=False)
     assert not result.converged and "far above the noise level" in result.reason
