@@ -175,7 +175,7 @@ def _bench_solver(name, scene, problem, y0, truth_values, runs):
         static = _static(problem, problem.fixed.shininess.shape[0])
         errors = []
         for y in recorder.iterates:
-            colors, _ = project(jnp.asarray(y["shininess"]), problem, static)
+            colors, _, _ = project(jnp.asarray(y["shininess"]), problem, static)
             theta = natural({"shininess": jnp.asarray(y["shininess"])})
             for field, indices in problem.free.materials:
                 if field != "shininess":
