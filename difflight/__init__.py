@@ -46,6 +46,13 @@ from ._phong import (
     shade_samples as shade_samples,
     stage as stage,
 )
+from ._raster import (
+    RasterObject as RasterObject,
+    load_mesh as load_mesh,
+    primitive_mesh as primitive_mesh,
+    rasterize as rasterize,
+    transform_mesh as transform_mesh,
+)
 from ._safe import safe_normalize as safe_normalize
 from ._scene import (
     Scene as Scene,
