@@ -67,7 +67,10 @@ def _light_terms(normal, view, position, light: AbstractLight, specular_model: s
     n_dot_l = _dot(normal, to_light)
     lit = n_dot_l > 0
     if specular_model == "blinn":
-        lobe_axis = safe_normalize(to_light + view)
+        # The sum of two unit vectors shorter than their rounding (the view exactly opposite the
+        # light) has no direction; counting it as zero also bounds the Jacobian by 1 / eps,
+        # where the default floor (1 / tiny) overflows in the chain rule.
+        lobe_axis = safe_normalize(to_light + view, min_length=float(jnp.finfo(view.dtype).eps))
         cos = _dot(normal, lobe_axis)
         # 1 - cos computed as |n - h|^2 / 2: accurate near the highlight, where the naive
         # 1 - n.h loses all digits in float32 (error ~ s * 6e-8 relative).

@@ -13,11 +13,11 @@ def _tiny(x: Array) -> float:
     return float(jnp.finfo(x.dtype).tiny)
 
 
-def _scaled(v: Array):
+def _scaled(v: Array, min_length: float | None = None):
     # Dividing by the largest component first keeps |v|^2 from overflowing (|v| > 1e154 in
     # float64, 1.8e19 in float32) or underflowing, and the derivative 1/|v| finite.
     scale = jnp.max(jnp.abs(v), axis=-1, keepdims=True)
-    ok = scale > _tiny(v)
+    ok = scale > (_tiny(v) if min_length is None else min_length)
     unit_ish = v / jnp.where(ok, scale, 1.0)
     n2 = jnp.where(ok, jnp.sum(unit_ish * unit_ish, axis=-1, keepdims=True), 1.0)
     return scale, ok, n2, unit_ish
@@ -29,13 +29,16 @@ def safe_norm(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B"]:
     return jnp.where(ok, scale * jnp.sqrt(n2), 0.0)[..., 0]
 
 
-def safe_normalize(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B 3"]:
+def safe_normalize(
+    v: Float[ArrayLike, "*B 3"], min_length: float | None = None
+) -> Float[Array, "*B 3"]:
     """`v / |v|` over the last axis; exactly 0, with a finite Jacobian, for a zero vector.
 
-    Vectors whose largest component is below the dtype's smallest normal count as zero: their
-    direction is not representable anyway. Huge vectors normalise without overflow.
+    Vectors whose largest component is at most `min_length` (by default the dtype's smallest
+    normal: their direction is not representable anyway) count as zero. The Jacobian is bounded
+    by `1 / min_length`. Huge vectors normalise without overflow.
     """
-    _, ok, n2, unit_ish = _scaled(jnp.asarray(v))
+    _, ok, n2, unit_ish = _scaled(jnp.asarray(v), min_length)
     return jnp.where(ok, unit_ish / jnp.sqrt(n2), 0.0)
 
 

@@ -14,3 +14,28 @@ def float32():
     """Run a test body with x64 off (arrays made inside are float32)."""
     with jax.enable_x64(False):
         yield
+
+
+@pytest.fixture
+def report_line(request):
+    """`report_line(text)` shows `text` in the run's summary (property case counts, statistics).
+
+    Lines travel as the test report's `user_properties`, so they survive pytest-xdist workers,
+    whose own stdout is not shown.
+    """
+    return lambda text: request.node.user_properties.append(("report", text))
+
+
+def pytest_terminal_summary(terminalreporter):
+    lines = [
+        value
+        for reports in terminalreporter.stats.values()
+        for report in reports
+        if getattr(report, "when", None) == "call"
+        for key, value in getattr(report, "user_properties", ())
+        if key == "report"
+    ]
+    if lines:
+        terminalreporter.section("case counts and statistics")
+        for line in sorted(lines):
+            terminalreporter.write_line(line)

@@ -140,11 +140,10 @@ def _check(data, folder) -> str:
     return "parsed"
 
 
-def _report(capsys, name, outcomes, expected):
+def _report(report_line, name, outcomes, expected):
     count = sum(outcomes.values())
-    with capsys.disabled():
-        print(f"\n[fuzz] {name}: {count} cases ({outcomes['parsed']} parsed, "
-              f"{outcomes['rejected']} rejected with InputError)")
+    report_line(f"[fuzz] {name}: {count} cases ({outcomes['parsed']} parsed, "
+                f"{outcomes['rejected']} rejected with InputError)")
     assert count >= expected, f"{name}: only {count} of {expected} cases ran"
 
 
@@ -163,7 +162,7 @@ JSON = st.recursive(
 ARBITRARY_CASES = 400
 
 
-def test_arbitrary_json_never_crashes(capsys, folder):
+def test_arbitrary_json_never_crashes(report_line, folder):
     """Any JSON value (scene-like dictionaries included) parses or raises a one-line
     `InputError` naming the file."""
     outcomes = {"parsed": 0, "rejected": 0}
@@ -175,7 +174,7 @@ def test_arbitrary_json_never_crashes(capsys, folder):
         outcomes[_check(data, folder)] += 1
 
     prop()
-    _report(capsys, "arbitrary JSON", outcomes, ARBITRARY_CASES)
+    _report(report_line, "arbitrary JSON", outcomes, ARBITRARY_CASES)
 
 
 def _paths(value, prefix=()):
@@ -276,7 +275,7 @@ def test_valid_scene_is_still_valid(folder):
     assert _check(json.loads(json.dumps(_valid_scene())), folder) == "parsed"
 
 
-def test_mutated_scenes_never_crash(capsys, folder):
+def test_mutated_scenes_never_crash(report_line, folder):
     """Mutations of a valid scene (deleted, replaced, renamed fields) parse or raise a one-line
     `InputError` naming the file."""
     outcomes = {"parsed": 0, "rejected": 0}
@@ -288,4 +287,4 @@ def test_mutated_scenes_never_crash(capsys, folder):
         outcomes[_check(data, folder)] += 1
 
     prop()
-    _report(capsys, "mutated scenes", outcomes, MUTATION_CASES)
+    _report(report_line, "mutated scenes", outcomes, MUTATION_CASES)

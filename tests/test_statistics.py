@@ -70,7 +70,7 @@ def _band(per_draw: np.ndarray, p: float | None = None, values_per_draw: int = 1
     return 3.0 * max(cluster, binomial)
 
 
-def test_estimates_unbiased_and_standard_errors_calibrated(capsys):
+def test_estimates_unbiased_and_standard_errors_calibrated(report_line):
     """Over DRAWS noise draws: 68% / 95% of estimates within 1 / 2 reported standard errors,
     mean z 0 per parameter, mean z^2 1 (bands in the module docstring)."""
     with jax.enable_x64(True):
@@ -83,12 +83,11 @@ def test_estimates_unbiased_and_standard_errors_calibrated(capsys):
     mean_sq = (z**2).mean(axis=1)
     band_sq = _band(mean_sq)
     bias = z.mean(axis=0) * np.sqrt(draws)
-    with capsys.disabled():
-        print(f"\n[statistics] {draws} draws x {params} parameters: "
-              f"within 1 SE {within1.mean():.3f} (expect {ONE_SE:.3f} +- {band1:.3f}), "
-              f"within 2 SE {within2.mean():.3f} (expect {TWO_SE:.3f} +- {band2:.3f}), "
-              f"mean z^2 {mean_sq.mean():.3f} (1 +- {band_sq:.3f}), "
-              f"max |bias| {np.abs(bias).max():.2f} sigma/sqrt(n) (<= 3.5)")
+    report_line(f"[statistics] {draws} draws x {params} parameters: "
+                f"within 1 SE {within1.mean():.3f} (expect {ONE_SE:.3f} +- {band1:.3f}), "
+                f"within 2 SE {within2.mean():.3f} (expect {TWO_SE:.3f} +- {band2:.3f}), "
+                f"mean z^2 {mean_sq.mean():.3f} (1 +- {band_sq:.3f}), "
+                f"max |bias| {np.abs(bias).max():.2f} sigma/sqrt(n) (<= 3.5)")
     assert abs(within1.mean() - ONE_SE) <= band1
     assert abs(within2.mean() - TWO_SE) <= band2
     assert abs(mean_sq.mean() - 1.0) <= band_sq

@@ -1,7 +1,7 @@
 """Property-based stress tests of shading, gradients and Jacobians (hypothesis).
 
 Each property runs a fixed number of hypothesis examples and prints `[stress] NAME: K cases`
-(through `capsys.disabled()`, so it shows under `pytest -q` too); the test also asserts that
+(through the `report_line` fixture, into the run's summary); the test also asserts that
 all K cases ran. Inputs are adversarial on purpose: shininess 0 to 1e5, normals exactly
 perpendicular to the light, `n.h` and `r.v` exactly 0, the mirror direction, a light exactly at
 the shaded point, zero-length and denormal normals, view vectors and light directions, degenerate
@@ -17,6 +17,7 @@ Bugs found by these properties are pinned at the end as regression tests with co
 
 import functools
 import math
+import os
 
 import equinox as eqx
 import jax
@@ -42,6 +43,8 @@ COMBOS = [
     ("float32", "blinn", False),
     ("float32", "phong", True),
 ]
+# `DIFFLIGHT_STRESS_FACTOR=20 pytest tests/test_stress.py` runs 20x the examples (a bug hunt).
+STRESS_FACTOR = float(os.environ.get("DIFFLIGHT_STRESS_FACTOR", "1"))
 SHININESS = [0.0, 5e-324, 1e-300, 1e-8, 0.5, 1.0, 128.0, 1e4, 1e5]
 
 
@@ -54,9 +57,8 @@ def _settings(n: int, **kwargs):
     )
 
 
-def _report(capsys, name: str, count: int, expected: int) -> None:
-    with capsys.disabled():
-        print(f"\n[stress] {name}: {count} cases")
+def _report(report_line, name: str, count: int, expected: int) -> None:
+    report_line(f"[stress] {name}: {count} cases")
     assert count >= expected, f"{name}: only {count} of {expected} cases ran"
 
 
@@ -267,14 +269,11 @@ def _build(case, dtype, model_switches, *, scale=1.0):
 
 # ------------------------------------------------------------------ properties
 
-ADVERSARIAL_CASES = 150
+ADVERSARIAL_CASES = round(150 * STRESS_FACTOR)
 
 
-# In the full suite (not alone) one randomly drawn adversarial case failed once in the session
-# that added this; its inputs were not captured. Non-strict until it is reproduced and fixed.
-@pytest.mark.xfail(strict=False, reason="an intermittent adversarial case, not yet reproduced")
 @pytest.mark.parametrize("dtype,specular_model,two_sided", COMBOS)
-def test_adversarial_samples_are_finite(capsys, dtype, specular_model, two_sided):
+def test_adversarial_samples_are_finite(report_line, dtype, specular_model, two_sided):
     """Colour, forward Jacobian and reverse gradient w.r.t. every geometry, material and light
     input are finite on adversarial samples (exact perpendiculars, n.h = 0, mirror, light at
     the point, zero/denormal vectors, shininess 0 to 1e5, GL's 0^0 = 1)."""
@@ -290,15 +289,15 @@ def test_adversarial_samples_are_finite(capsys, dtype, specular_model, two_sided
             _check_finite(*jax.device_get(_evaluate(*built)), dtype)
 
     prop()
-    _report(capsys, f"adversarial finite {dtype}/{specular_model}/two_sided={two_sided}",
+    _report(report_line, f"adversarial finite {dtype}/{specular_model}/two_sided={two_sided}",
             count, ADVERSARIAL_CASES)
 
 
-SCALE_CASES = 60
+SCALE_CASES = round(60 * STRESS_FACTOR)
 
 
 @pytest.mark.parametrize("dtype,octaves", [("float64", 320), ("float32", 36)])
-def test_scene_scale_changes_nothing(capsys, dtype, octaves):
+def test_scene_scale_changes_nothing(report_line, dtype, octaves):
     """Scaling every position by `2^k` (and `k1` by `2^-k`, `k2` by `2^-2k`) leaves the image
     unchanged, with finite Jacobians: |k| <= 320 (1e+-96) in float64 and <= 36 (1e+-11) in
     float32. Beyond, two known bugs: squared distances overflow
@@ -328,14 +327,14 @@ def test_scene_scale_changes_nothing(capsys, dtype, octaves):
                                    atol=atol * max(1.0, np.abs(reference).max()))
 
     prop()
-    _report(capsys, f"scale invariance {dtype} (2^+-{octaves})", count, SCALE_CASES)
+    _report(report_line, f"scale invariance {dtype} (2^+-{octaves})", count, SCALE_CASES)
 
 
-HIGHLIGHT_CASES = 80
+HIGHLIGHT_CASES = round(80 * STRESS_FACTOR)
 
 
 @pytest.mark.parametrize("specular_model", ["blinn", "phong"])
-def test_float32_matches_float64_at_high_shininess(capsys, specular_model):
+def test_float32_matches_float64_at_high_shininess(report_line, specular_model):
     """On lit samples near the highlight with shininess up to 1e5, float32 and float64 agree
     once both see the same (float32-rounded) inputs. Stated tolerance, per channel:
     `|c32 - c64| <= 1e-6 + (1e-5 + 4 sqrt(14 s) eps32) |c64|`: rounding the unit vectors moves
@@ -381,10 +380,11 @@ def test_float32_matches_float64_at_high_shininess(capsys, specular_model):
         assert np.all(err <= tol), (s, float((err / np.maximum(tol, 1e-300)).max()))
 
     prop()
-    _report(capsys, f"float32 vs float64 at s <= 1e5 ({specular_model})", count, HIGHLIGHT_CASES)
+    _report(report_line, f"float32 vs float64 at s <= 1e5 ({specular_model})", count,
+            HIGHLIGHT_CASES)
 
 
-RANDOM_SCENE_CASES = 25
+RANDOM_SCENE_CASES = round(25 * STRESS_FACTOR)
 SCENE_SIZE = (12, 12)
 
 
@@ -421,7 +421,7 @@ def _scene_inputs(scene):
                 global_ambient=np.asarray(view.model.global_ambient, np.float64)), g.mask.ravel()
 
 
-def test_random_scenes_float32_matches_float64(capsys):
+def test_random_scenes_float32_matches_float64(report_line):
     """On data_synth's random scenes (12x12, shininess 5 to 2000, all light types) every pixel
     is finite with finite Jacobians in both dtypes, and float32 agrees with float64 to
     `2e-5 |c64| + 1e-6` on covered pixels: about 7x the worst error measured over 60 scenes
@@ -450,10 +450,10 @@ def test_random_scenes_float32_matches_float64(capsys):
         assert np.all(err <= tol), (seed, float(err.max()))
 
     prop()
-    _report(capsys, "random scenes float32 vs float64", count, RANDOM_SCENE_CASES)
+    _report(report_line, "random scenes float32 vs float64", count, RANDOM_SCENE_CASES)
 
 
-MESH_CASES = 60
+MESH_CASES = round(60 * STRESS_FACTOR)
 
 
 @st.composite
@@ -472,7 +472,7 @@ def _mesh(draw):
 
 
 @pytest.mark.parametrize("weighting", ["area", "unweighted", "angle"])
-def test_degenerate_faces_normals_are_finite(capsys, weighting):
+def test_degenerate_faces_normals_are_finite(report_line, weighting):
     """Face and vertex normals of meshes with zero-area faces, at scales 1e-40 to 1e40, are
     finite, unit or zero; their forward and reverse Jacobians are finite (except the angle
     weighting's, a known bug: see `test_angle_weighted_jacobian_at_coincident_vertices`)."""
@@ -499,13 +499,13 @@ def test_degenerate_faces_normals_are_finite(capsys, weighting):
             assert np.all(np.isfinite(np.asarray(rev(v, f))))
 
     prop()
-    _report(capsys, f"degenerate-face normals ({weighting})", count, MESH_CASES)
+    _report(report_line, f"degenerate-face normals ({weighting})", count, MESH_CASES)
 
 
-RASTER_CASES = 40
+RASTER_CASES = round(40 * STRESS_FACTOR)
 
 
-def test_rasterized_degenerate_meshes_shade_finite(capsys):
+def test_rasterized_degenerate_meshes_shade_finite(report_line):
     """A 4x4 view of a mesh with zero-area faces (repeated and collinear corners) and random
     triangles in front of the camera: the G-buffer holds no NaN or inf, and shading every
     pixel (covered or not), with its Jacobians, is finite."""
@@ -545,7 +545,7 @@ def test_rasterized_degenerate_meshes_shade_finite(capsys):
                           "float64")
 
     prop()
-    _report(capsys, "rasterized degenerate meshes", count, RASTER_CASES)
+    _report(report_line, "rasterized degenerate meshes", count, RASTER_CASES)
 
 
 # ------------------------------------------------------------------ signed zeros, exactly
@@ -655,3 +655,28 @@ def test_angle_weighted_jacobian_at_coincident_vertices():
     fn = lambda x: dl.vertex_normals(x, f, weighting="angle")
     assert np.all(np.isfinite(np.asarray(jax.jit(jax.jacfwd(fn))(v))))
     assert np.all(np.isfinite(np.asarray(jax.jit(jax.jacrev(fn))(v))))
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_view_opposite_light_has_finite_jacobian(dtype):
+    """Found by `test_scene_scale_changes_nothing` in CI: a lit sample whose view vector is the
+    light direction reversed up to a denormal component. `l + v` then has length ~1e-307 and
+    the half vector's Jacobian (~1 / |l + v|) overflowed to inf in the chain rule. Such a sum
+    now counts as zero (no highlight), with a Jacobian bounded by 1 / eps."""
+    tiny = _denormals(dtype)
+    with jax.enable_x64(dtype == "float64"):
+        f = lambda x: jnp.asarray(np.asarray(x, np.float64).astype(dtype))
+
+        def shade(view, direction, shininess):
+            normal = f([[-0.19481540668471498, -1.0, 0.9946681190752602]])
+            samples = dl.Samples(f([[0.75, -1.375, -0.125]]), normal, view,
+                                 jnp.array([True]), jnp.array([0]), jnp.array([0]))
+            light = dl.DirectionalLight(direction=direction, diffuse=f([0, 0, 0]),
+                                        specular=f([0, 0, 0]))
+            material = dl.Material(specular=f([0.0, 0.0, 0.0]), shininess=shininess)
+            return dl.shade_samples(samples, material, (light,), dl.LightingModel())
+
+        args = (f([[0.090517285442639039, tiny[1], tiny[2]]]), f([1.0, 0.0, 0.0]), f(0.0))
+        for derivative in (jax.jacfwd, jax.jacrev):
+            jacobian = jax.jit(derivative(shade, argnums=(0, 1, 2)))(*args)
+            assert _all_finite(jacobian), _nonfinite(jacobian)
