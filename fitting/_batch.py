@@ -11,6 +11,7 @@ sharded over all devices with `jax.sharding` (a `Mesh` with `Auto` axes: the def
 """
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -28,6 +29,7 @@ from ._fit import FitResult, _default_tolerance, finish
 from ._problem import (
     DEFAULT_FREE,
     FreeSet,
+    Plan,
     Problem,
     ViewData,
     build_problem,
@@ -47,7 +49,7 @@ def _pad_rows(x, rows: int):
     return jnp.pad(x, pad)
 
 
-def _pad_view(view: ViewData, pixels: int, lights: int) -> ViewData:
+def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan) -> ViewData:
     n, k = view.blend.shape
     terms = view.terms
     pad_l = lambda x: jnp.pad(x, [(0, 0), (0, lights - x.shape[1])])
@@ -67,12 +69,15 @@ def _pad_view(view: ViewData, pixels: int, lights: int) -> ViewData:
         light_colors=tuple(_pad_rows(c, lights) for c in view.light_colors),
         global_ambient=view.global_ambient,
         light_in=tuple(_pad_rows(x, pixels * k) for x in view.light_in),
+        specular_in=_pad_rows(view.specular_in, pixels * k),
+        constant=_pad_rows(view.constant, pixels * k),
+        plan=plan,  # vmap needs one static plan: the bucket's union
         segments=(),
     )
 
 
-def _pad_problem(problem: Problem, pixels, lights, materials: int, free_fields) -> Problem:
-    views = tuple(_pad_view(v, p, l) for v, p, l in zip(problem.views, pixels, lights))
+def _pad_problem(problem: Problem, pixels, lights, plans, materials: int, free_fields) -> Problem:
+    views = tuple(_pad_view(*args) for args in zip(problem.views, pixels, lights, plans))
     extra = materials - problem.fixed.shininess.shape[0]
     fixed = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, 0)]),
                          problem.fixed)
@@ -163,8 +168,10 @@ def fit_many(
         for (_, pixels), members in groups.items():
             lights = [max(problems[i].views[v].terms.factor.shape[1] for i in members)
                       for v in range(len(pixels))]
+            plans = [functools.reduce(Plan.union, [problems[i].views[v].plan for i in members])
+                     for v in range(len(pixels))]
             materials = max(problems[i].fixed.shininess.shape[0] for i in members)
-            padded = [_pad_problem(problems[i], pixels, lights, materials, free)
+            padded = [_pad_problem(problems[i], pixels, lights, plans, materials, free)
                       for i in members]
             # The fits are independent: each device solves an equal slice of the batch with no
             # communication, all slices dispatched before any is awaited so the devices run

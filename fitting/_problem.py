@@ -7,7 +7,7 @@ multiply-adds per pixel and one `exp` per pixel-light.
 """
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -19,14 +19,50 @@ import difflight as dl
 
 
 MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
+_COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
+# The static skips of `build_problem` (see `Plan`): lights without a specular colour leave the
+# lobe; a specular term fixed at zero (or without a specular light) is dropped; a fixed
+# shininess stages the lobe; fixed colour fields fold into one staged constant.
+SKIPS = ("specular_lights", "zero_specular", "fixed_lobe", "fixed_fields")
 LIGHT_FIELDS = ("ambient", "diffuse", "specular")
 DEFAULT_FREE = ("ambient", "diffuse", "specular", "shininess")
 # Below this, 1 - x is not representable in float32: LDR values this close to 1 are clipped.
 _CLIP_MARGIN = 1e-6
 
 
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one residual evaluation computes, decided statically by `build_problem` from the
+    scene and the free set (each skip's gain: `difflight bench`, "skips" table).
+
+    - `fields`: the material colour fields multiplied in per iteration: the free ones, and
+      `specular` (free or not) while its lobe moves with a free shininess.
+    - `lobe`: the specular lobe (one `exp` per pixel and specular light) is evaluated per
+      iteration; without a free shininess its light is staged (`ViewData.specular_in`).
+    - `constant`: the staged light of the fixed fields (`ViewData.constant`) is not all zero.
+    - `general`: light colours are free, so nothing is folded: the full `combine` runs.
+
+    Lights without a specular colour are dropped from the specular terms, and a specular colour
+    fixed at zero (or no specular light) drops the specular term altogether.
+    """
+
+    fields: tuple[str, ...]
+    lobe: bool
+    constant: bool
+    general: bool = False
+
+    def union(self, other: "Plan") -> "Plan":
+        """The plan that computes everything either does (for a batch of problems)."""
+        return Plan(
+            tuple(f for f in MATERIAL_FIELDS if f in self.fields or f in other.fields),
+            self.lobe or other.lobe, self.constant or other.constant,
+            self.general or other.general,
+        )
+
+
 class ViewData(eqx.Module):
-    """One view's staged data: `N` covered pixels, `K` samples per pixel, `L` lights."""
+    """One view's staged data: `N` covered pixels, `K` samples per pixel, `L` lights (only the
+    specular ones when the light colours are fixed)."""
 
     terms: dl.LightTerms
     blend: Float[Array, "N K"]
@@ -35,6 +71,9 @@ class ViewData(eqx.Module):
     light_colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]]
     global_ambient: Float[Array, "3"]
     light_in: tuple[Float[Array, "NK 3"], Float[Array, "NK 3"]]  # staged `incoming_light`
+    specular_in: Float[Array, "NK 3"]  # staged `incoming_specular` (fixed shininess), or 0
+    constant: Float[Array, "NK 3"]  # the light of the fixed colour fields (see `Plan`)
+    plan: Plan = eqx.field(static=True)
     # Pixels are sorted by material: `(material, start, stop)` slices of the pixel axis.
     segments: tuple[tuple[int, int, int], ...] = eqx.field(static=True)
 
@@ -66,7 +105,11 @@ class FreeSet:
 
 
 class Problem(eqx.Module):
-    """Everything the residual needs: staged views, fixed values and the free set."""
+    """Everything the residual needs: staged views, fixed values and the free set.
+
+    The light of the fixed fields is folded into the views when they are built (`Plan`), so a
+    `fixed` swapped in later (a new start) may differ from the built one in free entries only.
+    """
 
     views: tuple[ViewData, ...]
     fixed: dl.Material
@@ -184,16 +227,32 @@ def assemble(problem: Problem, theta: dict) -> tuple[dl.Material, tuple]:
     return materials, tuple(tuple(c) for c in colors)
 
 
-def render_view(
-    view: ViewData, materials: dl.Material, colors, *, colors_free: bool
-) -> Float[Array, "N 3"]:
-    """The covered pixels' linear colours from staged terms."""
-    light_in = None if colors_free else view.light_in
-    primary, secondary = dl.combine(
-        view.terms, materials, colors, view.global_ambient, light_in=light_in
-    )
+def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, "N 3"]:
+    """The covered pixels' linear colours from staged terms, computing what `view.plan` says."""
+    plan, terms = view.plan, view.terms
+    if plan.general:
+        primary, secondary = dl.combine(terms, materials, colors, view.global_ambient)
+        color = primary + secondary
+    else:
+        m = terms.material
+        ambient_in, diffuse_in = view.light_in
+        color = view.constant if plan.constant else jnp.zeros_like(view.constant)
+        for field in plan.fields:
+            value = getattr(materials, field)[m]
+            if field == "emission":
+                color = color + value
+            elif field == "ambient":
+                color = color + value * ambient_in
+            elif field == "diffuse":
+                color = color + value * diffuse_in
+            elif field == "specular":
+                light = (
+                    dl.incoming_specular(terms, materials.shininess[m], colors[2])
+                    if plan.lobe else view.specular_in
+                )
+                color = color + value * light
     n, k = view.blend.shape
-    return jnp.sum((primary + secondary).reshape(n, k, 3) * view.blend[:, :, None], axis=1)
+    return jnp.sum(color.reshape(n, k, 3) * view.blend[:, :, None], axis=1)
 
 
 def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
@@ -202,8 +261,7 @@ def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
     return jnp.concatenate(
         [
             (
-                (render_view(view, materials, c, colors_free=bool(problem.free.lights))
-                 - view.target) * view.sqrt_weight
+                (render_view(view, materials, c) - view.target) * view.sqrt_weight
             ).reshape(-1)
             for view, c in zip(problem.views, colors)
         ]
@@ -244,6 +302,46 @@ def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
     return np.asarray(pixels, np.float64), usable, name
 
 
+def _plan_view(terms, colors, ambient, fixed, free: FreeSet, skips, **data) -> ViewData:
+    """Decide a view's `Plan` and stage what it folds (see `Plan`)."""
+    light_in = dl.incoming_light(terms, colors, ambient)
+    zeros = jnp.zeros_like(light_in[0])
+    if free.lights:  # light colours move: nothing can be folded
+        plan = Plan(tuple(f for f, _ in free.materials if f != "shininess"), True, False, True)
+        return ViewData(terms=terms, light_colors=colors, global_ambient=ambient,
+                        light_in=light_in, specular_in=zeros, constant=zeros, plan=plan, **data)
+    free_fields = {f for f, _ in free.materials}
+    if "specular_lights" in skips:
+        # Lights with no specular colour add no highlight: drop their columns.
+        keep = np.flatnonzero(np.any(np.asarray(colors[2]) != 0, axis=1))
+        terms = jax.tree.map(lambda x: x if x.ndim == 1 else x[:, keep], terms)
+        colors = tuple(c[keep] for c in colors)
+    has_specular = "zero_specular" not in skips or (
+        colors[2].shape[0] > 0
+        and ("specular" in free_fields or bool(np.any(np.asarray(fixed.specular) != 0)))
+    )
+    lobe = has_specular and ("shininess" in free_fields or "fixed_lobe" not in skips)
+    m = terms.material
+    specular_in = (
+        dl.incoming_specular(terms, fixed.shininess[m], colors[2])
+        if has_specular and not lobe else zeros
+    )
+    lights = {"emission": jnp.ones_like(zeros), "ambient": light_in[0], "diffuse": light_in[1],
+              "specular": specular_in}
+    present = [f for f in _COLOR_FIELDS if f != "specular" or has_specular]
+    if "fixed_fields" in skips:
+        fields = tuple(f for f in present if f in free_fields or (f == "specular" and lobe))
+    else:
+        fields = tuple(present)
+    constant = zeros
+    for field in present:
+        if field not in fields:
+            constant = constant + getattr(fixed, field)[m] * lights[field]
+    plan = Plan(fields, lobe, bool(np.any(np.asarray(constant) != 0)))
+    return ViewData(terms=terms, light_colors=colors, global_ambient=ambient, light_in=light_in,
+                    specular_in=specular_in, constant=constant, plan=plan, **data)
+
+
 def build_problem(
     scene: dl.Scene,
     targets: Sequence,
@@ -254,6 +352,7 @@ def build_problem(
     weights: Sequence | None = None,
     clip_level: float | None = None,
     gbuffers: Sequence[dl.GBuffer] | None = None,
+    skips: Collection[str] = SKIPS,
 ) -> Problem:
     """Stage a scene's views against their targets (in the current default float dtype).
 
@@ -270,7 +369,12 @@ def build_problem(
     - `clip_level`: keyword only; leave out target values at or above it (for clipped float
       targets; LDR files use 1 automatically).
     - `gbuffers`: keyword only; precomputed `scene.gbuffers()` to reuse.
+    - `skips`: keyword only; the static skips to apply (all by default; see `Plan` and
+      `SKIPS`). Fewer skips give the same residual with more work: for checks and the benchmark.
     """
+    unknown = set(skips) - set(SKIPS)
+    if unknown:
+        raise ValueError(f"build_problem(skips=...): unknown {sorted(unknown)} (see SKIPS)")
     if len(targets) != len(scene.views):
         raise dl.InputError(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
@@ -285,6 +389,17 @@ def build_problem(
             for m in np.unique(g.back_material[g.mask & ~g.front_facing])
         }
     )
+    free_set = resolve_free(
+        free,
+        scene.material_names,
+        free_lights=free_lights,
+        light_counts=[len(v.lights) for v in scene.views],
+        used=used,
+    )
+    if not free_set.materials and not free_set.lights:
+        raise dl.InputError("free: nothing to fit (no free parameter of a material in view)")
+    fixed = scene.materials if init is None else init
+    fixed = jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(1.0).dtype), fixed)
     views = []
     for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
         pixels, usable, name = _target_array(target, i, view.camera, clip_level)
@@ -327,30 +442,14 @@ def build_problem(
         bounds = np.flatnonzero(np.diff(sorted_material)) + 1
         starts = np.concatenate([[0], bounds])
         stops = np.concatenate([bounds, [sorted_material.size]])
-        views.append(
-            ViewData(
-                terms=terms,
-                blend=frags.weights[order],
-                target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order]),
-                sqrt_weight=jnp.asarray(sqrt_weight[order]),
-                light_colors=colors,
-                global_ambient=ambient,
-                light_in=dl.incoming_light(terms, colors, ambient),
-                segments=tuple(
-                    (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
-                ),
-            )
+        segments = tuple(
+            (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
         )
-    fixed = scene.materials if init is None else init
-    dtype = views[0].terms.factor.dtype
-    fixed = jax.tree.map(lambda x: jnp.asarray(x, dtype), fixed)
-    free_set = resolve_free(
-        free,
-        scene.material_names,
-        free_lights=free_lights,
-        light_counts=[len(v.lights) for v in scene.views],
-        used=used,
-    )
-    if not free_set.materials and not free_set.lights:
-        raise dl.InputError("free: nothing to fit (no free parameter of a material in view)")
+        views.append(_plan_view(
+            terms, colors, ambient, fixed, free_set, skips,
+            blend=frags.weights[order],
+            target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order]),
+            sqrt_weight=jnp.asarray(sqrt_weight[order]),
+            segments=segments,
+        ))
     return Problem(tuple(views), fixed, free_set)
