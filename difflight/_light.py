@@ -70,11 +70,6 @@ class AbstractLight(eqx.Module):
         and GL's `attenuation * spot` factor, which scales all three terms of the light.
         """
 
-    @property
-    @abc.abstractmethod
-    def is_attenuated(self) -> bool:
-        """False when the factor is identically 1 (statically known: no attenuation, no cone)."""
-
 
 class DirectionalLight(AbstractLight):
     """A light at infinity. `direction` is the direction the light travels (need not be unit)."""
@@ -93,13 +88,11 @@ class DirectionalLight(AbstractLight):
         n = points.shape[0]
         return jnp.broadcast_to(to_light[None, :], (n, 3)), jnp.ones((n,), points.dtype)
 
-    @property
-    def is_attenuated(self) -> bool:
-        return False
-
 
 def _positional(position, attenuation, points):
     offset = position[None, :] - points
+    if not _has_attenuation(attenuation):  # GL's default [1, 0, 0]: no distance work
+        return safe_normalize(offset), jnp.ones(points.shape[:1], points.dtype)
     distance = safe_norm(offset)
     k0, k1, k2 = attenuation[0], attenuation[1], attenuation[2]
     # A light exactly at the point (distance 0) with k0 = 0 would divide by zero; the floor keeps
@@ -129,10 +122,6 @@ class PointLight(AbstractLight):
 
     def incidence(self, points):
         return _positional(self.position, self.attenuation, points)
-
-    @property
-    def is_attenuated(self) -> bool:
-        return _has_attenuation(self.attenuation)
 
 
 class SpotLight(AbstractLight):
@@ -167,14 +156,12 @@ class SpotLight(AbstractLight):
 
     def incidence(self, points):
         to_light, factor = _positional(self.position, self.attenuation, points)
+        cutoff = _concrete(self.cutoff_deg)
+        if cutoff is not None and float(cutoff) == 180.0:  # no cone: no spot work
+            return to_light, factor
         cos_angle = -to_light @ safe_normalize(self.direction)
         cos_cutoff = jnp.cos(self.cutoff_deg * (math.pi / 180.0))
         no_cone = self.cutoff_deg >= 180.0
         inside = no_cone | (cos_angle >= cos_cutoff)
         spot = jnp.where(no_cone, 1.0, safe_pow(cos_angle, self.exponent))
         return to_light, factor * jnp.where(inside, spot, 0.0)
-
-    @property
-    def is_attenuated(self) -> bool:
-        cutoff = _concrete(self.cutoff_deg)
-        return _has_attenuation(self.attenuation) or cutoff is None or float(cutoff) != 180.0

@@ -28,7 +28,7 @@ import optimistix as optx
 import difflight as dl
 
 from ._fit import _solve_jit
-from ._problem import build_problem, initial_params, natural, residuals
+from ._problem import DEFAULT_FREE, SKIPS, build_problem, initial_params, natural, residuals
 from ._solvers import DEFAULT_MAX_STEPS, make_solver
 
 
@@ -45,6 +45,20 @@ def _median_ms(fn, runs: int) -> float:
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - start)
     return 1e3 * float(np.median(times))
+
+
+def _paired_ms(fns, rounds: int) -> list[float]:
+    """Median ms of each of `fns`, timed in alternation (round-robin) so that the machine's
+    drifting load falls on all of them alike: for comparisons within one table row."""
+    for fn in fns:
+        jax.block_until_ready(fn())
+    times = [[] for _ in fns]
+    for _ in range(rounds):
+        for fn, t in zip(fns, times):
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            t.append(time.perf_counter() - start)
+    return [1e3 * float(np.median(t)) for t in times]
 
 
 def _truth_vector(problem, truth, names):
@@ -129,11 +143,67 @@ def _bench_one(preset: str, size: int, runs: int, solvers) -> dict:
         full_res = eqx.filter_jit(_full_frame_residual)
         theta0 = natural(y0)
         out["unstaged_residual_ms"] = _median_ms(lambda: full_res(theta0, full), 10)
+        if preset == "default":
+            out["skips"] = _bench_skips(scene, targets, gbuffers=scene.gbuffers())
         for name in solvers:
             out["solvers"][name] = _bench_solver(name, scene, problem, y0, truth_values, runs)
         out["solvers"]["naive adam"] = _bench_naive(full, theta0, problem, truth_values)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
+
+
+def _bench_skips(scene, targets, *, gbuffers) -> list[dict]:
+    """Each static skip on against off, in a variant of the scene where it applies: the
+    residual and Jacobian ms of the staged problem (`build_problem(skips=...)`), and for the
+    attenuation and cone skips the staging ms of the unstaged path."""
+    import dataclasses
+
+    def variant(free, *, init=None, lights=None):
+        s = scene
+        if lights is not None:
+            s = dataclasses.replace(s, views=tuple(
+                dataclasses.replace(v, lights=lights(v.lights)) for v in s.views))
+        return s, dict(free=free, init=init)
+
+    zero_specular = eqx.tree_at(lambda m: m.specular, scene.materials,
+                                jnp.zeros_like(scene.materials.specular))
+    first_matte = lambda ls: (eqx.tree_at(lambda l: l.specular, ls[0], jnp.zeros(3)), *ls[1:])
+    cases = [
+        ("fixed_fields", "emission fixed at 0 (default free set)", variant(DEFAULT_FREE)),
+        ("fixed_fields", "only diffuse and shininess free", variant(("diffuse", "shininess"))),
+        ("fixed_lobe", "shininess fixed", variant(("ambient", "diffuse", "specular"))),
+        ("zero_specular", "specular fixed at 0",
+         variant(("ambient", "diffuse", "shininess"), init=zero_specular)),
+        ("specular_lights", "1 of 3 lights without specular",
+         variant(DEFAULT_FREE, lights=first_matte)),
+    ]
+    rows = []
+    res, jac = jax.jit(residuals), jax.jit(jax.jacfwd(residuals))
+    for skip, label, (s, kwargs) in cases:
+        problems = [
+            build_problem(s, targets, gbuffers=gbuffers, skips=skips, **kwargs)
+            for skips in (SKIPS, tuple(k for k in SKIPS if k != skip))
+        ]
+        starts = [initial_params(p, None) for p in problems]
+        pairs = list(zip(starts, problems))
+        rows.append({
+            "skip": skip, "case": label,
+            "residual_ms": _paired_ms([lambda a=a: res(*a) for a in pairs], 200),
+            "jacobian_ms": _paired_ms([lambda a=a: jac(*a) for a in pairs], 30),
+        })
+    # Attenuation and cone: staging cost of the unstaged path (GL's defaults, concrete lights,
+    # against the same lights forced through the general path by a negligible k2).
+    view, g = scene.views[0], gbuffers[0]
+    samples = dl.fragments(g, view.camera, view.model).samples
+    def with_attenuation(k):
+        return tuple(eqx.tree_at(lambda l: l.attenuation, light, jnp.asarray(k))
+                     if hasattr(light, "attenuation") else light for light in view.lights)
+
+    staged = [jax.jit(lambda x, lights=with_attenuation(k): dl.stage(x, lights, view.model))
+              for k in ([1.0, 0.0, 0.0], [1.0, 0.0, 1e-300])]
+    rows.append({"skip": "attenuation", "case": "point lights with GL's default [1, 0, 0]",
+                 "stage_ms": _paired_ms([lambda f=f: f(samples) for f in staged], 50)})
+    return rows
 
 
 def _full_frame(gbuffer, view, target, problem):
@@ -298,7 +368,26 @@ def render_markdown(results: list[dict]) -> str:
             f"{r['varpro_jacobian_ms']:.2f} | {r['unstaged_residual_ms']:.2f} "
             f"({r['unstaged_residual_ms'] / r['residual_ms']:.1f}×) | {r['peak_rss_mib']:.0f} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines + render_skips(results))
+
+
+def render_skips(results: list[dict]) -> list[str]:
+    """The skip table's lines (empty when no result measured the skips)."""
+    lines = []
+    skips = [(r, row) for r in results for row in r.get("skips", [])]
+    if skips:
+        lines += ["", "| size | skip | applies to | residual ms on / off (gain) | Jacobian ms "
+                  "on / off (gain) |", "|---|---|---|---|---|"]
+        for r, row in skips:
+            if "stage_ms" in row:
+                on, off = row["stage_ms"]
+                cells = f"staging {on:.3f} / {off:.3f} ({off / on:.2f}×) | – "
+            else:
+                (on, off), (jon, joff) = row["residual_ms"], row["jacobian_ms"]
+                cells = f"{on:.3f} / {off:.3f} ({off / on:.2f}×) | {jon:.2f} / {joff:.2f} " \
+                        f"({joff / jon:.2f}×) "
+            lines.append(f"| {r['size']}² | `{row['skip']}` | {row['case']} | {cells}|")
+    return lines
 
 
 def plot(results: list[dict], path: Path) -> None:

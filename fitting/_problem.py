@@ -236,7 +236,7 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
     else:
         m = terms.material
         ambient_in, diffuse_in = view.light_in
-        color = view.constant if plan.constant else jnp.zeros_like(view.constant)
+        color = jnp.zeros_like(view.constant)
         for field in plan.fields:
             value = getattr(materials, field)[m]
             if field == "emission":
@@ -251,6 +251,8 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
                     if plan.lobe else view.specular_in
                 )
                 color = color + value * light
+        if plan.constant:
+            color = color + view.constant
     n, k = view.blend.shape
     return jnp.sum(color.reshape(n, k, 3) * view.blend[:, :, None], axis=1)
 

@@ -974,3 +974,19 @@ def test_jacfwd_equals_jacrev_wrt_material():
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=name)
     assert np.abs(np.asarray(fwd.shininess)).max() > 0  # the highlight is seen
+
+
+@pytest.mark.parametrize("light", [
+    dl.PointLight(position=(0.5, 2.0, 3.0)),
+    dl.SpotLight(position=(0.5, 2.0, 3.0), direction=(0.0, -1.0, -1.0)),
+    dl.SpotLight(position=(0.5, 2.0, 3.0), direction=(0.0, -1.0, -1.0), cutoff_deg=180.0,
+                 attenuation=(1.0, 0.2, 0.0)),
+], ids=["point, no attenuation", "spot, no cone, no attenuation", "spot, no cone"])
+def test_skipped_attenuation_and_cone_equal_the_full_path(light):
+    """A concrete light with GL's default attenuation, or no cone, skips that work when staged
+    eagerly; under `jit` (traced values) the full path runs. Both give the same numbers."""
+    points = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (20, 3)))
+    eager = light.incidence(points)
+    traced = jax.jit(lambda l, p: l.incidence(p))(light, points)
+    for a, b in zip(eager, traced):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=1e-15)
