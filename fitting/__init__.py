@@ -2,7 +2,13 @@
 
 import importlib.metadata
 
-from ._batch import batch_mesh as batch_mesh, bucket as bucket, fit_many as fit_many
+from ._batch import (
+    batch_mesh as batch_mesh,
+    bucket as bucket,
+    fit_many as fit_many,
+    pixel_mesh as pixel_mesh,
+    shard_problem as shard_problem,
+)
 from ._demo import neutral_scene as neutral_scene
 from ._fit import FitResult as FitResult, fit as fit, relative_errors as relative_errors
 from ._problem import (

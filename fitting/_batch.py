@@ -1,13 +1,18 @@
-"""`fit_many`: many independent fits in one compiled, vmapped and sharded solve.
+"""Scale out: many independent fits in one compiled, vmapped solve per device (`fit_many`),
+and one fit's pixels sharded over devices (`shard_problem`, `fit(..., devices=...)`).
 
-Each scene is staged alone (`build_problem`), then padded to a common shape so one compiled
-solver serves them all: pixel counts up to a bucket size (a power of two, so a catalogue
-compiles a handful of times rather than once per scene), lights and materials up to the
-batch's largest. Padded pixels have zero weight, padded lights zero factor, padded materials
-no pixels, so each padded problem has the same minimiser as the original. The batch axis is
-sharded over all devices with `jax.sharding` (a `Mesh` with `Auto` axes: the default
-`Explicit` axes break optimistix's linear solves, LIBRARY_FACTS 5) and solved with
-`jax.vmap`. Each result is then analysed (standard errors, identifiability) on its own.
+`fit_many` stages each scene alone (`build_problem`), then pads it to a common shape so one
+compiled solver serves them all: pixel counts up to a bucket size (a power of two, so a
+catalogue compiles a handful of times rather than once per scene), lights and materials up to
+the batch's largest. Padded pixels have zero weight, padded lights zero colour, padded
+materials no pixels, so each padded problem has the same minimiser as the original. The batch
+is split evenly over the devices of a `jax.sharding.Mesh` (`Auto` axes: the default
+`Explicit` axes break optimistix's linear solves, LIBRARY_FACTS 9); each device runs the
+vmapped solve on its slice, all dispatched before any is awaited (on CPU one after
+another). Each result is then analysed (standard errors, identifiability) on its own.
+
+`shard_problem` instead places every view's pixel rows with `NamedSharding(mesh,
+P("pixels"))` and lets GSPMD partition the one solve: for one object seen in many views.
 """
 
 import dataclasses
@@ -21,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jax.sharding import AxisType
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 import difflight as dl
 
@@ -49,7 +54,8 @@ def _pad_rows(x, rows: int):
     return jnp.pad(x, pad)
 
 
-def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan) -> ViewData:
+def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan, *,
+              keep_segments: bool = False) -> ViewData:
     n, k = view.blend.shape
     terms = view.terms
     pad_l = lambda x: jnp.pad(x, [(0, 0), (0, lights - x.shape[1])])
@@ -72,7 +78,8 @@ def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan) -> ViewData:
         specular_in=_pad_rows(view.specular_in, pixels * k),
         constant=_pad_rows(view.constant, pixels * k),
         plan=plan,  # vmap needs one static plan: the bucket's union
-        segments=(),
+        # vmap needs equal static fields; padding rows at the end leaves the slices valid.
+        segments=view.segments if keep_segments else (),
     )
 
 
@@ -83,6 +90,39 @@ def _pad_problem(problem: Problem, pixels, lights, plans, materials: int, free_f
                          problem.fixed)
     free = FreeSet(tuple((f, tuple(range(materials))) for f in free_fields))
     return Problem(views, fixed, free)
+
+
+def pixel_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-axis (`"pixels"`) mesh over `devices` (default: all), with `Auto` axes."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.make_mesh((len(devices),), ("pixels",), axis_types=(AxisType.Auto,),
+                         devices=devices)
+
+
+def shard_problem(problem: Problem, mesh: jax.sharding.Mesh) -> Problem:
+    """One fit's problem with every view's pixels split evenly over `mesh`'s devices.
+
+    Each view is padded to a multiple of the device count with zero-weight pixels (no
+    residual), its per-pixel and per-sample arrays are placed with
+    `NamedSharding(mesh, P("pixels"))`, everything else is replicated. The solver then runs
+    as one SPMD program (GSPMD partitions it; the reductions of `J^T J` cross devices).
+    """
+    count = mesh.devices.size
+    rows = NamedSharding(mesh, PartitionSpec("pixels"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    views = []
+    for view in problem.views:
+        n, k = view.blend.shape
+        padded = _pad_view(view, -(-n // count) * count, view.terms.factor.shape[1], view.plan,
+                           keep_segments=True)
+        padded = jax.device_put(padded, replicated)
+        views.append(eqx.tree_at(
+            lambda v: (v.terms, v.blend, v.target, v.sqrt_weight, v.light_in, v.specular_in,
+                       v.constant),
+            padded, replace_fn=lambda x: jax.device_put(x, rows),
+        ))
+    fixed = jax.device_put(problem.fixed, replicated)
+    return Problem(tuple(views), fixed, problem.free)
 
 
 def _structure(problem: Problem):
@@ -195,8 +235,15 @@ def fit_many(
                         for y0, stacked in slices]
             compile_total += time.perf_counter() - start
             start = time.perf_counter()
-            outputs = [run(y0, stacked, solver, max_steps)
-                       for run, (y0, stacked) in zip(compiled, slices)]
+            # Forced host devices share the same cores, and XLA's CPU client deadlocked
+            # running two of these solves at once (16 scenes on 2 devices): there, one at a
+            # time; accelerators run all slices concurrently.
+            one_at_a_time = devices[0].platform == "cpu"
+            outputs = []
+            for run, (y0, stacked) in zip(compiled, slices):
+                outputs.append(run(y0, stacked, solver, max_steps))
+                if one_at_a_time:
+                    jax.block_until_ready(outputs[-1])
             outputs = jax.block_until_ready(outputs)
             seconds = time.perf_counter() - start
             run_total += seconds

@@ -267,6 +267,10 @@ def _bench_solver(name, scene, problem, y0, truth_values, runs):
         errors = [_max_error(natural({k: jnp.asarray(v) for k, v in y.items()}), problem,
                              truth_values) for y in recorder.iterates]
     run_ms = _median_ms(run, runs)
+    memory = compiled.compiled.memory_analysis()  # through equinox's wrapper
+    # The compiled fit's own footprint: its inputs (the staged problem), outputs and scratch.
+    xla_mib = (memory.argument_size_in_bytes + memory.output_size_in_bytes
+               + memory.temp_size_in_bytes - memory.alias_size_in_bytes) / 2**20
     result = run()
     steps = max(int(result[2]), 1)
     per_step = run_ms / steps
@@ -276,7 +280,8 @@ def _bench_solver(name, scene, problem, y0, truth_values, runs):
         r = residuals(result[0], problem)
         rmse = float(jnp.sqrt(jnp.mean(r**2)))
     return {
-        "compile_s": compile_s, "run_ms": run_ms, "steps": steps, "final_error": final,
+        "compile_s": compile_s, "run_ms": run_ms, "xla_mib": xla_mib, "steps": steps,
+        "final_error": final,
         "rmse": rmse, "reach_ms": {str(k): v for k, v in _times_to_reach(errors, per_step).items()},
         "curve": [((k + 1) * per_step, e) for k, e in enumerate(errors)],
     }
@@ -343,8 +348,8 @@ def _fmt_ms(x):
 
 def render_markdown(results: list[dict]) -> str:
     lines = ["| preset | size | solver | compile s | run ms (median) | steps | max rel error "
-             "| RMSE | ms to 1e-2 | ms to 1e-4 | ms to 1e-6 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| RMSE | ms to 1e-2 | ms to 1e-4 | ms to 1e-6 | fit MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for name, s in r["solvers"].items():
             reach = s["reach_ms"]
@@ -353,7 +358,8 @@ def render_markdown(results: list[dict]) -> str:
                 f"| {r['preset']} | {r['size']}² | {label} | {s['compile_s']:.2f} | "
                 f"{s['run_ms']:.1f} | {s['steps']} | {s['final_error']:.1e} | "
                 f"{s['rmse']:.1e} | {_fmt_ms(reach['0.01'])} | {_fmt_ms(reach['0.0001'])} | "
-                f"{_fmt_ms(reach['1e-06'])} |"
+                f"{_fmt_ms(reach['1e-06'])} | "
+                f"{'–' if 'xla_mib' not in s else format(s['xla_mib'], '.0f')} |"
             )
     lines += ["", "| preset | size | pixels × lights | params | exp floor ms | staged residual ms "
               "(× floor) | staged Jacobian ms | varpro residual / Jacobian ms | unstaged "
@@ -434,7 +440,8 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
         if done.returncode != 0:
             raise RuntimeError(f"bench {preset} {size}: {done.stderr.strip().splitlines()[-1]}")
         results.append(json.loads(done.stdout.strip().splitlines()[-1]))
-        print(render_markdown(results[-1:]).splitlines()[-1], flush=True)
+        (out / "bench.json").write_text(json.dumps(results, indent=1))  # partial, as it goes
+        print(render_markdown(results[-1:]).split("\n\n")[0], flush=True)
     table = render_markdown(results)
     if not quick:
         print("bench fit_many: 64 random scenes, 1 and 2 devices ...", flush=True)
@@ -475,9 +482,10 @@ def run_many(*, count: int = 64, size: int = 64) -> list[dict]:
     for devices in (1, 2):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
         cmd = [sys.executable, "-m", "fitting._bench", "many", str(count), str(size)]
-        done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
         if done.returncode != 0:
-            raise RuntimeError(f"bench many: {done.stderr.strip().splitlines()[-1]}")
+            raise RuntimeError(f"bench many ({devices} devices): exit {done.returncode}: "
+                               f"{(done.stderr.strip().splitlines() or [''])[-1]}")
         rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
     return rows
 

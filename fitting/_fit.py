@@ -158,6 +158,7 @@ def fit(
     history: bool = False,
     progress: bool = False,
     multistart: bool = True,
+    devices: Sequence | None = None,
 ) -> FitResult:
     """Fit materials (and optionally light colours) of `scene` to its targets.
 
@@ -183,6 +184,8 @@ def fit(
       and a log grid (1 to 16384), judged by the loss with the colours projected in closed form
       (see `fitting._varpro.multistart`). A start 100x off can otherwise leave a lobe on no
       pixel, where a local solver stops. Skipped when light colours are free.
+    - `devices`: keyword only; split every view's pixels over these devices (`jax.sharding`,
+      one SPMD solve; for many views or large frames). Default: one device.
 
     **Returns:** a `FitResult`.
     """
@@ -215,6 +218,10 @@ def fit(
             from ._varpro import multistart as better_start
 
             problem = better_start(problem)
+        if devices is not None and len(devices) > 1:
+            from ._batch import pixel_mesh, shard_problem
+
+            problem = shard_problem(problem, pixel_mesh(devices))
         if solver_name == "varpro":
             from ._varpro import fit_varpro
 

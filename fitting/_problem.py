@@ -382,6 +382,12 @@ def build_problem(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
         )
     gbuffers = scene.gbuffers() if gbuffers is None else gbuffers
+    for i, g in enumerate(gbuffers):
+        if not g.mask.any():
+            raise dl.InputError(
+                f"{scene.path or 'scene'}: views[{i}]: no pixel of the image is covered by an "
+                "object"
+            )
     used = sorted(
         {int(m) for g in gbuffers for m in np.unique(g.material[g.mask])}
         | {
@@ -405,11 +411,6 @@ def build_problem(
     views = []
     for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
         pixels, usable, name = _target_array(target, i, view.camera, clip_level)
-        if not g.mask.any():
-            raise dl.InputError(
-                f"{scene.path or 'scene'}: views[{i}]: no pixel of the image is covered by an "
-                "object"
-            )
         index = g.pixel_index
         target_flat = pixels.reshape(-1, 3)[index]
         usable_flat = usable.reshape(-1, 3)[index]

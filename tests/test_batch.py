@@ -81,3 +81,32 @@ def test_chunked_shading_equals_whole_frame(shading):
     whole = np.asarray(dl.shade_gbuffer(*args))
     chunked = np.asarray(dl.shade_gbuffer(*args, chunk_pixels=97))
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("solver", ["lm", "varpro"])
+def test_fit_with_pixels_sharded_matches_one_device(solver):
+    """`fit(..., devices=...)` splits each view's pixels over both devices (odd pixel counts
+    are padded) and gives the one-device answer: parameters within 1e-7 relative. (Sums over
+    pixels add in another order, so the last steps, and the step count, differ: both stop
+    once a step changes the parameters by less than 1e-10 relative.)"""
+    scene, targets, _, truth = problem("multi_light", (33, 33))
+    free = ("emission", "ambient", "diffuse", "specular", "shininess")  # all separable here
+    one = fitting.fit(scene, targets, solver=solver, free=free)
+    two = fitting.fit(scene, targets, solver=solver, free=free, devices=jax.devices())
+    assert one.converged and two.converged, (one.reason, two.reason)
+    assert _max_difference(two, one) <= 1e-7, _max_difference(two, one)
+    assert max(fitting.relative_errors(two, truth).values()) <= 1e-6
+
+
+def test_shard_problem_places_pixels_on_every_device():
+    scene, targets, _, _ = problem("default", (33, 33))
+    with jax.enable_x64(True):
+        staged = fitting.build_problem(scene, targets)
+        sharded = fitting.shard_problem(staged, fitting.pixel_mesh())
+    view = sharded.views[0]
+    assert view.target.shape[0] % 2 == 0 and view.target.shape[0] >= staged.views[0].target.shape[0]
+    for x in (view.target, view.terms.log_cos, view.light_in[0], view.constant):
+        assert x.sharding.device_set == set(jax.devices())
+        assert len({s.data.shape for s in x.addressable_shards}) == 1  # equal halves
+        assert x.addressable_shards[0].data.shape[0] == x.shape[0] // 2
+    assert view.light_colors[2].sharding.is_fully_replicated
