@@ -164,8 +164,6 @@ def combine(
     materials: Material,
     colors: tuple[Float[Array, "L 3"], Float[Array, "L 3"], Float[Array, "L 3"]],
     global_ambient: Float[Array, "3"],
-    *,
-    light_in: tuple[Float[Array, "N 3"], Float[Array, "N 3"]] | None = None,
 ) -> tuple[Float[Array, "N 3"], Float[Array, "N 3"]]:
     """Apply materials and light colours to staged geometry.
 
@@ -176,16 +174,12 @@ def combine(
     - `colors`: the lights' `(ambient, diffuse, specular)` colours, `(L, 3)` each, in the order
       the lights were given to `stage` (see `light_colors`).
     - `global_ambient`: `(3,)`.
-    - `light_in`: keyword only; `incoming_light(terms, colors, global_ambient)` if already
-      computed (a fitter with fixed light colours stages it once).
 
     **Returns:** `(primary, secondary)`, `(N, 3)` linear RGB each: emission, ambient and diffuse,
     and the specular sum (GL's separate specular colour). Their sum is the lit colour.
     """
     m = terms.material
-    ambient_in, diffuse_in = (
-        incoming_light(terms, colors, global_ambient) if light_in is None else light_in
-    )
+    ambient_in, diffuse_in = incoming_light(terms, colors, global_ambient)
     primary = (
         materials.emission[m]
         + materials.ambient[m] * ambient_in

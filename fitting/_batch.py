@@ -144,7 +144,8 @@ def _solve_batch(y0, problems, solver, max_steps):
 
 
 def _message(code) -> str:
-    """optimistix's message for a result code that crossed `shard_map` as a plain integer."""
+    """optimistix's message for a result code that came back from a device slice as a plain
+    integer (the slices' outputs are concatenated with numpy)."""
     item = eqx.tree_at(lambda r: r._value, optx.RESULTS.successful, jnp.asarray(code))
     return optx.RESULTS[item]
 

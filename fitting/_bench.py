@@ -38,13 +38,7 @@ ADAM_RATES = (0.01, 0.03, 0.1, 0.3)
 
 
 def _median_ms(fn, runs: int) -> float:
-    jax.block_until_ready(fn())
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    return _paired_ms([fn], runs)[0]
 
 
 def _paired_ms(fns, rounds: int) -> list[float]:
