@@ -30,13 +30,14 @@ from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 import difflight as dl
 
-from ._fit import FitResult, _default_tolerance, finish
+from ._fit import FitResult, Linearization, _default_tolerance, finish, linearize
 from ._problem import (
     DEFAULT_FREE,
     FreeSet,
     Plan,
     Problem,
     ViewData,
+    bucket,
     build_problem,
     initial_params,
     natural,
@@ -44,39 +45,31 @@ from ._problem import (
 )
 
 
-def bucket(n: int, *, minimum: int = 256) -> int:
-    """The padded pixel count for `n` pixels: the next power of two (at least `minimum`)."""
-    return max(minimum, 1 << max(n - 1, 0).bit_length())
-
-
-def _pad_rows(x, rows: int):
+def _pad(x, rows: int, columns: int | None = None):
+    """`x` with zero rows (and columns) appended: in numpy, as an eager `jnp.pad` would
+    compile once per array shape, i.e. per scene."""
+    x = np.asarray(x)
     pad = [(0, rows - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
-    return jnp.pad(x, pad)
+    if columns is not None:
+        pad[1] = (0, columns - x.shape[1])
+    return jnp.asarray(np.pad(x, pad))
 
 
 def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan, *,
               keep_segments: bool = False) -> ViewData:
-    n, k = view.blend.shape
-    terms = view.terms
-    pad_l = lambda x: jnp.pad(x, [(0, 0), (0, lights - x.shape[1])])
-    terms = dl.LightTerms(
-        material=_pad_rows(terms.material, pixels * k),
-        factor=_pad_rows(pad_l(terms.factor), pixels * k),
-        diffuse=_pad_rows(pad_l(terms.diffuse), pixels * k),
-        specular=_pad_rows(pad_l(terms.specular), pixels * k),
-        log_cos=_pad_rows(pad_l(terms.log_cos), pixels * k),
-        lobe_visible=_pad_rows(pad_l(terms.lobe_visible), pixels * k),
-    )
+    k = view.blend.shape[1]
+    terms = jax.tree.map(lambda x: _pad(x, pixels * k, None if x.ndim == 1 else lights),
+                         view.terms)
     return ViewData(
         terms=terms,
-        blend=_pad_rows(view.blend, pixels),
-        target=_pad_rows(view.target, pixels),
-        sqrt_weight=_pad_rows(view.sqrt_weight, pixels),  # zero weight: no residual
-        light_colors=tuple(_pad_rows(c, lights) for c in view.light_colors),
+        blend=_pad(view.blend, pixels),
+        target=_pad(view.target, pixels),
+        sqrt_weight=_pad(view.sqrt_weight, pixels),  # zero weight: no residual
+        light_colors=tuple(_pad(c, lights) for c in view.light_colors),
         global_ambient=view.global_ambient,
-        light_in=tuple(_pad_rows(x, pixels * k) for x in view.light_in),
-        specular_in=_pad_rows(view.specular_in, pixels * k),
-        constant=_pad_rows(view.constant, pixels * k),
+        light_in=tuple(_pad(x, pixels * k) for x in view.light_in),
+        specular_in=_pad(view.specular_in, pixels * k),
+        constant=_pad(view.constant, pixels * k),
         plan=plan,  # vmap needs one static plan: the bucket's union
         # vmap needs equal static fields; padding rows at the end leaves the slices valid.
         segments=view.segments if keep_segments else (),
@@ -86,7 +79,7 @@ def _pad_view(view: ViewData, pixels: int, lights: int, plan: Plan, *,
 def _pad_problem(problem: Problem, pixels, lights, plans, materials: int, free_fields) -> Problem:
     views = tuple(_pad_view(*args) for args in zip(problem.views, pixels, lights, plans))
     extra = materials - problem.fixed.shininess.shape[0]
-    fixed = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, 0)]),
+    fixed = jax.tree.map(lambda x: np.concatenate([x, np.repeat(np.asarray(x)[-1:], extra, 0)]),
                          problem.fixed)
     free = FreeSet(tuple((f, tuple(range(materials))) for f in free_fields))
     return Problem(views, fixed, free)
@@ -143,6 +136,30 @@ def _solve_batch(y0, problems, solver, max_steps):
     return y, result._value, steps
 
 
+@eqx.filter_jit
+def _linearize_batch(y, problems, columns):
+    """Each solution's physical values and `Linearization`, one problem after another
+    (`lax.map`: one Jacobian in memory at a time)."""
+    theta = jax.vmap(natural)(y)
+    return theta, jax.lax.map(lambda a: linearize(*a), (theta, problems, columns))
+
+
+def _column_order(problem: Problem, padded: FreeSet, materials: int) -> np.ndarray:
+    """Columns of the Jacobian of `problem` padded (free set `padded`, `materials`
+    materials) that give `problem`'s own, in its order, followed by the rest (zero columns of
+    materials `problem` leaves fixed, or padding)."""
+    width = lambda field: 1 if field == "shininess" else 3
+    offsets, offset = {}, 0
+    for field in sorted(dict(padded.materials)):  # `ravel_pytree`'s order
+        offsets[field] = offset
+        offset += materials * width(field)
+    wanted = [offsets[field] + i * width(field) + c
+              for field, indices in sorted(problem.free.materials)
+              for i in indices for c in range(width(field))]
+    rest = sorted(set(range(offset)) - set(wanted))
+    return np.asarray(wanted + rest, np.int32)
+
+
 def _message(code) -> str:
     """optimistix's message for a result code that came back from a device slice as a plain
     integer (the slices' outputs are concatenated with numpy)."""
@@ -160,9 +177,15 @@ def batch_mesh(devices=None) -> jax.sharding.Mesh:
 
 @dataclasses.dataclass(frozen=True)
 class BatchTiming:
+    """Where `fit_many`'s time went: solver compiles, solves (all groups), the number of
+    groups compiled, staging (reading targets, rasterizing, `build_problem`) and the analysis
+    (Jacobians at the solutions, standard errors, identifiability; its compiles included)."""
+
     compile_seconds: float
     seconds: float
     groups: int
+    staging_seconds: float = 0.0
+    analysis_seconds: float = 0.0
 
 
 def fit_many(
@@ -197,11 +220,13 @@ def fit_many(
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     mesh = batch_mesh(devices)
     results: list[FitResult | None] = [None] * len(scenes)
-    compile_total = run_total = 0.0
+    compile_total = run_total = analysis_total = 0.0
     with jax.enable_x64(dtype == "float64"):
+        start = time.perf_counter()
         loaded = [[dl.read_image(t) if isinstance(t, str) or hasattr(t, "__fspath__") else t
                    for t in ts] for ts in targets]
         problems = [build_problem(s, t, free=free) for s, t in zip(scenes, loaded)]
+        staging_total = time.perf_counter() - start
         groups: dict = {}
         for i, p in enumerate(problems):
             key = (_structure(p), tuple(bucket(v.blend.shape[0]) for v in p.views))
@@ -214,6 +239,7 @@ def fit_many(
             materials = max(problems[i].fixed.shininess.shape[0] for i in members)
             padded = [_pad_problem(problems[i], pixels, lights, plans, materials, free)
                       for i in members]
+            columns = [_column_order(problems[i], padded[0].free, materials) for i in members]
             # The fits are independent: each device solves an equal slice of the batch with no
             # communication, all slices dispatched before any is awaited so the devices run
             # at once. (Partitioning one vmapped solve with jit on sharded inputs ran for
@@ -223,17 +249,18 @@ def fit_many(
             count = len(padded)
             per_device = math.ceil(count / len(devices))
             padded += [padded[-1]] * (per_device * len(devices) - count)
+            columns += [columns[-1]] * (per_device * len(devices) - count)
             slices = []
+            stack = lambda *xs: np.stack([np.asarray(x) for x in xs])  # numpy: no compile
             for d, device in enumerate(devices):
-                part = padded[d * per_device:(d + 1) * per_device]
-                stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *part)
-                y0 = jax.tree.map(lambda *xs: jnp.stack(xs),
-                                  *[initial_params(p, None) for p in part])
-                slices.append(jax.device_put((y0, stacked), device))
+                part = slice(d * per_device, (d + 1) * per_device)
+                stacked = jax.tree.map(stack, *padded[part])
+                y0 = jax.tree.map(stack, *[initial_params(p, None) for p in padded[part]])
+                slices.append(jax.device_put((y0, stacked, np.stack(columns[part])), device))
             start = time.perf_counter()
             # One executable per device: a compiled program is bound to its inputs' device.
             compiled = [_solve_batch.lower(y0, stacked, solver, max_steps).compile()
-                        for y0, stacked in slices]
+                        for y0, stacked, _ in slices]
             compile_total += time.perf_counter() - start
             start = time.perf_counter()
             # Forced host devices share the same cores, and XLA's CPU client deadlocked
@@ -241,25 +268,34 @@ def fit_many(
             # time; accelerators run all slices concurrently.
             one_at_a_time = devices[0].platform == "cpu"
             outputs = []
-            for run, (y0, stacked) in zip(compiled, slices):
+            for run, (y0, stacked, _) in zip(compiled, slices):
                 outputs.append(run(y0, stacked, solver, max_steps))
                 if one_at_a_time:
                     jax.block_until_ready(outputs[-1])
             outputs = jax.block_until_ready(outputs)
             seconds = time.perf_counter() - start
             run_total += seconds
-            y, result, steps = jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
+            start = time.perf_counter()
+            with jax.enable_x64(True):  # the analysis runs in float64 (see `finish`)
+                analysed = [jax.block_until_ready(_linearize_batch(out[0], stacked, cols))
+                            for out, (_, stacked, cols) in zip(outputs, slices)]
+            (_, result, steps), (theta, lin) = jax.tree.map(
+                lambda *xs: np.concatenate(xs), *zip(outputs, analysed))
             for row, i in enumerate(members):
                 problem = problems[i]
-                theta = {}
-                for field, indices in problem.free.materials:
-                    value = natural({field: y[field][row]})[field]
-                    theta[field] = value[jnp.asarray(indices)]
+                p = sum(len(ix) * (1 if f == "shininess" else 3)
+                        for f, ix in problem.free.materials)
                 results[i] = finish(
-                    scenes[i], problem, theta,
+                    scenes[i], problem,
+                    {f: theta[f][row][np.asarray(ix)] for f, ix in problem.free.materials},
                     result=_message(result[row]),
                     iterations=int(steps[row]), solver_name="lm (batched)",
                     seconds=seconds / count, compile_seconds=0.0, dtype=dtype,
                     noise_sigma=None, history=[], targets=loaded[i],
+                    linearization=Linearization(np.asarray(lin.rss[row]),
+                                                lin.factor[row][:p, :p],
+                                                np.asarray(lin.finite[row])),
                 )
-    return results, BatchTiming(compile_total, run_total, len(groups))
+            analysis_total += time.perf_counter() - start
+    return results, BatchTiming(compile_total, run_total, len(groups), staging_total,
+                                analysis_total)

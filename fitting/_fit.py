@@ -14,15 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Bool, Float
 
 import difflight as dl
 
 from ._identify import Identifiability, identify
 from ._problem import (
     DEFAULT_FREE,
+    LIGHT_FIELDS,
     MATERIAL_FIELDS,
     Problem,
-    assemble,
     build_problem,
     initial_params,
     natural,
@@ -277,36 +278,75 @@ def _quantization_rms(targets) -> float:
     return max((12.92 / (2**b - 1)) / math.sqrt(12) for b in bits) if bits else 0.0
 
 
+class Linearization(eqx.Module):
+    """What the analysis needs of the residual at a solution (float64): its sum of squares,
+    the triangular factor `R` of the Jacobian `J = Q R` (same singular values and right
+    vectors as `J`, `P x P` instead of `N x P`), and whether both were finite. On the device
+    as computed, or in numpy (`fit_many` hands out rows of a batch's)."""
+
+    rss: Float[Array | np.ndarray, ""]
+    factor: Float[Array | np.ndarray, "P P"]
+    finite: Bool[Array | np.ndarray, ""]
+
+
+def linearize(theta: dict, problem: Problem, columns=None) -> Linearization:
+    """`Linearization` at physical values `theta`, computed in float64 (`jax.enable_x64` must
+    be on). `columns` reorders the Jacobian's columns first (`fit_many` moves its padding
+    materials' zero columns to the end, where they leave the leading block of `R` alone)."""
+    cast = lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    problem = jax.tree.map(cast, problem)
+    flat, unravel = ravel_pytree(jax.tree.map(cast, theta))
+    fn = lambda f: residuals_natural(unravel(f), problem)
+    r, jac = fn(flat), jax.jacfwd(fn)(flat)
+    if columns is not None:
+        jac = jac[:, columns]
+    finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
+    factor = jnp.linalg.qr(jnp.where(finite, jac, 0.0), mode="r")
+    return Linearization(jnp.sum(r**2), factor, finite)
+
+
+_linearize_jit = eqx.filter_jit(linearize)
+
+
+def _assembled(problem: Problem, theta: dict) -> tuple[dl.Material, list]:
+    """`assemble` in numpy (no compile per scene shape): fitted materials and light colours."""
+    materials = jax.tree.map(np.array, problem.fixed)
+    for field, indices in problem.free.materials:
+        getattr(materials, field)[list(indices)] = np.asarray(theta[field])
+    colors = [[np.array(c) for c in v.light_colors] for v in problem.views]
+    for row, (v, l, field) in enumerate(problem.free.lights):
+        colors[v][LIGHT_FIELDS.index(field)][l] = np.asarray(theta["lights"][row])
+    return materials, colors
+
+
 def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int,
            solver_name: str, seconds: float, compile_seconds: float, dtype: str,
-           noise_sigma: float | None, history, targets, iterates=()) -> FitResult:
-    """Analyse a solution `theta` (physical values): loss, identifiability, the verdict."""
+           noise_sigma: float | None, history, targets, iterates=(),
+           linearization: Linearization | None = None) -> FitResult:
+    """Analyse a solution `theta` (physical values): loss, identifiability, the verdict.
+
+    `linearization` at `theta` is computed here unless given (`fit_many` batches it)."""
     # The analysis always runs in float64: singular values of a float32 Jacobian bottom out
     # at ~1e-7 and would hide real null directions.
-    with jax.enable_x64(True):
-        problem64 = jax.tree.map(
-            lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-            problem,
-        )
-        theta64 = {k: jnp.asarray(v, jnp.float64) for k, v in theta.items()}
-        flat, unravel = ravel_pytree(theta64)
-        fn = lambda f: residuals_natural(unravel(f), problem64)
-        r = np.asarray(fn(flat))
-        jac = np.asarray(jax.jacfwd(fn)(flat))
-        materials, colors = assemble(problem64, theta64)
+    if linearization is None:
+        with jax.enable_x64(True):
+            linearization = _linearize_jit(theta, problem)
+    rss, factor, finite = (np.asarray(x) for x in (linearization.rss, linearization.factor,
+                                                     linearization.finite))
+    materials, colors = _assembled(problem, theta)
     usable_mask = np.concatenate([np.asarray(v.sqrt_weight).reshape(-1) > 0
                                   for v in problem.views])
     targets_flat = np.concatenate([np.asarray(v.target).reshape(-1) for v in problem.views])
     usable = int(usable_mask.sum())
-    loss = 0.5 * float(np.sum(r**2))
-    rmse = float(np.sqrt(np.sum(r**2) / max(usable, 1)))
+    loss = 0.5 * float(rss)
+    rmse = float(np.sqrt(rss / max(usable, 1)))
     names = problem.free.names(scene.material_names)
-    theta_flat = np.asarray(flat)
+    theta_flat = np.concatenate([np.ravel(theta[k]) for k in sorted(theta)])  # ravel_pytree's order
     scale = np.array([theta_flat[i] if n.endswith(".shininess") else 1.0
                       for i, n in enumerate(names)])
-    if np.all(np.isfinite(jac)) and np.all(np.isfinite(r)):
+    if finite:
         ident = identify(
-            jac, r, float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
+            factor, float(rss), float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
             np.maximum(scale, 1e-12), usable=usable,
         )
     else:  # A diverged solve: nothing is determined, and the verdict below says why.
@@ -322,7 +362,7 @@ def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int
         if rmse > allowed:
             reason = (f"residual RMSE {rmse:.3g} is far above the noise level "
                       f"(allowed {allowed:.3g})")
-    fitted = dl.unstack_materials(jax.tree.map(np.asarray, materials))
+    fitted = dl.unstack_materials(materials)
     std_errors: dict[str, dict] = {name: {} for name in scene.material_names}
     se = dict(zip(names, ident.std_errors.tolist()))
     for field, indices in problem.free.materials:
@@ -336,7 +376,7 @@ def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int
     for v, l, field in problem.free.lights:
         k = ("ambient", "diffuse", "specular").index(field)
         light_colors[f"views[{v}].lights[{l}].{field}"] = [
-            float(x) for x in np.asarray(colors[v][k][l])
+            float(x) for x in colors[v][k][l]
         ]
     return FitResult(
         materials=dict(zip(scene.material_names, fitted)),

@@ -60,7 +60,7 @@ def _describe(weights: dict[str, float]) -> str:
 
 def identify(
     jacobian: np.ndarray,
-    residual: np.ndarray,
+    rss: float,
     target_rms: float,
     names: list[str],
     scale: np.ndarray,
@@ -69,11 +69,13 @@ def identify(
     threshold: float = 0.5,
     noise_floor: float = 1e-6,
 ) -> Identifiability:
-    """Analyse `jacobian` (`R x P`, float64) at the solution.
+    """Analyse `jacobian` (`R x P`, float64, or its triangular factor: the same singular
+    values and right vectors) at the solution.
 
     **Arguments:**
 
-    - `jacobian`, `residual`: at the solution, in physical parameter units.
+    - `jacobian`: at the solution, in physical parameter units.
+    - `rss`: the residual's sum of squares there.
     - `target_rms`: RMS of the usable target values (sets the noise floor).
     - `names`: the `P` parameter names.
     - `scale`: per-parameter unit: 1 for colours, the value itself for shininess.
@@ -81,7 +83,7 @@ def identify(
     """
     p = jacobian.shape[1]
     dof = max(usable - p, 1)
-    sigma = max(float(np.sqrt(np.sum(residual**2) / dof)), noise_floor * target_rms)
+    sigma = max(float(np.sqrt(rss / dof)), noise_floor * target_rms)
     scaled = jacobian * scale[None, :]
     _, s, vt = np.linalg.svd(scaled, full_matrices=False)
     with np.errstate(divide="ignore"):

@@ -227,6 +227,15 @@ def assemble(problem: Problem, theta: dict) -> tuple[dl.Material, tuple]:
     return materials, tuple(tuple(c) for c in colors)
 
 
+def _light_of_field(field: str, light_in, specular_in):
+    """What multiplies material colour `field` in the equation, per sample `(NK, 3)`."""
+    if field == "emission":
+        return jnp.ones_like(light_in[0])
+    if field == "specular":
+        return specular_in
+    return light_in[("ambient", "diffuse").index(field)]
+
+
 def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, "N 3"]:
     """The covered pixels' linear colours from staged terms, computing what `view.plan` says."""
     plan, terms = view.plan, view.terms
@@ -235,22 +244,14 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
         color = primary + secondary
     else:
         m = terms.material
-        ambient_in, diffuse_in = view.light_in
         color = jnp.zeros_like(view.constant)
         for field in plan.fields:
-            value = getattr(materials, field)[m]
-            if field == "emission":
-                color = color + value
-            elif field == "ambient":
-                color = color + value * ambient_in
-            elif field == "diffuse":
-                color = color + value * diffuse_in
-            elif field == "specular":
-                light = (
-                    dl.incoming_specular(terms, materials.shininess[m], colors[2])
-                    if plan.lobe else view.specular_in
-                )
-                color = color + value * light
+            light = (
+                dl.incoming_specular(terms, materials.shininess[m], colors[2])
+                if field == "specular" and plan.lobe
+                else _light_of_field(field, view.light_in, view.specular_in)
+            )
+            color = color + getattr(materials, field)[m] * light
         if plan.constant:
             color = color + view.constant
     n, k = view.blend.shape
@@ -304,42 +305,84 @@ def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
     return np.asarray(pixels, np.float64), usable, name
 
 
-def _plan_view(terms, colors, ambient, fixed, free: FreeSet, skips, **data) -> ViewData:
-    """Decide a view's `Plan` and stage what it folds (see `Plan`)."""
-    light_in = dl.incoming_light(terms, colors, ambient)
-    zeros = jnp.zeros_like(light_in[0])
+def bucket(n: int, *, minimum: int = 256) -> int:
+    """The padded pixel count for `n` pixels: the next power of two (at least `minimum`).
+
+    Staging and `fit_many` pad pixel axes to it, so scenes of similar size share compiled code.
+    """
+    return max(minimum, 1 << max(n - 1, 0).bit_length())
+
+
+def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, ...], bool]:
+    """A view's `Plan` (its `constant` decided later, from the staged values), the specular
+    lights kept, and whether the specular term is kept at all; from concrete colours only."""
     if free.lights:  # light colours move: nothing can be folded
-        plan = Plan(tuple(f for f, _ in free.materials if f != "shininess"), True, False, True)
-        return ViewData(terms=terms, light_colors=colors, global_ambient=ambient,
-                        light_in=light_in, specular_in=zeros, constant=zeros, plan=plan, **data)
+        fields = tuple(f for f, _ in free.materials if f != "shininess")
+        return Plan(fields, True, False, True), tuple(range(colors[2].shape[0])), True
     free_fields = {f for f, _ in free.materials}
-    if "specular_lights" in skips:
-        # Lights with no specular colour add no highlight: drop their columns.
-        keep = np.flatnonzero(np.any(np.asarray(colors[2]) != 0, axis=1))
-        terms = jax.tree.map(lambda x: x if x.ndim == 1 else x[:, keep], terms)
-        colors = tuple(c[keep] for c in colors)
+    keep = tuple(range(colors[2].shape[0]))
+    if "specular_lights" in skips:  # lights with no specular colour add no highlight
+        keep = tuple(int(i) for i in np.flatnonzero(np.any(colors[2] != 0, axis=1)))
     has_specular = "zero_specular" not in skips or (
-        colors[2].shape[0] > 0
-        and ("specular" in free_fields or bool(np.any(np.asarray(fixed.specular) != 0)))
+        len(keep) > 0 and ("specular" in free_fields or bool(np.any(fixed.specular != 0)))
     )
     lobe = has_specular and ("shininess" in free_fields or "fixed_lobe" not in skips)
-    m = terms.material
-    specular_in = (
-        dl.incoming_specular(terms, fixed.shininess[m], colors[2])
-        if has_specular and not lobe else zeros
-    )
-    lights = {"emission": jnp.ones_like(zeros), "ambient": light_in[0], "diffuse": light_in[1],
-              "specular": specular_in}
-    present = [f for f in _COLOR_FIELDS if f != "specular" or has_specular]
+    present = tuple(f for f in _COLOR_FIELDS if f != "specular" or has_specular)
     if "fixed_fields" in skips:
         fields = tuple(f for f in present if f in free_fields or (f == "specular" and lobe))
     else:
-        fields = tuple(present)
+        fields = present
+    return Plan(fields, lobe, False), keep, has_specular
+
+
+@eqx.filter_jit
+def _stage_view(samples, lights, model, colors, ambient, fixed, plan: Plan,
+                keep: tuple[int, ...], has_specular: bool):
+    """The staged arrays of one view's samples under `plan` (see `_plan_view`): one compiled
+    program, reused by every view with the same padded size and light types."""
+    terms = dl.stage(samples, lights, model)
+    light_in = dl.incoming_light(terms, colors, ambient)
+    zeros = jnp.zeros_like(light_in[0])
+    if plan.general:
+        return terms, colors, light_in, zeros, zeros
+    keep_array = jnp.asarray(keep, jnp.int32)
+    terms = jax.tree.map(lambda x: x if x.ndim == 1 else x[:, keep_array], terms)
+    colors = tuple(c[keep_array] for c in colors)
+    m = terms.material
+    specular_in = (
+        dl.incoming_specular(terms, fixed.shininess[m], colors[2])
+        if has_specular and not plan.lobe else zeros
+    )
     constant = zeros
-    for field in present:
-        if field not in fields:
-            constant = constant + getattr(fixed, field)[m] * lights[field]
-    plan = Plan(fields, lobe, bool(np.any(np.asarray(constant) != 0)))
+    for field in _COLOR_FIELDS:
+        if field not in plan.fields and (field != "specular" or has_specular):
+            constant = constant + getattr(fixed, field)[m] * _light_of_field(
+                field, light_in, specular_in)
+    return terms, colors, light_in, specular_in, constant
+
+
+def _plan_view(samples, lights, model, fixed, free: FreeSet, skips, **data) -> ViewData:
+    """Stage a view's `N * K` samples (pixel-major) and decide its `Plan` (see `Plan`).
+
+    The samples are padded to `bucket(N)` pixels (copies of the last, dropped again) so
+    views of similar size share the compiled staging.
+    """
+    n, k = data["blend"].shape
+    rows = n * k
+    take = np.concatenate([np.arange(rows), np.full((bucket(n) - n) * k, rows - 1)])
+    samples = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[take]), samples)
+    dtype = samples.position.dtype
+    colors = dl.light_colors(lights, dtype)
+    ambient = jnp.asarray(model.global_ambient, dtype)
+    plan, keep, has_specular = _decide_plan(tuple(map(np.asarray, colors)),
+                                            jax.tree.map(np.asarray, fixed), free, skips)
+    staged = _stage_view(samples, lights, model, colors, ambient, fixed, plan, keep,
+                         has_specular)
+    trim = lambda x: jnp.asarray(np.asarray(x)[:rows])  # drop the padding (no compile)
+    terms, colors, light_in, specular_in, constant = staged
+    terms, light_in, specular_in, constant = jax.tree.map(
+        trim, (terms, light_in, specular_in, constant))
+    plan = dataclasses.replace(plan, constant=bool(np.any(np.asarray(constant) != 0)))
     return ViewData(terms=terms, light_colors=colors, global_ambient=ambient, light_in=light_in,
                     specular_in=specular_in, constant=constant, plan=plan, **data)
 
@@ -431,16 +474,17 @@ def build_problem(
             lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
             view.lights,
         )
-        terms = dl.stage(frags.samples, lights, view.model)
-        colors = dl.light_colors(lights, dtype)
-        ambient = jnp.asarray(view.model.global_ambient, dtype)
         # Sort the pixels by the material that shades them: each material's pixels are then one
         # static slice, so per-material sums are slices, not scatters (see `_varpro`).
         k = frags.corners
-        pixel_material = np.asarray(terms.material).reshape(-1, k)[:, 0]
+        shading = np.asarray(frags.samples.material)
+        if view.model.two_sided:  # back faces are shaded by the back material (`dl.stage`)
+            shading = np.where(np.asarray(frags.samples.front_facing), shading,
+                               np.asarray(frags.samples.back_material))
+        pixel_material = shading.reshape(-1, k)[:, 0]
         order = np.argsort(pixel_material, kind="stable")
-        by_pixel = lambda x: x.reshape(-1, k, *x.shape[1:])[order].reshape(x.shape)
-        terms = jax.tree.map(by_pixel, terms)
+        sample_order = (order[:, None] * k + np.arange(k)).reshape(-1)
+        samples = jax.tree.map(lambda x: np.asarray(x)[sample_order], frags.samples)
         sorted_material = pixel_material[order]
         bounds = np.flatnonzero(np.diff(sorted_material)) + 1
         starts = np.concatenate([[0], bounds])
@@ -449,10 +493,10 @@ def build_problem(
             (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
         )
         views.append(_plan_view(
-            terms, colors, ambient, fixed, free_set, skips,
-            blend=frags.weights[order],
-            target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order]),
-            sqrt_weight=jnp.asarray(sqrt_weight[order]),
+            samples, lights, view.model, fixed, free_set, skips,
+            blend=jnp.asarray(np.asarray(frags.weights)[order]),
+            target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order], dtype),
+            sqrt_weight=jnp.asarray(sqrt_weight[order], dtype),
             segments=segments,
         ))
     return Problem(tuple(views), fixed, free_set)

@@ -54,6 +54,31 @@ def test_batch_matches_each_fit_alone():
         assert result.converged and alone.converged
         assert _max_difference(result, alone) <= 1e-8
         assert max(fitting.relative_errors(result, truth).values()) <= 1e-6
+        _assert_same_analysis(result, alone)
+
+
+def _assert_same_analysis(a: fitting.FitResult, b: fitting.FitResult):
+    assert a.std_errors.keys() == b.std_errors.keys()
+    for name in a.std_errors:
+        for field, value in a.std_errors[name].items():
+            np.testing.assert_allclose(value, b.std_errors[name][field], rtol=1e-6,
+                                       err_msg=f"{name}.{field}")
+    assert [u["parameters"] for u in a.undetermined] == [u["parameters"] for u in b.undetermined]
+
+
+def test_batch_analysis_matches_each_fit_alone():
+    """Standard errors and undetermined combinations from the batch's Jacobians (padded
+    pixels, lights and materials, columns reordered) equal each fit's own. Emission and
+    ambient from one image are undetermined. The first two scenes share a pixel bucket, the
+    first padded from two materials to the second's three."""
+    cases = [problem("default", (40, 40)), problem("glossy", (32, 32))]
+    scenes, targets = [c[0] for c in cases], [c[1] for c in cases]
+    free = ("emission", "ambient", "diffuse")
+    batched, timing = fitting.fit_many(scenes, targets, free=free)
+    assert timing.groups == 1
+    assert any(r.undetermined for r in batched)
+    for scene, target, result in zip(scenes, targets, batched):
+        _assert_same_analysis(result, fitting.fit(scene, target, free=free))
 
 
 def test_sharded_batch_matches_one_device():
