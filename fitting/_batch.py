@@ -1,15 +1,16 @@
-"""Scale out: many independent fits in one compiled, vmapped solve per device (`fit_many`),
-and one fit's pixels sharded over devices (`shard_problem`, `fit(..., devices=...)`).
+"""Scale out: many independent fits in one compiled SPMD solve (`fit_many`), and one fit's
+pixels sharded over devices (`shard_problem`, `fit(..., devices=...)`).
 
 `fit_many` stages each scene alone (`build_problem`), then pads it to a common shape so one
 compiled solver serves them all: pixel counts up to a bucket size (a power of two, so a
 catalogue compiles a handful of times rather than once per scene), lights and materials up to
 the batch's largest. Padded pixels have zero weight, padded lights zero colour, padded
 materials no pixels, so each padded problem has the same minimiser as the original. The batch
-is split evenly over the devices of a `jax.sharding.Mesh` (`Auto` axes: the default
-`Explicit` axes break optimistix's linear solves, LIBRARY_FACTS 9); each device runs the
-vmapped solve on its slice, all dispatched before any is awaited (on CPU one after
-another). Each result is then analysed (standard errors, identifiability) on its own.
+is laid out `(devices, per_device)` and split on its first axis over a `jax.sharding.Mesh`
+(`Auto` axes: the default `Explicit` axes break optimistix's linear solves, LIBRARY_FACTS 9),
+across hosts too once `jax.distributed.initialize()` has run; one program solves every
+device's slice in place and then linearizes each solution for the analysis (standard errors,
+identifiability), which runs per scene on the host.
 
 `shard_problem` instead places every view's pixel rows with `NamedSharding(mesh,
 P("pixels"))` and lets GSPMD partition the one solve: for one object seen in many views.
@@ -26,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.experimental import multihost_utils
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 import difflight as dl
@@ -129,19 +131,31 @@ def _solve_one(y0, problem, solver, max_steps):
 
 
 @eqx.filter_jit
-def _solve_batch(y0, problems, solver, max_steps):
-    y, result, steps = jax.vmap(_solve_one, in_axes=(0, 0, None, None))(
-        y0, problems, solver, max_steps
-    )
+def _solve_batch(y0, problems, solver, max_steps, sequential: bool):
+    """Solve a `(devices, per_device)` batch: `vmap` over the leading (sharded) axis, which
+    GSPMD splits one slice per device; within a device `lax.map` (`sequential`) or `vmap`."""
+
+    def on_device(y0, problems):
+        if sequential:
+            return jax.lax.map(lambda a: _solve_one(*a, solver, max_steps), (y0, problems))
+        return jax.vmap(_solve_one, in_axes=(0, 0, None, None))(y0, problems, solver,
+                                                                 max_steps)
+
+    y, result, steps = jax.vmap(on_device)(y0, problems)
     return y, result._value, steps
 
 
 @eqx.filter_jit
 def _linearize_batch(y, problems, columns):
-    """Each solution's physical values and `Linearization`, one problem after another
-    (`lax.map`: one Jacobian in memory at a time)."""
-    theta = jax.vmap(natural)(y)
-    return theta, jax.lax.map(lambda a: linearize(*a), (theta, problems, columns))
+    """Each solution's physical values and `Linearization`, laid out as in `_solve_batch`;
+    within a device one problem after another (`lax.map`: one Jacobian in memory at a time)."""
+
+    def one(args):
+        y, problem, columns = args
+        theta = natural(y)
+        return theta, linearize(theta, problem, columns)
+
+    return jax.vmap(lambda *args: jax.lax.map(one, args))(y, problems, columns)
 
 
 def _column_order(problem: Problem, padded: FreeSet, materials: int) -> np.ndarray:
@@ -161,10 +175,24 @@ def _column_order(problem: Problem, padded: FreeSet, materials: int) -> np.ndarr
 
 
 def _message(code) -> str:
-    """optimistix's message for a result code that came back from a device slice as a plain
-    integer (the slices' outputs are concatenated with numpy)."""
+    """optimistix's message for a result code that came back from the batch as a plain
+    integer (the batch's outputs are gathered to numpy)."""
     item = eqx.tree_at(lambda r: r._value, optx.RESULTS.successful, jnp.asarray(code))
     return optx.RESULTS[item]
+
+
+def _place(tree, mesh: jax.sharding.Mesh):
+    """numpy arrays (every process holds the whole batch) as global arrays split on their
+    first axis over `mesh`; each process fills only its own devices' shards, so the same
+    call serves one process or many (`jax.distributed`)."""
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.tree.map(
+        lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]), tree)
+
+
+def _gather(x) -> np.ndarray:
+    """A global array, whole, on every process (its shards may live on other hosts)."""
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
 
 
 def batch_mesh(devices=None) -> jax.sharding.Mesh:
@@ -240,47 +268,37 @@ def fit_many(
             padded = [_pad_problem(problems[i], pixels, lights, plans, materials, free)
                       for i in members]
             columns = [_column_order(problems[i], padded[0].free, materials) for i in members]
-            # The fits are independent: each device solves an equal slice of the batch with no
-            # communication, all slices dispatched before any is awaited so the devices run
-            # at once. (Partitioning one vmapped solve with jit on sharded inputs ran for
-            # minutes on two CPU devices, and `shard_map` breaks lineax's QR inside optimistix
-            # 0.1.0 with "pytree does not match out_structure".)
-            devices = list(mesh.devices.flat)
+            # The fits are independent: the batch is laid out `(devices, per_device)` and
+            # sharded on its first axis, so the one SPMD program solves each device's slice
+            # there, communicating only to decide when every slice is done. Within a device,
+            # CPUs solve one problem after another: it is ~2x faster there than `vmap` (each
+            # fit stops at its own step count), and batched LAPACK calls (the QR in LM's linear
+            # solve) from two CPU devices at once deadlock jaxlib 0.10's thread pool.
+            device_count = mesh.devices.size
             count = len(padded)
-            per_device = math.ceil(count / len(devices))
-            padded += [padded[-1]] * (per_device * len(devices) - count)
-            columns += [columns[-1]] * (per_device * len(devices) - count)
-            slices = []
-            stack = lambda *xs: np.stack([np.asarray(x) for x in xs])  # numpy: no compile
-            for d, device in enumerate(devices):
-                part = slice(d * per_device, (d + 1) * per_device)
-                stacked = jax.tree.map(stack, *padded[part])
-                y0 = jax.tree.map(stack, *[initial_params(p, None) for p in padded[part]])
-                slices.append(jax.device_put((y0, stacked, np.stack(columns[part])), device))
+            per_device = math.ceil(count / device_count)
+            padded += [padded[-1]] * (per_device * device_count - count)
+            columns += [columns[-1]] * (per_device * device_count - count)
+            # numpy stacking: no compile per shape.
+            stack = lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape(
+                device_count, per_device, *np.shape(xs[0]))
+            stacked = jax.tree.map(stack, *padded)
+            y0 = jax.tree.map(stack, *[initial_params(p, None) for p in padded])
+            y0, stacked, cols = _place((y0, stacked, stack(*columns)), mesh)
+            sequential = mesh.devices.flat[0].platform == "cpu"
             start = time.perf_counter()
-            # One executable per device: a compiled program is bound to its inputs' device.
-            compiled = [_solve_batch.lower(y0, stacked, solver, max_steps).compile()
-                        for y0, stacked, _ in slices]
+            compiled = _solve_batch.lower(y0, stacked, solver, max_steps, sequential).compile()
             compile_total += time.perf_counter() - start
             start = time.perf_counter()
-            # Forced host devices share the same cores, and XLA's CPU client deadlocked
-            # running two of these solves at once (16 scenes on 2 devices): there, one at a
-            # time; accelerators run all slices concurrently.
-            one_at_a_time = devices[0].platform == "cpu"
-            outputs = []
-            for run, (y0, stacked, _) in zip(compiled, slices):
-                outputs.append(run(y0, stacked, solver, max_steps))
-                if one_at_a_time:
-                    jax.block_until_ready(outputs[-1])
-            outputs = jax.block_until_ready(outputs)
+            y, result, steps = jax.block_until_ready(
+                compiled(y0, stacked, solver, max_steps, sequential))
             seconds = time.perf_counter() - start
             run_total += seconds
             start = time.perf_counter()
             with jax.enable_x64(True):  # the analysis runs in float64 (see `finish`)
-                analysed = [jax.block_until_ready(_linearize_batch(out[0], stacked, cols))
-                            for out, (_, stacked, cols) in zip(outputs, slices)]
-            (_, result, steps), (theta, lin) = jax.tree.map(
-                lambda *xs: np.concatenate(xs), *zip(outputs, analysed))
+                analysed = _linearize_batch(y, stacked, cols)
+            flat = lambda x: _gather(x).reshape(device_count * per_device, *x.shape[2:])
+            result, steps, (theta, lin) = jax.tree.map(flat, (result, steps, analysed))
             for row, i in enumerate(members):
                 problem = problems[i]
                 p = sum(len(ix) * (1 if f == "shininess" else 3)

@@ -1,6 +1,12 @@
 """Batched, sharded fitting agrees with fitting each scene alone, on one device or two."""
 
 import functools
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -88,6 +94,34 @@ def test_sharded_batch_matches_one_device():
     for a, b in zip(two, one):
         assert _max_difference(a, b) <= 1e-12
         assert a.iterations == b.iterations
+
+
+def test_two_processes_match_one_process():
+    """`fit_many` across hosts: two processes joined by `jax.distributed` (one CPU device
+    each, the batch's global arrays split between them) give what one process with two
+    devices gives, on both processes."""
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent),
+                                                      os.environ.get("PYTHONPATH", "")]))
+    env.pop("XLA_FLAGS", None)
+    worker = [sys.executable, str(Path(__file__).parent / "multihost_worker.py")]
+    runs = [subprocess.Popen(worker + [str(i), str(port)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outputs = [run.communicate(timeout=600) for run in runs]
+    for run, (_, err) in zip(runs, outputs):
+        assert run.returncode == 0, err[-2000:]
+    one, _ = _batched_on_two_devices()
+    for out, _ in outputs:
+        for got, want in zip(json.loads(out.strip().splitlines()[-1]), one):
+            assert got["converged"] and got["iterations"] == want.iterations
+            for name, material in got["materials"].items():
+                for field, value in material.items():
+                    np.testing.assert_allclose(
+                        value, getattr(want.materials[name], field), rtol=1e-12, atol=1e-14)
+                for field, value in got["std_errors"].get(name, {}).items():
+                    np.testing.assert_allclose(value, want.std_errors[name][field], rtol=1e-9)
 
 
 def test_batch_mesh_uses_auto_axes():
