@@ -235,10 +235,12 @@ def fit_many(
     - `targets`: per scene, one target per view (default: the views' `target` files).
     - `free`: keyword only; material fields freed in every material of every scene.
     - `rtol`, `atol`, `max_steps`, `dtype`: keyword only; as in `fit`.
-    - `devices`: keyword only; the devices to shard the batch over (default: all).
+    - `devices`: keyword only; the devices to shard the batch over (default: all of them,
+      on every host once `jax.distributed.initialize()` has run; then every process calls
+      `fit_many` with the same scenes and gets every result).
 
     **Returns:** `(results, timing)`: one `FitResult` per scene, in order (its `seconds` is the
-    batch's run time divided by the batch size), and the batch's compile and run time.
+    batch's run time divided by the batch size), and a `BatchTiming`.
     """
     if not scenes:
         return [], BatchTiming(0.0, 0.0, 0)

@@ -465,7 +465,9 @@ def _bench_many(count: int, size: int) -> dict:
     return {
         "devices": jax.device_count(), "scenes": count, "size": size,
         "compile_s": timing.compile_seconds, "solve_s": timing.seconds, "groups": timing.groups,
+        "staging_s": timing.staging_seconds, "analysis_s": timing.analysis_seconds,
         "total_s": total, "scenes_per_s": count / timing.seconds,
+        "scenes_per_s_total": count / total,
         "converged": sum(r.converged for r in results),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -485,13 +487,16 @@ def run_many(*, count: int = 64, size: int = 64) -> list[dict]:
 
 
 def render_many(rows: list[dict]) -> str:
-    lines = ["| devices | scenes | size | buckets compiled | compile s | solve s | scenes / s "
-             "(solve) | converged | peak RSS MiB |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| devices | scenes | size | buckets | staging s | compile s | solve s | analysis s "
+             "| total s | scenes / s (solve) | scenes / s (total) | converged | peak RSS MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['devices']} | {r['scenes']} | {r['size']}² | {r['groups']} | "
-            f"{r['compile_s']:.1f} | {r['solve_s']:.2f} | {r['scenes_per_s']:.1f} | "
-            f"{r['converged']}/{r['scenes']} | {r['peak_rss_mib']:.0f} |"
+            f"{r['staging_s']:.1f} | {r['compile_s']:.1f} | {r['solve_s']:.2f} | "
+            f"{r['analysis_s']:.1f} | {r['total_s']:.1f} | {r['scenes_per_s']:.1f} | "
+            f"{r['scenes_per_s_total']:.2f} | {r['converged']}/{r['scenes']} | "
+            f"{r['peak_rss_mib']:.0f} |"
         )
     return "\n".join(lines)
 
