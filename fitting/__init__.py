@@ -3,8 +3,8 @@
 import importlib.metadata
 
 from ._batch import (
+    BatchTiming as BatchTiming,
     batch_mesh as batch_mesh,
-    bucket as bucket,
     fit_many as fit_many,
     pixel_mesh as pixel_mesh,
     shard_problem as shard_problem,
@@ -14,6 +14,7 @@ from ._fit import FitResult as FitResult, fit as fit, relative_errors as relativ
 from ._problem import (
     DEFAULT_FREE as DEFAULT_FREE,
     Problem as Problem,
+    bucket as bucket,
     build_problem as build_problem,
     residuals as residuals,
 )

@@ -335,12 +335,26 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
     return Plan(fields, lobe, False), keep, has_specular
 
 
+# One light's columns at a time: compiled once per padded size, light type and model, so
+# scenes that mix light types in any order and number share the compiled staging.
+_stage_lights = eqx.filter_jit(dl.stage)
+
+
+def _stage_each_light(samples, lights, model) -> dl.LightTerms:
+    """`dl.stage(samples, lights, model)`, one light per compiled call, columns joined in
+    numpy (no compile per light count)."""
+    if not lights:
+        return _stage_lights(samples, (), model)
+    columns = [_stage_lights(samples, (light,), model) for light in lights]
+    return jax.tree.map(
+        lambda *xs: xs[0] if xs[0].ndim == 1 else jnp.asarray(np.concatenate(xs, axis=1)),
+        *columns)
+
+
 @eqx.filter_jit
-def _stage_view(samples, lights, model, colors, ambient, fixed, plan: Plan,
-                keep: tuple[int, ...], has_specular: bool):
-    """The staged arrays of one view's samples under `plan` (see `_plan_view`): one compiled
-    program, reused by every view with the same padded size and light types."""
-    terms = dl.stage(samples, lights, model)
+def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
+          has_specular: bool):
+    """The staged arrays of one view under `plan` (see `_plan_view`)."""
     light_in = dl.incoming_light(terms, colors, ambient)
     zeros = jnp.zeros_like(light_in[0])
     if plan.general:
@@ -376,8 +390,8 @@ def _plan_view(samples, lights, model, fixed, free: FreeSet, skips, **data) -> V
     ambient = jnp.asarray(model.global_ambient, dtype)
     plan, keep, has_specular = _decide_plan(tuple(map(np.asarray, colors)),
                                             jax.tree.map(np.asarray, fixed), free, skips)
-    staged = _stage_view(samples, lights, model, colors, ambient, fixed, plan, keep,
-                         has_specular)
+    staged = _fold(_stage_each_light(samples, lights, model), colors, ambient, fixed, plan,
+                   keep, has_specular)
     trim = lambda x: jnp.asarray(np.asarray(x)[:rows])  # drop the padding (no compile)
     terms, colors, light_in, specular_in, constant = staged
     terms, light_in, specular_in, constant = jax.tree.map(
