@@ -45,6 +45,7 @@ from ._problem import (
     natural,
     residuals,
 )
+from ._varpro import multistart as better_start
 
 
 def _pad(x, rows: int, columns: int | None = None):
@@ -128,6 +129,20 @@ def _solve_one(y0, problem, solver, max_steps):
     sol = optx.least_squares(residuals, solver, y0, args=problem, max_steps=max_steps,
                              throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _starts(problems, use_multistart: bool):
+    """Each stacked problem's starting materials (after `multistart`, if asked) and its
+    unconstrained start `y0`, one problem after another on one device (the multi-start's
+    batched 4x4 solves, run from two CPU devices at once, could deadlock jaxlib 0.10)."""
+
+    def one(problem):
+        if use_multistart:
+            problem = better_start(problem)
+        return problem.fixed, initial_params(problem, None)
+
+    return jax.lax.map(one, problems)
 
 
 @eqx.filter_jit
@@ -225,6 +240,7 @@ def fit_many(
     atol: float | None = None,
     max_steps: int = 256,
     dtype: str = "float64",
+    multistart: bool = True,
     devices=None,
 ) -> tuple[list[FitResult], BatchTiming]:
     """Fit many independent scenes at once with Levenberg-Marquardt.
@@ -234,7 +250,7 @@ def fit_many(
     - `scenes`: the scenes (starting guesses in their materials).
     - `targets`: per scene, one target per view (default: the views' `target` files).
     - `free`: keyword only; material fields freed in every material of every scene.
-    - `rtol`, `atol`, `max_steps`, `dtype`: keyword only; as in `fit`.
+    - `rtol`, `atol`, `max_steps`, `dtype`, `multistart`: keyword only; as in `fit`.
     - `devices`: keyword only; the devices to shard the batch over (default: all of them,
       on every host once `jax.distributed.initialize()` has run; then every process calls
       `fit_many` with the same scenes and gets every result).
@@ -282,11 +298,13 @@ def fit_many(
             padded += [padded[-1]] * (per_device * device_count - count)
             columns += [columns[-1]] * (per_device * device_count - count)
             # numpy stacking: no compile per shape.
-            stack = lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape(
-                device_count, per_device, *np.shape(xs[0]))
-            stacked = jax.tree.map(stack, *padded)
-            y0 = jax.tree.map(stack, *[initial_params(p, None) for p in padded])
-            y0, stacked, cols = _place((y0, stacked, stack(*columns)), mesh)
+            stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *padded)
+            fixed, y0 = jax.tree.map(np.asarray, _starts(
+                jax.device_put(stacked, jax.local_devices()[0]), multistart))
+            stacked = eqx.tree_at(lambda p: p.fixed, stacked, fixed)
+            by_device = lambda x: x.reshape(device_count, per_device, *x.shape[1:])
+            y0, stacked, cols = _place(
+                jax.tree.map(by_device, (y0, stacked, np.stack(columns))), mesh)
             sequential = mesh.devices.flat[0].platform == "cpu"
             start = time.perf_counter()
             compiled = _solve_batch.lower(y0, stacked, solver, max_steps, sequential).compile()

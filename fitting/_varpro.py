@@ -46,32 +46,57 @@ def _blend(view, per_sample):
     return jnp.sum(x * w, axis=1)
 
 
+def _per_material(view, count: int, reduce, *arrays):
+    """Per material `m`, `reduce(*(x[pixels of m] for x in arrays))` (a sum over pixels),
+    stacked to `(count, ...)`, zero where `m` has no pixel in this view.
+
+    A staged view's pixels are sorted by material (`segments`: static slices); a padded view
+    of `fit_many`'s batch has no segments, and zeroes the other materials' pixels instead."""
+    if view.segments:
+        sums = {m: reduce(*(x[a:b] for x in arrays)) for m, a, b in view.segments}
+        zero = jnp.zeros_like(next(iter(sums.values())))
+        return jnp.stack([sums.get(m, zero) for m in range(count)])
+    pixel_material = view.terms.material.reshape(view.blend.shape)[:, 0]
+    masked = lambda x, m: jnp.where((pixel_material == m).reshape(-1, *[1] * (x.ndim - 1)),
+                                    x, 0.0)
+    return jnp.stack([reduce(*(masked(x, m) for x in arrays)) for m in range(count)])
+
+
 class _Static(eqx.Module):
     """The parts of the projection that do not depend on shininess, computed once per solve:
     per view the weighted emission/ambient/diffuse bases `(N, 3 fields, 3 channels)` and the
-    weighted target, per material the Gram block and right-hand side of those three fields."""
+    weighted target, per material the Gram block and right-hand side of those three fields,
+    `(M, 3 channels, 3, 3)` and `(M, 3, 3)`."""
 
     bases: tuple
     targets: tuple
-    gram: tuple
-    rhs: tuple
+    gram: jax.Array
+    rhs: jax.Array
 
 
 def _static(problem: Problem, count: int) -> _Static:
     bases, targets = [], []
-    gram = [0.0] * count
-    rhs = [0.0] * count
+    gram = rhs = 0.0
     for view in problem.views:
         ambient_in, diffuse_in = view.light_in
         per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in], axis=1)
         basis = _blend(view, per_sample) * view.sqrt_weight[:, None, :]
         target = view.target * view.sqrt_weight
-        for m, a, b in view.segments:
-            gram[m] = gram[m] + jnp.einsum("nfc,ngc->cfg", basis[a:b], basis[a:b])
-            rhs[m] = rhs[m] + jnp.einsum("nfc,nc->cf", basis[a:b], target[a:b])
+        gram = gram + _per_material(view, count, lambda b: jnp.einsum("nfc,ngc->cfg", b, b),
+                                    basis)
+        rhs = rhs + _per_material(view, count, lambda b, t: jnp.einsum("nfc,nc->cf", b, t),
+                                  basis, target)
         bases.append(basis)
         targets.append(target)
-    return _Static(tuple(bases), tuple(targets), tuple(gram), tuple(rhs))
+    return _Static(tuple(bases), tuple(targets), gram, rhs)
+
+
+def _shown(problem: Problem, count: int) -> list[bool]:
+    """Per material, whether any pixel may show it (statically known for sorted views)."""
+    if not all(view.segments for view in problem.views):
+        return [True] * count
+    seen = {m for view in problem.views for m, _, _ in view.segments}
+    return [m in seen for m in range(count)]
 
 
 def project(log_shininess, problem: Problem, static: _Static):
@@ -95,22 +120,21 @@ def project(log_shininess, problem: Problem, static: _Static):
     count, dtype = shininess.shape[0], shininess.dtype
     free = _free_fields(problem, count)
     colors = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=1)  # (M, 4, 3)
-    cross = [0.0] * count  # (3 channels, 3 fields): static basis . specular basis
-    square = [0.0] * count  # (3,): specular basis . itself
-    spec_rhs = [0.0] * count  # (3,): specular basis . target
+    cross = square = spec_rhs = 0.0  # static basis . specular basis; its square; . target
     specular = []
     for view, basis, target in zip(problem.views, static.bases, static.targets):
         terms = view.terms
         spec = _blend(view, dl.incoming_specular(
             terms, shininess[terms.material], view.light_colors[2]
         )) * view.sqrt_weight
-        for m, a, b in view.segments:
-            cross[m] = cross[m] + jnp.einsum("nfc,nc->cf", basis[a:b], spec[a:b])
-            square[m] = square[m] + jnp.sum(spec[a:b] ** 2, axis=0)
-            spec_rhs[m] = spec_rhs[m] + jnp.sum(spec[a:b] * target[a:b], axis=0)
+        cross = cross + _per_material(
+            view, count, lambda b, sp: jnp.einsum("nfc,nc->cf", b, sp), basis, spec)
+        square = square + _per_material(view, count, lambda sp: jnp.sum(sp**2, axis=0), spec)
+        spec_rhs = spec_rhs + _per_material(
+            view, count, lambda sp, t: jnp.sum(sp * t, axis=0), spec, target)
         specular.append(spec)
-    for m in range(count):
-        if not free[m] or isinstance(static.gram[m], float):
+    for m, shown in enumerate(_shown(problem, count)):
+        if not free[m] or not shown:
             continue
         gram = jnp.zeros((3, 4, 4), dtype)
         gram = gram.at[:, :3, :3].set(static.gram[m]).at[:, :3, 3].set(cross[m])
@@ -121,19 +145,32 @@ def project(log_shininess, problem: Problem, static: _Static):
         system = gram[:, f_idx][:, :, f_idx]
         # A whisker of ridge keeps the factorisation alive when a trial step makes a column
         # vanish (a huge shininess leaves no highlight in view).
+        eye = jnp.eye(len(f_idx), dtype=dtype)[None]
         scale = jnp.max(jnp.diagonal(system, axis1=-2, axis2=-1), axis=-1)
         ridge = jnp.finfo(dtype).eps * 16 * jnp.maximum(scale, jnp.finfo(dtype).tiny)
-        system = system + ridge[:, None, None] * jnp.eye(len(f_idx), dtype=dtype)[None]
-        solved = jnp.linalg.solve(system, (rhs[:, f_idx] - known)[..., None])[..., 0]
+        system = system + ridge[:, None, None] * eye
+        right = rhs[:, f_idx] - known
+        # A padded material of a `fit_many` batch has no pixel: it keeps its colours.
+        empty = scale == 0
+        system = jnp.where(empty[:, None, None], eye, system)
+        right = jnp.where(empty[:, None], colors[m, f_idx].T, right)
+        solved = jnp.linalg.solve(system, right[..., None])[..., 0]
         colors = colors.at[m, f_idx].set(solved.T)
     residual = []
     losses = jnp.zeros((count,), dtype)
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
-        for m, a, b in view.segments:
-            image = (jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3])
-                     + spec[a:b] * colors[m, 3][None, :])
-            residual.append((image - target[a:b]).reshape(-1))
-            losses = losses.at[m].add(0.5 * jnp.sum(residual[-1] ** 2))
+        if view.segments:  # each material's pixels are one slice
+            for m, a, b in view.segments:
+                image = (jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3])
+                         + spec[a:b] * colors[m, 3][None, :])
+                residual.append((image - target[a:b]).reshape(-1))
+                losses = losses.at[m].add(0.5 * jnp.sum(residual[-1] ** 2))
+        else:
+            own = colors[view.terms.material.reshape(view.blend.shape)[:, 0]]  # (N, 4, 3)
+            image = jnp.einsum("nfc,nfc->nc", basis, own[:, :3]) + spec * own[:, 3]
+            residual.append((image - target).reshape(-1))
+            losses = losses + _per_material(view, count, lambda r: 0.5 * jnp.sum(r**2),
+                                            image - target)
     return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual), losses
 
 

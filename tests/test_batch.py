@@ -11,10 +11,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import problem
+from helpers import dataset, problem
 
 import difflight as dl
 import fitting
+from fitting._demo import NEUTRAL
 
 
 FIELDS = ("ambient", "diffuse", "specular", "shininess")
@@ -85,6 +86,27 @@ def test_batch_analysis_matches_each_fit_alone():
     assert any(r.undetermined for r in batched)
     for scene, target, result in zip(scenes, targets, batched):
         _assert_same_analysis(result, fitting.fit(scene, target, free=free))
+
+
+def test_batch_multistart_rescues_poor_starting_shininess():
+    """Every shininess 100x off the truth (see test_honest_failure): with the multi-start
+    (the default, as in `fit`) the batch recovers the truth; without it the too-high start
+    stops with its lobe on no pixel and the colours far off."""
+    scenes, truths = [], []
+    for factor in (100.0, 0.01):
+        _, exact, _, truth = problem("default", (32, 32))
+        data = json.loads((dataset("default", (32, 32)) / "scene.json").read_text())
+        data["materials"] = {name: dict(NEUTRAL, shininess=m["shininess"] * factor)
+                             for name, m in data["materials"].items()}
+        scenes.append(dl.parse_scene(data))
+        truths.append(truth)
+    targets = [exact] * 2
+    rescued, _ = fitting.fit_many(scenes, targets)
+    for result, truth in zip(rescued, truths):
+        assert result.converged, result.reason
+        assert max(fitting.relative_errors(result, truth).values()) <= 1e-6
+    stuck, _ = fitting.fit_many(scenes[:1], targets[:1], multistart=False)
+    assert max(fitting.relative_errors(stuck[0], truths[0]).values()) > 0.1
 
 
 def test_sharded_batch_matches_one_device():
