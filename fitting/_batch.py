@@ -221,13 +221,15 @@ def batch_mesh(devices=None) -> jax.sharding.Mesh:
 @dataclasses.dataclass(frozen=True)
 class BatchTiming:
     """Where `fit_many`'s time went: solver compiles, solves (all groups), the number of
-    groups compiled, staging (reading targets, rasterizing, `build_problem`) and the analysis
-    (Jacobians at the solutions, standard errors, identifiability; its compiles included)."""
+    groups compiled, staging (reading targets, rasterizing, `build_problem`), the starts (the
+    multi-start) and the analysis (Jacobians at the solutions, standard errors,
+    identifiability); the last three with their compiles."""
 
     compile_seconds: float
     seconds: float
     groups: int
     staging_seconds: float = 0.0
+    start_seconds: float = 0.0
     analysis_seconds: float = 0.0
 
 
@@ -266,7 +268,7 @@ def fit_many(
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     mesh = batch_mesh(devices)
     results: list[FitResult | None] = [None] * len(scenes)
-    compile_total = run_total = analysis_total = 0.0
+    compile_total = run_total = analysis_total = start_total = 0.0
     with jax.enable_x64(dtype == "float64"):
         start = time.perf_counter()
         loaded = [[dl.read_image(t) if isinstance(t, str) or hasattr(t, "__fspath__") else t
@@ -299,8 +301,10 @@ def fit_many(
             columns += [columns[-1]] * (per_device * device_count - count)
             # numpy stacking: no compile per shape.
             stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *padded)
+            start = time.perf_counter()
             fixed, y0 = jax.tree.map(np.asarray, _starts(
                 jax.device_put(stacked, jax.local_devices()[0]), multistart))
+            start_total += time.perf_counter() - start
             stacked = eqx.tree_at(lambda p: p.fixed, stacked, fixed)
             by_device = lambda x: x.reshape(device_count, per_device, *x.shape[1:])
             y0, stacked, cols = _place(
@@ -336,4 +340,4 @@ def fit_many(
                 )
             analysis_total += time.perf_counter() - start
     return results, BatchTiming(compile_total, run_total, len(groups), staging_total,
-                                analysis_total)
+                                start_total, analysis_total)

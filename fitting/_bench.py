@@ -465,7 +465,8 @@ def _bench_many(count: int, size: int) -> dict:
     return {
         "devices": jax.device_count(), "scenes": count, "size": size,
         "compile_s": timing.compile_seconds, "solve_s": timing.seconds, "groups": timing.groups,
-        "staging_s": timing.staging_seconds, "analysis_s": timing.analysis_seconds,
+        "staging_s": timing.staging_seconds, "start_s": timing.start_seconds,
+        "analysis_s": timing.analysis_seconds,
         "total_s": total, "scenes_per_s": count / timing.seconds,
         "scenes_per_s_total": count / total,
         "converged": sum(r.converged for r in results),
@@ -473,27 +474,33 @@ def _bench_many(count: int, size: int) -> dict:
     }
 
 
-def run_many(*, count: int = 64, size: int = 64) -> list[dict]:
-    rows = []
-    for devices in (1, 2):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-        cmd = [sys.executable, "-m", "fitting._bench", "many", str(count), str(size)]
-        done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
-        if done.returncode != 0:
-            raise RuntimeError(f"bench many ({devices} devices): exit {done.returncode}: "
-                               f"{(done.stderr.strip().splitlines() or [''])[-1]}")
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    return rows
+def run_many(*, count: int = 64, size: int = 64, repeats: int = 3) -> list[dict]:
+    """`_bench_many` on one and two forced devices, `repeats` times in alternation (each in
+    its own process); per device count, the median of each figure."""
+    runs: dict[int, list[dict]] = {1: [], 2: []}
+    for _ in range(repeats):
+        for devices in runs:
+            env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+            cmd = [sys.executable, "-m", "fitting._bench", "many", str(count), str(size)]
+            done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
+            if done.returncode != 0:
+                raise RuntimeError(f"bench many ({devices} devices): exit {done.returncode}: "
+                                   f"{(done.stderr.strip().splitlines() or [''])[-1]}")
+            runs[devices].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    return [{key: float(np.median([r[key] for r in rows])) if isinstance(rows[0][key], float)
+             else rows[0][key] for key in rows[0]} | {"repeats": repeats}
+            for rows in runs.values()]
 
 
 def render_many(rows: list[dict]) -> str:
-    lines = ["| devices | scenes | size | buckets | staging s | compile s | solve s | analysis s "
-             "| total s | scenes / s (solve) | scenes / s (total) | converged | peak RSS MiB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| devices | scenes | size | buckets | staging s | multi-start s | compile s | "
+             "solve s | analysis s | total s | scenes / s (solve) | scenes / s (total) | "
+             "converged | peak RSS MiB |", "|---" * 14 + "|"]
     for r in rows:
         lines.append(
             f"| {r['devices']} | {r['scenes']} | {r['size']}² | {r['groups']} | "
-            f"{r['staging_s']:.1f} | {r['compile_s']:.1f} | {r['solve_s']:.2f} | "
+            f"{r['staging_s']:.1f} | {r['start_s']:.1f} | {r['compile_s']:.1f} | "
+            f"{r['solve_s']:.2f} | "
             f"{r['analysis_s']:.1f} | {r['total_s']:.1f} | {r['scenes_per_s']:.1f} | "
             f"{r['scenes_per_s_total']:.2f} | {r['converged']}/{r['scenes']} | "
             f"{r['peak_rss_mib']:.0f} |"
