@@ -32,7 +32,14 @@ from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 import difflight as dl
 
-from ._fit import FitResult, Linearization, _default_tolerance, finish, linearize
+from ._fit import (
+    FitResult,
+    Linearization,
+    _default_tolerance,
+    check_options,
+    finish,
+    linearize,
+)
 from ._problem import (
     DEFAULT_FREE,
     FreeSet,
@@ -260,9 +267,12 @@ def fit_many(
     **Returns:** `(results, timing)`: one `FitResult` per scene, in order (its `seconds` is the
     batch's run time divided by the batch size), and a `BatchTiming`.
     """
+    check_options(dtype=dtype, max_steps=max_steps, rtol=rtol, atol=atol)
     if not scenes:
         return [], BatchTiming(0.0, 0.0, 0)
     targets = [[v.target for v in s.views] for s in scenes] if targets is None else targets
+    if len(targets) != len(scenes):
+        raise dl.InputError(f"targets: {len(targets)} given for {len(scenes)} scenes")
     rtol = _default_tolerance(dtype) if rtol is None else rtol
     atol = _default_tolerance(dtype) if atol is None else atol
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)

@@ -190,13 +190,8 @@ def fit(
 
     **Returns:** a `FitResult`.
     """
-    if dtype not in ("float64", "float32"):
-        raise dl.InputError(f"dtype: must be 'float64' or 'float32', got {dtype!r}")
-    if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
-        raise dl.InputError(f"max_steps: must be an integer >= 1, got {max_steps}")
-    for name, value in (("rtol", rtol), ("atol", atol), ("noise_sigma", noise_sigma)):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise dl.InputError(f"{name}: must be a finite number >= 0, got {value}")
+    check_options(dtype=dtype, max_steps=max_steps, rtol=rtol, atol=atol,
+                  noise_sigma=noise_sigma)
     if targets is None:
         targets = [view.target for view in scene.views]
         missing = [i for i, t in enumerate(targets) if t is None]
@@ -233,6 +228,17 @@ def fit(
             learning_rate=learning_rate, dtype=dtype, noise_sigma=noise_sigma,
             history=history, progress=progress, targets=targets,
         )
+
+
+def check_options(*, dtype, max_steps, **tolerances):
+    """One-line errors for the solver options `fit` and `fit_many` share."""
+    if dtype not in ("float64", "float32"):
+        raise dl.InputError(f"dtype: must be 'float64' or 'float32', got {dtype!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or max_steps < 1):
+        raise dl.InputError(f"max_steps: must be an integer >= 1, got {max_steps}")
+    for name, value in tolerances.items():
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise dl.InputError(f"{name}: must be a finite number >= 0, got {value}")
 
 
 def _default_tolerance(dtype: str) -> float:

@@ -191,3 +191,20 @@ def test_shard_problem_places_pixels_on_every_device():
         assert len({s.data.shape for s in x.addressable_shards}) == 1  # equal halves
         assert x.addressable_shards[0].data.shape[0] == x.shape[0] // 2
     assert view.light_colors[2].sharding.is_fully_replicated
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"dtype": "float16"}, "dtype: must be"),
+    ({"max_steps": 0}, "max_steps: must be an integer >= 1"),
+    ({"rtol": -1.0}, "rtol: must be a finite number >= 0"),
+])
+def test_bad_options_are_one_line_errors(kwargs, message):
+    scenes, targets, _ = _cases()
+    with pytest.raises(dl.InputError, match=message):
+        fitting.fit_many(scenes[:1], targets[:1], **kwargs)
+
+
+def test_target_count_must_match_scene_count():
+    scenes, targets, _ = _cases()
+    with pytest.raises(dl.InputError, match="targets: 1 given for 2 scenes"):
+        fitting.fit_many(scenes[:2], targets[:1])
