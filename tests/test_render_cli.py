@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -228,3 +229,18 @@ def test_console_script_bad_scene(tmp_path):
     assert result.stdout == ""
     assert not out.exists()
 
+
+
+def test_console_script_demo(tmp_path):
+    """`difflight demo` (what `make demo` runs): synthesizes the default preset, fits it from
+    the neutral start, and writes its report; every parameter comes back to 1e-5."""
+    out = tmp_path / "demo"
+    result = subprocess.run([str(SCRIPT), "demo", "--out", str(out)],
+                            capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for name in ("result.json", "fit.png", "fit.exr", "convergence.png"):
+        assert (out / name).stat().st_size > 0, name
+    report = json.loads((out / "result.json").read_text())
+    assert report["converged"] and not report["undetermined"]
+    worst = re.search(r"worst relative error (\S+) ", result.stdout)
+    assert worst and float(worst.group(1)) <= 1e-5, result.stdout[-500:]
