@@ -65,23 +65,30 @@ def _scene(camera, objects, materials, lights, **model) -> dict:
     }
 
 
+def _sphere_and_torus_objects(materials: tuple[str, str], subdivisions: int,
+                              sections: tuple[int, int]) -> list[dict]:
+    """An icosphere beside a tilted torus, at the given tessellation."""
+    return [
+        {
+            "name": "sphere", "mesh": {"primitive": "icosphere", "subdivisions": subdivisions},
+            "translate": [-1.15, 0.0, 0.0], "material": materials[0],
+        },
+        {
+            "name": "torus",
+            "mesh": {
+                "primitive": "torus", "major_radius": 0.75, "minor_radius": 0.3,
+                "major_sections": sections[0], "minor_sections": sections[1],
+            },
+            "rotate_deg": [60.0, 0.0, 0.0], "translate": [1.2, 0.0, 0.0],
+            "material": materials[1],
+        },
+    ]
+
+
 def _sphere_and_torus(clay: dict, glaze: dict, lights: list, **model) -> dict:
     return _scene(
         _camera([0.0, 1.2, 6.5], [0.0, 0.0, 0.0]),
-        [
-            {
-                "name": "sphere", "mesh": {"primitive": "icosphere", "subdivisions": 4},
-                "translate": [-1.15, 0.0, 0.0], "material": "clay",
-            },
-            {
-                "name": "torus",
-                "mesh": {
-                    "primitive": "torus", "major_radius": 0.75, "minor_radius": 0.3,
-                    "major_sections": 96, "minor_sections": 48,
-                },
-                "rotate_deg": [60.0, 0.0, 0.0], "translate": [1.2, 0.0, 0.0], "material": "glaze",
-            },
-        ],
+        _sphere_and_torus_objects(("clay", "glaze"), 4, (96, 48)),
         {"clay": clay, "glaze": glaze},
         lights,
         **model,
@@ -227,20 +234,7 @@ def _two_sided_files() -> dict[str, str]:
 def _low_poly(shading: str) -> dict:
     if shading == "gouraud":
         # Coarse meshes, so that per-vertex lighting visibly differs from per-pixel lighting.
-        objects = [
-            {
-                "name": "sphere", "mesh": {"primitive": "icosphere", "subdivisions": 2},
-                "translate": [-1.15, 0.0, 0.0], "material": "a",
-            },
-            {
-                "name": "torus",
-                "mesh": {
-                    "primitive": "torus", "major_radius": 0.75, "minor_radius": 0.3,
-                    "major_sections": 24, "minor_sections": 12,
-                },
-                "rotate_deg": [60.0, 0.0, 0.0], "translate": [1.2, 0.0, 0.0], "material": "b",
-            },
-        ]
+        objects = _sphere_and_torus_objects(("a", "b"), 2, (24, 12))
     else:
         objects = [
             {
