@@ -27,7 +27,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jax.experimental import multihost_utils
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 import difflight as dl
@@ -36,6 +35,7 @@ from ._fit import (
     FitResult,
     Linearization,
     _default_tolerance,
+    _on_host,
     check_options,
     finish,
     linearize,
@@ -118,14 +118,14 @@ def shard_problem(problem: Problem, mesh: jax.sharding.Mesh) -> Problem:
         n, k = view.blend.shape
         padded = _pad_view(view, -(-n // count) * count, view.terms.factor.shape[1], view.plan,
                            keep_segments=True)
-        padded = jax.device_put(padded, replicated)
-        views.append(eqx.tree_at(
+        padded = eqx.tree_at(
             lambda v: (v.terms, v.blend, v.target, v.sqrt_weight, v.light_in, v.specular_in,
                        v.constant),
-            padded, replace_fn=lambda x: jax.device_put(x, rows),
-        ))
-    fixed = jax.device_put(problem.fixed, replicated)
-    return Problem(tuple(views), fixed, problem.free)
+            padded, replace_fn=lambda node: _global(node, rows),
+        )
+        views.append(eqx.tree_at(lambda v: (v.light_colors, v.global_ambient), padded,
+                                 replace_fn=lambda node: _global(node, replicated)))
+    return Problem(tuple(views), _global(problem.fixed, replicated), problem.free)
 
 
 def _structure(problem: Problem):
@@ -203,18 +203,15 @@ def _message(code) -> str:
     return optx.RESULTS[item]
 
 
-def _place(tree, mesh: jax.sharding.Mesh):
-    """numpy arrays (every process holds the whole batch) as global arrays split on their
-    first axis over `mesh`; each process fills only its own devices' shards, so the same
-    call serves one process or many (`jax.distributed`)."""
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.tree.map(
-        lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]), tree)
+def _global(tree, sharding: NamedSharding):
+    """Arrays that every process holds whole, as global arrays with `sharding`: each process
+    fills only its own devices' shards, so the same call serves one process or many
+    (`jax.distributed`)."""
+    def one(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
 
-
-def _gather(x) -> np.ndarray:
-    """A global array, whole, on every process (its shards may live on other hosts)."""
-    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return jax.tree.map(one, tree)
 
 
 def batch_mesh(devices=None) -> jax.sharding.Mesh:
@@ -317,8 +314,9 @@ def fit_many(
             start_total += time.perf_counter() - start
             stacked = eqx.tree_at(lambda p: p.fixed, stacked, fixed)
             by_device = lambda x: x.reshape(device_count, per_device, *x.shape[1:])
-            y0, stacked, cols = _place(
-                jax.tree.map(by_device, (y0, stacked, np.stack(columns))), mesh)
+            y0, stacked, cols = _global(
+                jax.tree.map(by_device, (y0, stacked, np.stack(columns))),
+                NamedSharding(mesh, PartitionSpec("batch")))
             sequential = mesh.devices.flat[0].platform == "cpu"
             start = time.perf_counter()
             compiled = _solve_batch.lower(y0, stacked, solver, max_steps, sequential).compile()
@@ -331,7 +329,7 @@ def fit_many(
             start = time.perf_counter()
             with jax.enable_x64(True):  # the analysis runs in float64 (see `finish`)
                 analysed = _linearize_batch(y, stacked, cols)
-            flat = lambda x: _gather(x).reshape(device_count * per_device, *x.shape[2:])
+            flat = lambda x: _on_host(x).reshape(device_count * per_device, *x.shape[2:])
             result, steps, (theta, lin) = jax.tree.map(flat, (result, steps, analysed))
             for row, i in enumerate(members):
                 problem = problems[i]

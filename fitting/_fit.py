@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.experimental import multihost_utils
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float
 
@@ -186,7 +187,9 @@ def fit(
       (see `fitting._varpro.multistart`). A start 100x off can otherwise leave a lobe on no
       pixel, where a local solver stops. Skipped when light colours are free.
     - `devices`: keyword only; split every view's pixels over these devices (`jax.sharding`,
-      one SPMD solve; for many views or large frames). Default: one device.
+      one SPMD solve; for many views or large frames), on several hosts too after
+      `jax.distributed.initialize()` (every process then calls `fit` alike). Default: one
+      device.
 
     **Returns:** a `FitResult`.
     """
@@ -314,6 +317,14 @@ def linearize(theta: dict, problem: Problem, columns=None) -> Linearization:
 _linearize_jit = eqx.filter_jit(linearize)
 
 
+def _on_host(x) -> np.ndarray:
+    """An array, whole, in numpy: gathered from every process when it is sharded over hosts
+    (`fit(..., devices=...)` under `jax.distributed`)."""
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
 def _assembled(problem: Problem, theta: dict) -> tuple[dl.Material, list]:
     """`assemble` in numpy (no compile per scene shape): fitted materials and light colours."""
     materials = jax.tree.map(np.array, problem.fixed)
@@ -340,9 +351,9 @@ def finish(scene, problem: Problem, theta: dict, *, result: str, iterations: int
     rss, factor, finite = (np.asarray(x) for x in (linearization.rss, linearization.factor,
                                                      linearization.finite))
     materials, colors = _assembled(problem, theta)
-    usable_mask = np.concatenate([np.asarray(v.sqrt_weight).reshape(-1) > 0
+    usable_mask = np.concatenate([_on_host(v.sqrt_weight).reshape(-1) > 0
                                   for v in problem.views])
-    targets_flat = np.concatenate([np.asarray(v.target).reshape(-1) for v in problem.views])
+    targets_flat = np.concatenate([_on_host(v.target).reshape(-1) for v in problem.views])
     usable = int(usable_mask.sum())
     loss = 0.5 * float(rss)
     rmse = float(np.sqrt(rss / max(usable, 1)))

@@ -118,32 +118,56 @@ def test_sharded_batch_matches_one_device():
         assert a.iterations == b.iterations
 
 
-def test_two_processes_match_one_process():
-    """`fit_many` across hosts: two processes joined by `jax.distributed` (one CPU device
-    each, the batch's global arrays split between them) give what one process with two
-    devices gives, on both processes."""
+def _sharded_fit_case():
+    """The one-fit case of the sharded tests: `(scene, targets, free)`."""
+    scene, targets, _, _ = problem("multi_light", (33, 33))
+    return scene, targets, ("emission", "ambient", "diffuse", "specular", "shininess")
+
+
+def _two_processes(mode: str) -> list[list[dict]]:
+    """Each process's results from `multihost_worker.py mode` run in two processes."""
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent),
                                                       os.environ.get("PYTHONPATH", "")]))
     env.pop("XLA_FLAGS", None)
-    worker = [sys.executable, str(Path(__file__).parent / "multihost_worker.py")]
+    worker = [sys.executable, str(Path(__file__).parent / "multihost_worker.py"), mode]
     runs = [subprocess.Popen(worker + [str(i), str(port)], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
     outputs = [run.communicate(timeout=600) for run in runs]
     for run, (_, err) in zip(runs, outputs):
         assert run.returncode == 0, err[-2000:]
+    return [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs]
+
+
+def _assert_same_summary(got: dict, want: fitting.FitResult, rtol: float):
+    assert got["converged"] and got["iterations"] == want.iterations
+    for name, material in got["materials"].items():
+        for field, value in material.items():
+            np.testing.assert_allclose(value, getattr(want.materials[name], field), rtol=rtol,
+                                       atol=1e-14, err_msg=f"{name}.{field}")
+        for field, value in got["std_errors"].get(name, {}).items():
+            np.testing.assert_allclose(value, want.std_errors[name][field], rtol=1e-9)
+
+
+def test_two_processes_match_one_process():
+    """`fit_many` across hosts: two processes joined by `jax.distributed` (one CPU device
+    each, the batch's global arrays split between them) give what one process with two
+    devices gives, on both processes."""
     one, _ = _batched_on_two_devices()
-    for out, _ in outputs:
-        for got, want in zip(json.loads(out.strip().splitlines()[-1]), one):
-            assert got["converged"] and got["iterations"] == want.iterations
-            for name, material in got["materials"].items():
-                for field, value in material.items():
-                    np.testing.assert_allclose(
-                        value, getattr(want.materials[name], field), rtol=1e-12, atol=1e-14)
-                for field, value in got["std_errors"].get(name, {}).items():
-                    np.testing.assert_allclose(value, want.std_errors[name][field], rtol=1e-9)
+    for results in _two_processes("many"):
+        for got, want in zip(results, one):
+            _assert_same_summary(got, want, rtol=1e-12)
+
+
+def test_fit_sharded_over_two_processes_matches_one_process():
+    """One `fit(..., devices=jax.devices())` across hosts: its pixels split between two
+    processes give what one process with its pixels on two devices gives."""
+    scene, targets, free = _sharded_fit_case()
+    want = fitting.fit(scene, targets, free=free, devices=jax.devices())
+    for (got,) in _two_processes("fit"):
+        _assert_same_summary(got, want, rtol=1e-9)
 
 
 def test_batch_mesh_uses_auto_axes():
@@ -170,8 +194,8 @@ def test_fit_with_pixels_sharded_matches_one_device(solver):
     are padded) and gives the one-device answer: parameters within 1e-7 relative. (Sums over
     pixels add in another order, so the last steps, and the step count, differ: both stop
     once a step changes the parameters by less than 1e-10 relative.)"""
-    scene, targets, _, truth = problem("multi_light", (33, 33))
-    free = ("emission", "ambient", "diffuse", "specular", "shininess")  # all separable here
+    scene, targets, free = _sharded_fit_case()  # all five fields are separable here
+    truth = problem("multi_light", (33, 33))[3]
     one = fitting.fit(scene, targets, solver=solver, free=free)
     two = fitting.fit(scene, targets, solver=solver, free=free, devices=jax.devices())
     assert one.converged and two.converged, (one.reason, two.reason)
