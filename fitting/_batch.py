@@ -333,8 +333,7 @@ def fit_many(
             result, steps, (theta, lin) = jax.tree.map(flat, (result, steps, analysed))
             for row, i in enumerate(members):
                 problem = problems[i]
-                p = sum(len(ix) * (1 if f == "shininess" else 3)
-                        for f, ix in problem.free.materials)
+                p = len(problem.free.names(scenes[i].material_names))  # its own columns
                 results[i] = finish(
                     scenes[i], problem,
                     {f: theta[f][row][np.asarray(ix)] for f, ix in problem.free.materials},

@@ -340,9 +340,15 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
 _stage_lights = eqx.filter_jit(dl.stage)
 
 
-def _stage_each_light(samples, lights, model) -> dl.LightTerms:
-    """`dl.stage(samples, lights, model)`, one light per compiled call, columns joined in
-    numpy (no compile per light count)."""
+def _stage_padded(samples, lights, model, corners: int) -> dl.LightTerms:
+    """`dl.stage` of a view's pixel-major samples (`corners` per pixel), padded at the end
+    to `bucket(N)` pixels with copies of the last sample so views of similar size share the
+    compiled staging; one light per compiled call, columns joined in numpy (no compile per
+    light count)."""
+    rows = samples.position.shape[0]
+    take = np.concatenate([np.arange(rows),
+                           np.full(bucket(rows // corners) * corners - rows, rows - 1)])
+    samples = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[take]), samples)
     if not lights:
         return _stage_lights(samples, (), model)
     columns = [_stage_lights(samples, (light,), model) for light in lights]
@@ -375,25 +381,18 @@ def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
     return terms, colors, light_in, specular_in, constant
 
 
-def _plan_view(samples, lights, model, fixed, free: FreeSet, skips, **data) -> ViewData:
-    """Stage a view's `N * K` samples (pixel-major) and decide its `Plan` (see `Plan`).
-
-    The samples are padded to `bucket(N)` pixels (copies of the last, dropped again) so
-    views of similar size share the compiled staging.
-    """
+def _plan_view(terms, lights, model, fixed, free: FreeSet, skips, **data) -> ViewData:
+    """Decide a view's `Plan` (see `Plan`) and fold its staged `terms` (padded rows at the
+    end, dropped here) into what the plan needs."""
     n, k = data["blend"].shape
-    rows = n * k
-    take = np.concatenate([np.arange(rows), np.full((bucket(n) - n) * k, rows - 1)])
-    samples = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[take]), samples)
-    dtype = samples.position.dtype
+    dtype = terms.factor.dtype
     colors = dl.light_colors(lights, dtype)
     ambient = jnp.asarray(model.global_ambient, dtype)
     plan, keep, has_specular = _decide_plan(tuple(map(np.asarray, colors)),
                                             jax.tree.map(np.asarray, fixed), free, skips)
-    staged = _fold(_stage_each_light(samples, lights, model), colors, ambient, fixed, plan,
-                   keep, has_specular)
-    trim = lambda x: jnp.asarray(np.asarray(x)[:rows])  # drop the padding (no compile)
-    terms, colors, light_in, specular_in, constant = staged
+    terms, colors, light_in, specular_in, constant = _fold(
+        terms, colors, ambient, fixed, plan, keep, has_specular)
+    trim = lambda x: jnp.asarray(np.asarray(x)[:n * k])  # drop the padding (no compile)
     terms, light_in, specular_in, constant = jax.tree.map(
         trim, (terms, light_in, specular_in, constant))
     plan = dataclasses.replace(plan, constant=bool(np.any(np.asarray(constant) != 0)))
@@ -488,17 +487,16 @@ def build_problem(
             lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
             view.lights,
         )
+        k = frags.corners
+        terms = _stage_padded(frags.samples, lights, view.model, k)
         # Sort the pixels by the material that shades them: each material's pixels are then one
         # static slice, so per-material sums are slices, not scatters (see `_varpro`).
-        k = frags.corners
-        shading = np.asarray(frags.samples.material)
-        if view.model.two_sided:  # back faces are shaded by the back material (`dl.stage`)
-            shading = np.where(np.asarray(frags.samples.front_facing), shading,
-                               np.asarray(frags.samples.back_material))
-        pixel_material = shading.reshape(-1, k)[:, 0]
+        rows = frags.weights.shape[0] * k
+        pixel_material = np.asarray(terms.material)[:rows].reshape(-1, k)[:, 0]
         order = np.argsort(pixel_material, kind="stable")
-        sample_order = (order[:, None] * k + np.arange(k)).reshape(-1)
-        samples = jax.tree.map(lambda x: np.asarray(x)[sample_order], frags.samples)
+        sample_order = np.concatenate([(order[:, None] * k + np.arange(k)).reshape(-1),
+                                       np.arange(rows, terms.material.shape[0])])  # padding
+        terms = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[sample_order]), terms)
         sorted_material = pixel_material[order]
         bounds = np.flatnonzero(np.diff(sorted_material)) + 1
         starts = np.concatenate([[0], bounds])
@@ -507,7 +505,7 @@ def build_problem(
             (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
         )
         views.append(_plan_view(
-            samples, lights, view.model, fixed, free_set, skips,
+            terms, lights, view.model, fixed, free_set, skips,
             blend=jnp.asarray(np.asarray(frags.weights)[order]),
             target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order], dtype),
             sqrt_weight=jnp.asarray(sqrt_weight[order], dtype),

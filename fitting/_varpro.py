@@ -46,6 +46,11 @@ def _blend(view, per_sample):
     return jnp.sum(x * w, axis=1)
 
 
+def _pixel_material(view):
+    """Each pixel's material index `(N,)` (its samples share it)."""
+    return view.terms.material.reshape(view.blend.shape)[:, 0]
+
+
 def _per_material(view, count: int, reduce, *arrays):
     """Per material `m`, `reduce(*(x[pixels of m] for x in arrays))` (a sum over pixels),
     stacked to `(count, ...)`, zero where `m` has no pixel in this view.
@@ -56,7 +61,7 @@ def _per_material(view, count: int, reduce, *arrays):
         sums = {m: reduce(*(x[a:b] for x in arrays)) for m, a, b in view.segments}
         zero = jnp.zeros_like(next(iter(sums.values())))
         return jnp.stack([sums.get(m, zero) for m in range(count)])
-    pixel_material = view.terms.material.reshape(view.blend.shape)[:, 0]
+    pixel_material = _pixel_material(view)
     masked = lambda x, m: jnp.where((pixel_material == m).reshape(-1, *[1] * (x.ndim - 1)),
                                     x, 0.0)
     return jnp.stack([reduce(*(masked(x, m) for x in arrays)) for m in range(count)])
@@ -166,7 +171,7 @@ def project(log_shininess, problem: Problem, static: _Static):
                 residual.append((image - target[a:b]).reshape(-1))
                 losses = losses.at[m].add(0.5 * jnp.sum(residual[-1] ** 2))
         else:
-            own = colors[view.terms.material.reshape(view.blend.shape)[:, 0]]  # (N, 4, 3)
+            own = colors[_pixel_material(view)]  # (N, 4, 3)
             image = jnp.einsum("nfc,nfc->nc", basis, own[:, :3]) + spec * own[:, 3]
             residual.append((image - target).reshape(-1))
             losses = losses + _per_material(view, count, lambda r: 0.5 * jnp.sum(r**2),

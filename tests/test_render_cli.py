@@ -230,7 +230,6 @@ def test_console_script_bad_scene(tmp_path):
     assert not out.exists()
 
 
-
 def test_console_script_demo(tmp_path):
     """`difflight demo` (what `make demo` runs): synthesizes the default preset, fits it from
     the neutral start, and writes its report; every parameter comes back to 1e-5."""
