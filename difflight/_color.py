@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 
-def apply_exposure(linear: Float[ArrayLike, "..."], stops: float = 0.0) -> Float[Array, "..."]:
+def apply_exposure(linear: Float[ArrayLike, "..."], stops: float) -> Float[Array, "..."]:
     """Scale linear radiance by `2**stops` (photographic exposure)."""
     return jnp.asarray(linear) * (2.0**stops)
 

@@ -1,13 +1,8 @@
-"""jaxtyping aliases shared by the core modules."""
+"""Field converters and type aliases shared by the core modules."""
 
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
-
-
-RGB = Float[Array, "3"]
-Vec3 = Float[Array, "3"]
-Scalar = Float[Array, ""]
 
 
 def float_array(x) -> Array:

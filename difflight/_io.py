@@ -14,8 +14,8 @@ Conventions:
 * Every problem with a file raises `InputError` with one line that starts with the path; problems
   with the arguments themselves (shapes, option values) raise `ValueError` naming the argument.
 
-OpenImageIO reports failure by returning `None`/`False`, never by raising (LIBRARY_FACTS.md §3.4),
-so every call below is checked by hand.
+OpenImageIO reports failure by returning `None`/`False`, never by raising (and `geterror()`
+clears the error it reports, so it is read once), so every call below is checked by hand.
 """
 
 import contextlib
@@ -38,7 +38,7 @@ _PREFIX = "difflight:"
 _ENCODINGS = ("linear", "srgb")
 _ALPHA_NAMES = ("a", "alpha", "mask")
 # Names a file's "oiio:ColorSpace" may carry for the two encodings we know. We compare names, not
-# `ColorConfig.resolve`, because "scene_linear" resolves to ACEScg (LIBRARY_FACTS.md §3.1).
+# `ColorConfig.resolve`, because "scene_linear" resolves to ACEScg in OCIO's default config.
 _LINEAR_NAMES = ("lin_rec709_scene", "lin_rec709", "linear", "lin_srgb", "linear rec.709 (srgb)")
 _SRGB_NAMES = ("srgb_rec709_scene", "srgb", "srgb_tx", "srgb encoded rec.709 (srgb)")
 
@@ -241,7 +241,8 @@ def write_image(
     path = os.fspath(path)
     ext = _check_extension(path)
     # ImageBuf/ImageOutput given a JAX or non-contiguous array silently write garbage or nothing
-    # (LIBRARY_FACTS.md §3.2), so everything becomes contiguous float32 numpy first.
+    # (`ImageBuf(jax_array)` is uninitialised, with no error), so everything becomes contiguous
+    # float32 numpy first.
     rgb = np.ascontiguousarray(np.asarray(pixels, np.float32))
     if rgb.ndim != 3 or rgb.shape[-1] != 3:
         raise ValueError(f"`write_image(pixels=...)` must have shape (H, W, 3), got {rgb.shape}.")
@@ -290,7 +291,7 @@ def write_image(
         spec.attribute("oiio:UnassociatedAlpha", 1)
     if ext in (".tif", ".tiff"):
         if metadata:
-            # TIFF drops custom attributes but keeps ImageDescription (LIBRARY_FACTS.md §3.5).
+            # TIFF drops custom attributes but keeps ImageDescription; PNG keeps only strings.
             spec.attribute("ImageDescription", json.dumps({"difflight": metadata}, sort_keys=True))
     elif ext != ".hdr":
         for key, value in metadata.items():
@@ -449,7 +450,7 @@ def _channel_layout(
 
 def _tagged_encoding(spec) -> str | None:
     # A PNG always reports sRGB and HDR linear; EXR and TIFF report only what their writer tagged
-    # (an untagged EXR reports None, LIBRARY_FACTS.md §3.3). Other spaces are not converted.
+    # (an untagged EXR reports None). Other spaces are not converted.
     name = spec.getattribute("oiio:ColorSpace")
     if not isinstance(name, str):
         return None

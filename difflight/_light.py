@@ -91,19 +91,12 @@ class DirectionalLight(AbstractLight):
 
 def _positional(position, attenuation, points):
     offset = position[None, :] - points
-    if not _has_attenuation(attenuation):  # GL's default [1, 0, 0]: no distance work
-        return safe_normalize(offset), jnp.ones(points.shape[:1], points.dtype)
     distance = safe_norm(offset)
     k0, k1, k2 = attenuation[0], attenuation[1], attenuation[2]
     # A light exactly at the point (distance 0) with k0 = 0 would divide by zero; the floor keeps
     # the value finite (and huge), which is GL's limit.
     factor = safe_reciprocal(k0 + k1 * distance + k2 * distance * distance)
     return safe_normalize(offset), factor
-
-
-def _has_attenuation(attenuation) -> bool:
-    k = _concrete(attenuation)
-    return k is None or not np.array_equal(k, [1.0, 0.0, 0.0])
 
 
 class PointLight(AbstractLight):
@@ -156,9 +149,6 @@ class SpotLight(AbstractLight):
 
     def incidence(self, points):
         to_light, factor = _positional(self.position, self.attenuation, points)
-        cutoff = _concrete(self.cutoff_deg)
-        if cutoff is not None and float(cutoff) == 180.0:  # no cone: no spot work
-            return to_light, factor
         cos_angle = -to_light @ safe_normalize(self.direction)
         cos_cutoff = jnp.cos(self.cutoff_deg * (math.pi / 180.0))
         no_cone = self.cutoff_deg >= 180.0

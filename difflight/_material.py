@@ -73,5 +73,5 @@ def stack_materials(materials) -> Material:
 
 
 def unstack_materials(materials: Material) -> list[Material]:
-    """Inverse of `stack_materials`."""
+    """The materials of a stack, one by one: the inverse of `stack_materials`."""
     return [jax.tree.map(lambda x: x[i], materials) for i in range(materials.shininess.shape[0])]

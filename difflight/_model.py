@@ -22,8 +22,10 @@ class LightingModel(eqx.Module):
     - `two_sided`: back-facing points use the back material and the negated normal.
     - `specular_model`: `"blinn"` (GL's half vector `n.h`, default) or `"phong"` (reflection
       vector `r.v`).
-    - `separate_specular`: GL's `GL_SEPARATE_SPECULAR_COLOR`: the specular sum is kept apart
-      from the rest (`shade_components`); it changes a clamped LDR result only.
+    - `separate_specular`: GL's `GL_SEPARATE_SPECULAR_COLOR`, parsed and kept but with no
+      effect yet: GL keeps the specular sum apart (`shade_components` returns it apart) and
+      only clamping or texturing tells the two ways apart, and difflight's renders and fits
+      are unclamped linear radiance without textures. Vertex colour clamping is not modelled.
     - `shading`: `"phong"` (per pixel on interpolated normals), `"gouraud"` (the equation at the
       vertices, colours interpolated) or `"flat"` (one normal per face).
     """

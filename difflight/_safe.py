@@ -30,7 +30,7 @@ def safe_norm(v: Float[ArrayLike, "*B 3"]) -> Float[Array, "*B"]:
 
 
 def safe_normalize(
-    v: Float[ArrayLike, "*B 3"], min_length: float | None = None
+    v: Float[ArrayLike, "*B 3"], *, min_length: float | None = None
 ) -> Float[Array, "*B 3"]:
     """`v / |v|` over the last axis; exactly 0, with a finite Jacobian, for a zero vector.
 

@@ -87,6 +87,7 @@ def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N
 def to_image(
     fragments: Fragments,
     colors: Float[Array, "N 3"],
+    *,
     background: ColorLike = (0.0, 0.0, 0.0),
 ) -> Float[Array, "H W 3"]:
     """Scatter per-pixel colours into a full frame; uncovered pixels get `background`."""
@@ -132,7 +133,8 @@ def shade_gbuffer(
     lights = tuple(lights)
     n = frags.pixel_index.shape[0]
     if chunk_pixels is None or n <= chunk_pixels:
-        return to_image(frags, _shade_fragments_jit(frags, materials, lights, model), background)
+        return to_image(frags, _shade_fragments_jit(frags, materials, lights, model),
+                        background=background)
     # Bounded memory: shade fixed-size chunks of pixels (the last one padded by repeating its
     # final pixel), so one compiled kernel serves every chunk and peak memory is one chunk's.
     k = frags.corners
@@ -149,7 +151,7 @@ def shade_gbuffer(
             frags.shape,
         )
         colors.append(_shade_fragments_jit(chunk, materials, lights, model))
-    return to_image(frags, jnp.concatenate(colors)[:n], background)
+    return to_image(frags, jnp.concatenate(colors)[:n], background=background)
 
 
 # One compiled kernel per (pixel count, light types, switches) instead of ~70 eager ops.

@@ -673,8 +673,8 @@ def _lobe_params(shininess):
 @pytest.mark.parametrize("shininess", [30.0, 1e4, 1e5])
 def test_check_grads_inside_the_highlight(shininess):
     """Inside the highlight (Blinn and Phong lobes), d/ds, d/d specular, d/dn and d/dl match
-    finite differences up to s = 1e5 (eps = 1e-8, as LIBRARY_FACTS 2.5 advises for such
-    sharply curved functions)."""
+    finite differences up to s = 1e5 (eps = 1e-8: the default 1e-4 steps across such
+    sharply curved functions and fails in both dtypes)."""
     params = _lobe_params(shininess)
     for name in params:
         where = lambda p: p[name]
@@ -682,9 +682,11 @@ def test_check_grads_inside_the_highlight(shininess):
                     modes=("fwd", "rev"), eps=1e-8)
 
 
+@pytest.mark.slow  # order 2
 @pytest.mark.parametrize("shininess", [30.0, 1e3])
 def test_check_grads_log_shininess_second_order(shininess):
-    """Second-order derivatives in u = log(s) (LIBRARY_FACTS 2.5) match finite differences of
+    """Second-order derivatives in u = log(s) (where the lobe is smooth enough for
+    finite differences at the default step) match finite differences of
     the first, in the highlight, Blinn and Phong lobes."""
     params = _lobe_params(shininess)
     f = _checked(params, _lobe_render, lambda p: p["shininess"], jnp.exp)
@@ -974,19 +976,3 @@ def test_jacfwd_equals_jacrev_wrt_material():
         assert np.all(np.isfinite(a))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=name)
     assert np.abs(np.asarray(fwd.shininess)).max() > 0  # the highlight is seen
-
-
-@pytest.mark.parametrize("light", [
-    dl.PointLight(position=(0.5, 2.0, 3.0)),
-    dl.SpotLight(position=(0.5, 2.0, 3.0), direction=(0.0, -1.0, -1.0)),
-    dl.SpotLight(position=(0.5, 2.0, 3.0), direction=(0.0, -1.0, -1.0), cutoff_deg=180.0,
-                 attenuation=(1.0, 0.2, 0.0)),
-], ids=["point, no attenuation", "spot, no cone, no attenuation", "spot, no cone"])
-def test_skipped_attenuation_and_cone_equal_the_full_path(light):
-    """A concrete light with GL's default attenuation, or no cone, skips that work when staged
-    eagerly; under `jit` (traced values) the full path runs. Both give the same numbers."""
-    points = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (20, 3)))
-    eager = light.incidence(points)
-    traced = jax.jit(lambda l, p: l.incidence(p))(light, points)
-    for a, b in zip(eager, traced):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15, atol=1e-15)
