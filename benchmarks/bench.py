@@ -1,4 +1,8 @@
-"""`difflight bench`: run time against error for every solver, and the cost floor.
+"""The benchmark behind `difflight bench` (and `make bench`): run time against error for every
+solver, the cost floor, and `fit_many` throughput; public names of difflight, fitting and
+data_synth only.
+
+Run: `python benchmarks/bench.py [--quick] [--out bench_out] [--runs 5]`.
 
 Each (preset, size) runs in its own process so its peak memory is its own. Per solver the fit
 is compiled once and run `runs` times (the median is reported); a separate run with the
@@ -8,6 +12,8 @@ users write: the unstaged full-frame Phong model driven by Adam in a `lax.scan`,
 learning rate of a small sweep.
 """
 
+import argparse
+import dataclasses
 import json
 import math
 import os
@@ -23,13 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import optimistix as optx
 
+import data_synth
 import difflight as dl
-
-from ._fit import _solve_jit
-from ._problem import DEFAULT_FREE, SKIPS, build_problem, initial_params, natural, residuals
-from ._solvers import DEFAULT_MAX_STEPS, make_solver
+import fitting
+from fitting import DEFAULT_FREE, SKIPS, build_problem, make_solver, residuals
 
 
 SOLVERS = ("lm", "gauss_newton", "dogleg", "varpro", "bfgs", "lbfgs", "adam")
@@ -55,25 +59,10 @@ def _paired_ms(fns, rounds: int) -> list[float]:
     return [1e3 * float(np.median(t)) for t in times]
 
 
-def _truth_vector(problem, truth, names):
-    values = {}
-    for field, indices in problem.free.materials:
-        for i in indices:
-            mat = names[i]
-            v = np.atleast_1d(np.asarray(getattr(truth[mat], field), np.float64))
-            values[(field, i)] = v
-    return values
-
-
-def _max_error(theta, problem, truth_values) -> float:
-    worst = 0.0
-    for field, indices in problem.free.materials:
-        fitted = np.asarray(theta[field], np.float64).reshape(len(indices), -1)
-        for row, i in enumerate(indices):
-            true = truth_values[(field, i)]
-            worst = max(worst, float(np.max(np.abs(fitted[row] - true) / np.maximum(
-                np.abs(true), 1e-3))))
-    return worst
+def _max_error(theta, problem, truth) -> float:
+    """Worst relative error of physical values `theta` against the `truth` stack."""
+    true = np.asarray(problem.free.values(truth, [v.light_colors for v in problem.views]))
+    return float(np.max(np.abs(np.asarray(theta) - true) / np.maximum(np.abs(true), 1e-3)))
 
 
 def _times_to_reach(errors, per_step_ms):
@@ -87,34 +76,25 @@ def _times_to_reach(errors, per_step_ms):
 def _full_frame_residual(theta, args):
     """The unstaged model users write: every term recomputed over the whole frame each call."""
     samples, mask, target, lights, model, fixed, free = args
-    fields = {f: getattr(fixed, f) for f in ("ambient", "diffuse", "specular", "emission",
-                                             "shininess")}
-    for field, indices in free:
-        fields[field] = fields[field].at[jnp.asarray(indices)].set(theta[field])
-    image = dl.shade_samples(samples, dl.Material(**fields), lights, model)
+    materials, _ = free.assemble(fixed, (), theta)
+    image = dl.shade_samples(samples, materials, lights, model)
     return jnp.where(mask[:, None], image - target, 0.0).reshape(-1)
 
 
 def _bench_one(preset: str, size: int, runs: int, solvers) -> dict:
-    import data_synth
-
-    from ._demo import neutral_scene
-    from ._report import load_truth
-
     folder = data_synth.write_preset(preset, Path(tempfile.mkdtemp()) / preset, size=(size, size))
-    scene = neutral_scene(folder / "scene.json")
+    scene = data_synth.neutral_scene(folder / "scene.json")
     truth_scene = dl.load_scene(folder / "scene.json")
-    truth = load_truth([v.target for v in truth_scene.views])
+    truth = truth_scene.materials
     out = {"preset": preset, "size": size, "solvers": {}}
     with jax.enable_x64(True):
         targets = [np.asarray(t) for t in truth_scene.render()]
         problem = build_problem(scene, targets)
-        truth_values = _truth_vector(problem, truth, scene.material_names)
-        y0 = initial_params(problem, [v.light_colors for v in problem.views])
+        y0 = problem.start()
         view = problem.views[0]
         out["pixels"] = int(view.target.shape[0])
         out["lights"] = int(view.terms.factor.shape[1])
-        out["parameters"] = int(sum(np.size(v) for v in y0.values()))
+        out["parameters"] = int(y0.size)
         pixel_lights = view.terms.factor.size
         x = jnp.linspace(-3.0, 0.0, pixel_lights)
         exp = jax.jit(jnp.exp)
@@ -123,34 +103,31 @@ def _bench_one(preset: str, size: int, runs: int, solvers) -> dict:
         out["residual_ms"] = _median_ms(lambda: res(y0, problem), 30)
         jac = jax.jit(jax.jacfwd(residuals))
         out["jacobian_ms"] = _median_ms(lambda: jac(y0, problem), 5)
-        from ._varpro import _outer_residual, _static
-
-        static = jax.jit(_static, static_argnums=1)(problem, problem.fixed.shininess.shape[0])
-        outer = jax.jit(_outer_residual)
-        s0 = {"shininess": y0["shininess"]}
-        out["varpro_residual_ms"] = _median_ms(lambda: outer(s0, (problem, static)), 30)
-        outer_jac = jax.jit(jax.jacfwd(_outer_residual))
-        out["varpro_jacobian_ms"] = _median_ms(lambda: outer_jac(s0, (problem, static)), 10)
+        varpro = fitting.VariableProjection()
+        args = eqx.filter_jit(varpro.prepare)(problem)
+        s0 = varpro.start(problem, y0)
+        outer = eqx.filter_jit(varpro.residual)
+        out["varpro_residual_ms"] = _median_ms(lambda: outer(s0, args), 30)
+        outer_jac = eqx.filter_jit(jax.jacfwd(varpro.residual))
+        out["varpro_jacobian_ms"] = _median_ms(lambda: outer_jac(s0, args), 10)
         # The unstaged full-frame path: all pixels, geometry recomputed on every call.
         gbuffer = scene.gbuffers()[0]
         full = _full_frame(gbuffer, scene.views[0], targets[0], problem)
         full_res = eqx.filter_jit(_full_frame_residual)
-        theta0 = natural(y0)
+        theta0 = problem.free.physical(y0)
         out["unstaged_residual_ms"] = _median_ms(lambda: full_res(theta0, full), 10)
         if preset == "default":
             out["skips"] = _bench_skips(scene, targets, gbuffers=scene.gbuffers())
         for name in solvers:
-            out["solvers"][name] = _bench_solver(name, scene, problem, y0, truth_values, runs)
-        out["solvers"]["naive adam"] = _bench_naive(full, theta0, problem, truth_values)
+            out["solvers"][name] = _bench_solver(name, problem, y0, truth, runs)
+        out["solvers"]["naive adam"] = _bench_naive(full, theta0, problem, truth)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
 
 
 def _bench_skips(scene, targets, *, gbuffers) -> list[dict]:
     """Each static skip on against off, in a variant of the scene where it applies: the
-    residual and Jacobian ms of the staged problem (`build_problem(skips=...)`), and for the
-    attenuation and cone skips the staging ms of the unstaged path."""
-    import dataclasses
+    residual and Jacobian ms of the staged problem (`build_problem(skips=...)`)."""
 
     def variant(free, *, init=None, lights=None):
         s = scene
@@ -178,25 +155,13 @@ def _bench_skips(scene, targets, *, gbuffers) -> list[dict]:
             build_problem(s, targets, gbuffers=gbuffers, skips=skips, **kwargs)
             for skips in (SKIPS, tuple(k for k in SKIPS if k != skip))
         ]
-        starts = [initial_params(p, None) for p in problems]
+        starts = [p.start() for p in problems]
         pairs = list(zip(starts, problems))
         rows.append({
             "skip": skip, "case": label,
             "residual_ms": _paired_ms([lambda a=a: res(*a) for a in pairs], 200),
             "jacobian_ms": _paired_ms([lambda a=a: jac(*a) for a in pairs], 30),
         })
-    # Attenuation and cone: staging cost of the unstaged path (GL's defaults, concrete lights,
-    # against the same lights forced through the general path by a negligible k2).
-    view, g = scene.views[0], gbuffers[0]
-    samples = dl.fragments(g, view.camera, view.model).samples
-    def with_attenuation(k):
-        return tuple(eqx.tree_at(lambda l: l.attenuation, light, jnp.asarray(k))
-                     if hasattr(light, "attenuation") else light for light in view.lights)
-
-    staged = [jax.jit(lambda x, lights=with_attenuation(k): dl.stage(x, lights, view.model))
-              for k in ([1.0, 0.0, 0.0], [1.0, 0.0, 1e-300])]
-    rows.append({"skip": "attenuation", "case": "point lights with GL's default [1, 0, 0]",
-                 "stage_ms": _paired_ms([lambda f=f: f(samples) for f in staged], 50)})
     return rows
 
 
@@ -216,99 +181,81 @@ def _full_frame(gbuffer, view, target, problem):
     lights = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64)
                           if jnp.issubdtype(x.dtype, jnp.floating) else x, view.lights)
     return (samples, jnp.asarray(gbuffer.mask.reshape(-1)), jnp.asarray(target.reshape(-1, 3)),
-            lights, model, problem.fixed, problem.free.materials)
+            lights, model, problem.fixed, problem.free)
 
 
-def _bench_solver(name, scene, problem, y0, truth_values, runs):
-    from ._fit import _History
-
-    max_steps = DEFAULT_MAX_STEPS[name]
-    if name == "varpro":
-        from ._varpro import _solve_jit as varpro_jit, _static, project
-
-        solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
-        y0v = {"shininess": y0["shininess"]}
-        start = time.perf_counter()
-        compiled = varpro_jit.lower(y0v, problem, solver, max_steps).compile()
-        compile_s = time.perf_counter() - start
-        run = lambda: compiled(y0v, problem, solver, max_steps)
-        recorder = _History(False)
-        traced = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10, verbose=recorder)
-        _, _, steps, _ = varpro_jit(y0v, problem, traced, max_steps)
-        jax.effects_barrier()
-        static = _static(problem, problem.fixed.shininess.shape[0])
-        errors = []
-        for y in recorder.iterates:
-            colors, _, _ = project(jnp.asarray(y["shininess"]), problem, static)
-            theta = natural({"shininess": jnp.asarray(y["shininess"])})
-            for field, indices in problem.free.materials:
-                if field != "shininess":
-                    theta[field] = colors[field][jnp.asarray(indices)]
-            errors.append(_max_error(theta, problem, truth_values))
-    else:
-        kwargs = dict(rtol=1e-10, atol=1e-10, learning_rate=0.05, max_steps=max_steps)
-        if name == "adam":
-            kwargs["learning_rate"] = _best_adam_rate(problem, y0, truth_values, max_steps)
-        solver = make_solver(name, **kwargs)
-        start = time.perf_counter()
-        compiled = _solve_jit.lower(y0, problem, solver, max_steps).compile()
-        compile_s = time.perf_counter() - start
-        run = lambda: compiled(y0, problem, solver, max_steps)
-        recorder = _History(False)
-        traced = make_solver(name, **kwargs, verbose=recorder)
-        _solve_jit(y0, problem, traced, max_steps)
-        jax.effects_barrier()
-        errors = [_max_error(natural({k: jnp.asarray(v) for k, v in y.items()}), problem,
-                             truth_values) for y in recorder.iterates]
-    run_ms = _median_ms(run, runs)
+def _bench_solver(name, problem, y0, truth, runs):
+    """One solver (or `varpro`: variable projection with LM) from the problem's own start:
+    compile, median run, XLA memory, and the error of each iterate."""
+    strategy = fitting.VariableProjection() if name == "varpro" else fitting.Joint()
+    solver_name = "lm" if name == "varpro" else name
+    max_steps = fitting.DEFAULT_MAX_STEPS[solver_name]
+    kwargs = dict(rtol=1e-10, atol=1e-10)
+    if name == "adam":
+        kwargs |= dict(learning_rate=_best_adam_rate(problem, y0, truth, max_steps),
+                       max_steps=max_steps)
+    solver = make_solver(solver_name, **kwargs)
+    first = fitting.solve(strategy, solver, y0, problem, max_steps=max_steps)
+    seconds = [fitting.solve(strategy, solver, y0, problem, max_steps=max_steps).seconds
+               for _ in range(runs)]
+    run_ms = 1e3 * float(np.median(seconds))
+    history = fitting.History()
+    fitting.solve(strategy, solver, y0, problem, max_steps=max_steps, history=history)
+    args = strategy.prepare(problem)
+    theta_of = eqx.filter_jit(strategy.theta)
+    errors = [_max_error(theta_of(jnp.asarray(y), args), problem, truth)
+              for y in history.iterates]
+    compiled = eqx.filter_jit(fitting.solve_problem).lower(
+        strategy, solver, strategy.start(problem, y0), problem, max_steps).compile()
     memory = compiled.compiled.memory_analysis()  # through equinox's wrapper
     # The compiled fit's own footprint: its inputs (the staged problem), outputs and scratch.
     xla_mib = (memory.argument_size_in_bytes + memory.output_size_in_bytes
                + memory.temp_size_in_bytes - memory.alias_size_in_bytes) / 2**20
-    result = run()
-    steps = max(int(result[2]), 1)
+    steps = max(first.steps, 1)
     per_step = run_ms / steps
-    final = errors[-1] if errors else math.nan
-    rmse = math.nan
-    if name != "varpro":
-        r = residuals(result[0], problem)
-        rmse = float(jnp.sqrt(jnp.mean(r**2)))
+    r = fitting.residuals(problem.free.unconstrained(first.theta), problem)
     return {
-        "compile_s": compile_s, "run_ms": run_ms, "xla_mib": xla_mib, "steps": steps,
-        "final_error": final,
-        "rmse": rmse, "reach_ms": {str(k): v for k, v in _times_to_reach(errors, per_step).items()},
+        "compile_s": first.compile_seconds, "run_ms": run_ms, "xla_mib": xla_mib,
+        "steps": steps, "final_error": _max_error(first.theta, problem, truth),
+        "rmse": float(jnp.sqrt(jnp.mean(r**2))),
+        "reach_ms": {str(k): v for k, v in _times_to_reach(errors, per_step).items()},
         "curve": [((k + 1) * per_step, e) for k, e in enumerate(errors)],
     }
 
 
-def _best_adam_rate(problem, y0, truth_values, max_steps):
+def _best_adam_rate(problem, y0, truth, max_steps):
     best, best_error = ADAM_RATES[0], math.inf
     for rate in ADAM_RATES:
         solver = make_solver("adam", rtol=1e-10, atol=1e-10, learning_rate=rate,
                              max_steps=max_steps)
-        y = _solve_jit(y0, problem, solver, max_steps)[0]
-        error = _max_error(natural(y), problem, truth_values)
+        solved = fitting.solve(fitting.Joint(), solver, y0, problem, max_steps=max_steps)
+        error = _max_error(solved.theta, problem, truth)
         if error < best_error:
             best, best_error = rate, error
     return best
 
 
-def _bench_naive(full, theta0, problem, truth_values, steps: int = 1000):
+def _bench_naive(full, theta0, problem, truth, steps: int = 1000):
     """Adam on the unstaged full-frame model, colours raw (clipped at 0), a cosine schedule."""
+    free = problem.free
+
     def loss(theta):
         r = _full_frame_residual(theta, full)
         return 0.5 * jnp.sum(r * r)
 
+    def raw_to(params, colour):
+        return free.join({b: jnp.exp(p) if b == "shininess" else colour(p)
+                          for b, p in free.split(params).items()})
+
     def run(rate):
         optimizer = optax.adam(optax.cosine_decay_schedule(rate, steps))
-        params = {k: (jnp.log(v) if k == "shininess" else v) for k, v in theta0.items()}
+        params = free.join({b: jnp.log(p) if b == "shininess" else p
+                            for b, p in free.split(theta0).items()})
 
         def step(carry, _):
             params, state = carry
-            physical = {k: (jnp.exp(v) if k == "shininess" else jnp.maximum(v, 0.0))
-                        for k, v in params.items()}
-            grads = jax.grad(lambda p: loss({k: (jnp.exp(v) if k == "shininess" else v)
-                                             for k, v in p.items()}))(params)
+            physical = raw_to(params, lambda p: jnp.maximum(p, 0.0))
+            grads = jax.grad(lambda p: loss(raw_to(p, lambda c: c)))(params)
             updates, state = optimizer.update(grads, state)
             return (optax.apply_updates(params, updates), state), physical
 
@@ -321,8 +268,7 @@ def _bench_naive(full, theta0, problem, truth_values, steps: int = 1000):
         start = time.perf_counter()
         trajectory = jax.block_until_ready(compiled(rate))
         seconds = time.perf_counter() - start
-        errors = [_max_error({k: v[i] for k, v in trajectory.items()}, problem, truth_values)
-                  for i in range(0, steps, 10)]
+        errors = [_max_error(trajectory[i], problem, truth) for i in range(0, steps, 10)]
         if best is None or errors[-1] < best[1][-1]:
             best = (rate, errors, seconds)
     rate, errors, seconds = best
@@ -379,27 +325,21 @@ def render_skips(results: list[dict]) -> list[str]:
         lines += ["", "| size | skip | applies to | residual ms on / off (gain) | Jacobian ms "
                   "on / off (gain) |", "|---|---|---|---|---|"]
         for r, row in skips:
-            if "stage_ms" in row:
-                on, off = row["stage_ms"]
-                cells = f"staging {on:.3f} / {off:.3f} ({off / on:.2f}×) | – "
-            else:
-                (on, off), (jon, joff) = row["residual_ms"], row["jacobian_ms"]
-                cells = f"{on:.3f} / {off:.3f} ({off / on:.2f}×) | {jon:.2f} / {joff:.2f} " \
-                        f"({joff / jon:.2f}×) "
+            (on, off), (jon, joff) = row["residual_ms"], row["jacobian_ms"]
+            cells = f"{on:.3f} / {off:.3f} ({off / on:.2f}×) | {jon:.2f} / {joff:.2f} " \
+                    f"({joff / jon:.2f}×) "
             lines.append(f"| {r['size']}² | `{row['skip']}` | {row['case']} | {cells}|")
     return lines
 
 
 def plot(results: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     results = [r for r in results if "preset" in r]
     chosen = [r for r in results if r["preset"] == "default"] or results
     r = max(chosen, key=lambda r: r["size"] if r["size"] <= 256 else 0)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     for name, s in r["solvers"].items():
         curve = np.array(s["curve"])
         if curve.size:
@@ -413,7 +353,6 @@ def plot(results: list[dict], path: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
@@ -428,7 +367,7 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
     results = []
     for preset, size in configs:
         print(f"bench {preset} {size}x{size} ...", flush=True)
-        cmd = [sys.executable, "-m", "fitting._bench", preset, str(size), str(runs),
+        cmd = [sys.executable, __file__, "child", preset, str(size), str(runs),
                ",".join(solvers)]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:
@@ -452,15 +391,10 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
 def _bench_many(count: int, size: int) -> dict:
     """Throughput of `fit_many` on `count` random data_synth scenes (in this process's
     devices: the parent sets `--xla_force_host_platform_device_count`)."""
-    import data_synth
-
-    from ._batch import fit_many
-    from ._demo import neutral_scene
-
     folders = data_synth.write_random(count, Path(tempfile.mkdtemp()), seed=7, size=(size, size))
-    scenes = [neutral_scene(f / "scene.json") for f in folders]
+    scenes = [data_synth.neutral_scene(f / "scene.json") for f in folders]
     start = time.perf_counter()
-    results, timing = fit_many(scenes)
+    results, timing = fitting.fit_many(scenes)
     total = time.perf_counter() - start
     return {
         "devices": jax.device_count(), "scenes": count, "size": size,
@@ -481,7 +415,7 @@ def run_many(*, count: int = 64, size: int = 64, repeats: int = 3) -> list[dict]
     for _ in range(repeats):
         for devices in runs:
             env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-            cmd = [sys.executable, "-m", "fitting._bench", "many", str(count), str(size)]
+            cmd = [sys.executable, __file__, "many", str(count), str(size)]
             done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
             if done.returncode != 0:
                 raise RuntimeError(f"bench many ({devices} devices): exit {done.returncode}: "
@@ -508,9 +442,22 @@ def render_many(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a reduced set, under a minute")
+    parser.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
+    parser.add_argument("--runs", type=int, default=5, help="timed runs per solver (median)")
+    args = parser.parse_args(argv)
+    run_bench(quick=args.quick, out=Path(args.out), runs=args.runs)
+    print(f"wrote {Path(args.out) / 'bench.md'}, bench.json and error_vs_time.png")
+    return 0
+
+
 if __name__ == "__main__":
-    if sys.argv[1] == "many":
+    if sys.argv[1:2] == ["many"]:
         print(json.dumps(_bench_many(int(sys.argv[2]), int(sys.argv[3]))))
-    else:
-        preset, size, runs, solvers = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    elif sys.argv[1:2] == ["child"]:
+        preset, size, runs, solvers = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
         print(json.dumps(_bench_one(preset, size, runs, solvers.split(","))))
+    else:
+        sys.exit(main())

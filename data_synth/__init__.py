@@ -2,6 +2,9 @@
 
 from ._capture import Capture as Capture, quantize_srgb as quantize_srgb
 from ._dataset import (
+    NEUTRAL as NEUTRAL,
+    load_truth as load_truth,
+    neutral_scene as neutral_scene,
     write_dataset as write_dataset,
     write_preset as write_preset,
     write_random as write_random,

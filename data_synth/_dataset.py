@@ -209,7 +209,7 @@ def write_preset(
     return write_dataset(
         preset_scene(name, size=size),
         out_dir,
-        capture=preset_capture(name, capture),
+        capture=preset_capture(name, capture=capture),
         seed=seed,
         preset=name,
         extra_files=preset_files(name),
@@ -258,3 +258,32 @@ def write_random(
             )
         )
     return paths
+
+
+# The starting guess a fit of a dataset begins from when the truth is not to be used.
+NEUTRAL = {"ambient": [0.1, 0.1, 0.1], "diffuse": [0.5, 0.5, 0.5],
+           "specular": [0.5, 0.5, 0.5], "shininess": 10.0}
+
+
+def neutral_scene(scene_file: str | os.PathLike) -> dl.Scene:
+    """The scene of a dataset's `scene.json` with every material replaced by `NEUTRAL`."""
+    scene_file = Path(scene_file)
+    data = json.loads(scene_file.read_text())
+    data["materials"] = {name: dict(NEUTRAL) for name in data["materials"]}
+    return dl.parse_scene(data, file=str(scene_file), folder=scene_file.parent)
+
+
+def load_truth(target_paths) -> dict[str, dl.Material] | None:
+    """The true materials from the `truth.json` that `write_dataset` puts beside the first of
+    `target_paths` that has one; `None` when there is none (or it is not readable)."""
+    for path in target_paths:
+        if path is None:
+            continue
+        truth_file = Path(path).parent / "truth.json"
+        if truth_file.is_file():
+            try:
+                block = json.loads(truth_file.read_text())["materials"]
+                return dl.parse_materials(block, file=str(truth_file))
+            except (KeyError, ValueError, TypeError):
+                return None
+    return None

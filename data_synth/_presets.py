@@ -469,7 +469,7 @@ def preset_files(name: str) -> dict[str, str]:
     return _get(name).files()
 
 
-def preset_capture(name: str, capture: Capture = Capture()) -> Capture:
+def preset_capture(name: str, *, capture: Capture = Capture()) -> Capture:
     """The capture a preset actually uses: `capture`, except that `saturated` always clips.
 
     `saturated` forces `clip=True` and, unless `capture.bits` is set, `bits=8`.

@@ -25,7 +25,8 @@ import numpy as np
 
 import data_synth
 import fitting
-from fitting import load_truth, neutral_scene, parameter_table
+from data_synth import load_truth, neutral_scene
+from fitting import parameter_table
 
 
 ALL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import data_synth
 import fitting
-from fitting import load_truth, neutral_scene, parameter_table
+from data_synth import load_truth, neutral_scene
+from fitting import parameter_table
 
 
 def main(*, size=64, out=None, preset="default", seed=0) -> fitting.FitResult:

@@ -12,7 +12,7 @@ material's emission and ambient are confounded (only `emission + 0.15 * ambient`
 script fits it with emission free, once noise-free and once with Gaussian read noise
 (`data_synth.Capture(noise_sigma=0.01)`), and prints for each the undetermined combinations, the
 singular values, and the standard errors, which grow with the noise. It uses the `varpro`
-solver, which handles the exact null direction well (see the comment in `main`).
+method, which handles the exact null direction well (see the comment in `main`).
 
 Run: `python examples/inspect_identifiability.py` (about 20 s on a laptop CPU at 64x64).
 """
@@ -24,7 +24,7 @@ import numpy as np
 
 import data_synth
 import fitting
-from fitting import load_truth, neutral_scene
+from data_synth import load_truth, neutral_scene
 
 
 ALL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
@@ -53,7 +53,7 @@ def _report(label: str, result: fitting.FitResult) -> None:
     print(f"singular values ({len(s)}, {int(bad.sum())} with sigma / s > 0.5):\n{shown}")
 
 
-def main(*, size=64, out=None, noise_sigma=0.01, seed=0, solver="varpro") -> dict:
+def main(*, size=64, out=None, noise_sigma=0.01, seed=0, method="varpro") -> dict:
     out = Path(tempfile.mkdtemp(prefix="inspect_identifiability-") if out is None else out)
     data = confounded_scene(size)
     results = {}
@@ -63,10 +63,10 @@ def main(*, size=64, out=None, noise_sigma=0.01, seed=0, solver="varpro") -> dic
                                           seed=seed)
         scene = neutral_scene(folder / "scene.json")
         sigma = capture.noise_sigma or None
-        # Variable projection solves the colours in closed form. Plain LM (solver="lm") crawls
+        # Variable projection solves the colours in closed form. Plain LM (method="joint") crawls
         # here: the truth's emission is 0, on the |y| kink of its parametrisation, along a null
         # direction, and stops at max_steps=256 (the loss falling ~5% a step), not converged.
-        results[label] = fitting.fit(scene, free=ALL_FIELDS, solver=solver, noise_sigma=sigma)
+        results[label] = fitting.fit(scene, free=ALL_FIELDS, method=method, noise_sigma=sigma)
         _report(label, results[label])
     truth = load_truth([folder / "view0.exr"])
 

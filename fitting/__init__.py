@@ -2,17 +2,12 @@
 
 import importlib.metadata
 
-from ._batch import (
-    BatchTiming as BatchTiming,
-    batch_mesh as batch_mesh,
-    fit_many as fit_many,
-    pixel_mesh as pixel_mesh,
-    shard_problem as shard_problem,
-)
-from ._demo import neutral_scene as neutral_scene
-from ._fit import FitResult as FitResult, fit as fit, relative_errors as relative_errors
+from ._analysis import FitResult as FitResult
+from ._batch import BatchTiming as BatchTiming, fit_many as fit_many
+from ._fit import METHODS as METHODS, fit as fit
+from ._params import DEFAULT_FREE as DEFAULT_FREE, FreeSet as FreeSet
 from ._problem import (
-    DEFAULT_FREE as DEFAULT_FREE,
+    SKIPS as SKIPS,
     Problem as Problem,
     bucket as bucket,
     build_problem as build_problem,
@@ -20,10 +15,25 @@ from ._problem import (
 )
 from ._report import (
     comparison_image as comparison_image,
-    load_truth as load_truth,
+    convergence_plot as convergence_plot,
     parameter_table as parameter_table,
+    relative_errors as relative_errors,
 )
-from ._solvers import SOLVERS as SOLVERS, make_solver as make_solver
+from ._shard import device_mesh as device_mesh, shard_problem as shard_problem
+from ._solve import (
+    AbstractStrategy as AbstractStrategy,
+    Joint as Joint,
+    Solved as Solved,
+    solve as solve,
+    solve_problem as solve_problem,
+)
+from ._solvers import (
+    DEFAULT_MAX_STEPS as DEFAULT_MAX_STEPS,
+    SOLVERS as SOLVERS,
+    History as History,
+    make_solver as make_solver,
+)
+from ._varpro import VariableProjection as VariableProjection, multistart as multistart
 
 
 __version__ = importlib.metadata.version("difflight")

@@ -5,10 +5,15 @@ not converge exits with status 1 and its reason.
 """
 
 import argparse
+import runpy
 import sys
 from pathlib import Path
 
 import difflight as dl
+
+from ._fit import fit
+from ._report import comparison_image, convergence_plot, parameter_table, relative_errors
+from ._solvers import make_solver
 
 
 def _output_paths(out: Path, count: int) -> list[Path]:
@@ -39,9 +44,22 @@ def _render(args) -> int:
     return 0
 
 
+def _progress():
+    """A `fit(..., history=...)` callback that prints the loss of long fits, twice a second
+    after the first."""
+    last = 0.0
+
+    def on_step(step: int, seconds: float, loss: float) -> None:
+        nonlocal last
+        if seconds > 1.0 and seconds - last > 0.5:
+            last = seconds
+            print(f"  step {step + 1:5d}  loss {loss:.6e}  {seconds:6.1f} s", flush=True)
+
+    return on_step
+
+
 def _fit(args) -> int:
-    from ._fit import fit
-    from ._report import comparison_image, convergence_plot, load_truth, parameter_table
+    from data_synth import load_truth
 
     out = Path(args.output)
     if not out.parent.is_dir():
@@ -70,10 +88,18 @@ def _fit(args) -> int:
     ]
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else None
     kwargs = {} if free is None else {"free": free}
+    # `--solver varpro` is the command line's name for `fit(..., method="varpro")` with LM.
+    method = "varpro" if args.solver == "varpro" else "joint"
+    name = "lm" if args.solver == "varpro" else args.solver
+    solver = make_solver(name, dtype=args.dtype, rtol=args.rtol, atol=args.atol,
+                         max_steps=args.max_steps if name == "adam" else None)
+    # NonlinearCG reports no steps, so it runs without progress (or a convergence plot).
+    if name == "ncg" and args.convergence:
+        raise dl.InputError("--convergence: the ncg solver reports no steps to plot")
     result = fit(
-        scene, targets, solver=args.solver, max_steps=args.max_steps, rtol=args.rtol,
-        atol=args.atol, dtype=args.dtype, noise_sigma=args.noise_sigma,
-        history=args.convergence is not None, progress=True, **kwargs,
+        scene, targets, solver=solver, method=method, max_steps=args.max_steps,
+        dtype=args.dtype, noise_sigma=args.noise_sigma,
+        history=False if name == "ncg" else _progress(), **kwargs,
     )
     print(parameter_table(result, load_truth(paths)))
     print(
@@ -136,17 +162,52 @@ def _synth(args) -> int:
 
 
 def _bench(args) -> int:
-    from ._bench import run_bench
-
-    run_bench(quick=args.quick, out=Path(args.out), runs=args.runs)
-    print(f"wrote {Path(args.out) / 'bench.md'}, bench.json and error_vs_time.png")
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "bench.py"
+    if not script.is_file():
+        raise dl.InputError(f"bench: {script} not found (the benchmark runs from a source "
+                            "checkout of difflight)")
+    argv = ["--out", args.out, "--runs", str(args.runs)] + (["--quick"] if args.quick else [])
+    sys.argv = [str(script), *argv]
+    runpy.run_path(str(script), run_name="__main__")
     return 0
 
 
 def _demo(args) -> int:
-    from ._demo import run_demo
+    """The whole job on the built-in default scene: synthesize the `default` preset, fit its
+    materials from a neutral guess, print truth against fit, and write the pictures."""
+    from data_synth import load_truth, neutral_scene, write_preset
 
-    return run_demo(Path(args.out))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    folder = write_preset("default", out / "data", seed=0, size=args.size)
+    print(f"synthesized the default preset into {folder}")
+    scene = neutral_scene(folder / "scene.json")
+    targets = [dl.read_image(view.target) for view in scene.views]
+    result = fit(scene, targets, history=_progress())
+    truth = load_truth([view.target for view in scene.views])
+    print(parameter_table(result, truth))
+    errors = relative_errors(result, truth)
+    worst = max(errors, key=errors.get)
+    print(
+        f"levenberg-marquardt: {result.iterations} steps in {result.seconds * 1e3:.1f} ms "
+        f"(+{result.compile_seconds:.2f} s compile); worst relative error "
+        f"{errors[worst]:.2e} ({worst})"
+    )
+    result.save(out / "result.json")
+    fitted = scene.render(dl.stack_materials(result.materials.values()))
+    dl.write_image(out / "fit.png", comparison_image(targets[0].pixels, fitted[0]))
+    dl.write_image(out / "fit.exr", fitted[0])
+    written = [out / "result.json", out / "fit.png", out / "fit.exr"]
+    try:
+        convergence_plot(result, out / "convergence.png")
+        written.append(out / "convergence.png")
+    except dl.InputError as e:  # matplotlib is optional
+        print(f"skipped the convergence plot: {e}")
+    print(f"wrote {', '.join(map(str, written))} (fit.png: target | fit | residual)")
+    if not result.converged:
+        print(f"difflight: fit did not converge: {result.reason}")
+        return 1
+    return 0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -164,8 +225,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene JSON file (its materials are the starting guess)")
     p.add_argument("--target", nargs="+", help="target images, paired with the views in order")
     p.add_argument("-o", "--output", required=True, help="result JSON file")
-    p.add_argument("--solver", default="lm", help="lm (default), gauss_newton, dogleg, varpro, "
-                   "bfgs, lbfgs, ncg, adam")
+    p.add_argument("--solver", default="lm",
+                   help="lm (default), varpro (variable projection: colours in closed form, "
+                   "LM over shininess), gauss_newton, dogleg, bfgs, lbfgs, ncg, adam")
     p.add_argument("--free", help="comma-separated material fields to fit "
                    "(default: ambient,diffuse,specular,shininess)")
     p.add_argument("--plot", help="write a target | fit | residual picture (PNG or any format)")
@@ -198,6 +260,8 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on the built-in default scene")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"),
+                   help="image size (default: the preset's)")
     p.set_defaults(run=_demo)
     return parser
 

@@ -17,15 +17,14 @@ from jaxtyping import Array, Float
 
 import difflight as dl
 
+from ._params import DEFAULT_FREE, MATERIAL_FIELDS, FreeSet, resolve_free
 
-MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
+
 _COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The static skips of `build_problem` (see `Plan`): lights without a specular colour leave the
 # lobe; a specular term fixed at zero (or without a specular light) is dropped; a fixed
 # shininess stages the lobe; fixed colour fields fold into one staged constant.
 SKIPS = ("specular_lights", "zero_specular", "fixed_lobe", "fixed_fields")
-LIGHT_FIELDS = ("ambient", "diffuse", "specular")
-DEFAULT_FREE = ("ambient", "diffuse", "specular", "shininess")
 # Below this, 1 - x is not representable in float32: LDR values this close to 1 are clipped.
 _CLIP_MARGIN = 1e-6
 
@@ -78,32 +77,6 @@ class ViewData(eqx.Module):
     segments: tuple[tuple[int, int, int], ...] = eqx.field(static=True)
 
 
-@dataclasses.dataclass(frozen=True)
-class FreeSet:
-    """Which parameters are free: per material field, the indices of the materials; and which
-    light colours (per view, light and field) are free."""
-
-    materials: tuple[tuple[str, tuple[int, ...]], ...]
-    lights: tuple[tuple[int, int, str], ...] = ()
-
-    def names(self, material_names: Sequence[str]) -> list[str]:
-        """Flat names of the free scalars, in `ravel_pytree` order of the parameter dict."""
-        by_key: dict[str, list[str]] = {}
-        for field, indices in self.materials:
-            if field == "shininess":
-                by_key[field] = [f"{material_names[i]}.shininess" for i in indices]
-            else:
-                by_key[field] = [
-                    f"{material_names[i]}.{field}[{c}]" for i in indices for c in "rgb"
-                ]
-        if self.lights:
-            by_key["lights"] = [
-                f"views[{v}].lights[{l}].{field}[{c}]" for v, l, field in self.lights for c in "rgb"
-            ]
-        # A dict flattens in sorted key order, each leaf row-major: match it.
-        return [name for key in sorted(by_key) for name in by_key[key]]
-
-
 class Problem(eqx.Module):
     """Everything the residual needs: staged views, fixed values and the free set.
 
@@ -119,112 +92,10 @@ class Problem(eqx.Module):
     def residual_count(self) -> int:
         return sum(int(np.prod(v.target.shape)) for v in self.views)
 
-
-def resolve_free(
-    free: Sequence[str] | Mapping[str, Sequence[str]],
-    material_names: Sequence[str],
-    *,
-    free_lights: Sequence[str] = (),
-    light_counts: Sequence[int] = (),
-    used: Sequence[int] | None = None,
-) -> FreeSet:
-    """Turn a user's free set into a `FreeSet`.
-
-    `free` is a list of material fields freed for every material, or a mapping from material
-    name to its free fields. Materials no pixel shows (`used`) are left fixed.
-    """
-    if isinstance(free, str):
-        raise dl.InputError("free: must be a list of fields, e.g. ['diffuse', 'shininess']")
-    if isinstance(free, Mapping):
-        per_material = {}
-        for name, fields in free.items():
-            if name not in material_names:
-                raise dl.InputError(f"free: unknown material '{name}'")
-            per_material[name] = tuple(fields)
-    else:
-        per_material = {name: tuple(free) for name in material_names}
-    for fields in per_material.values():
-        for field in fields:
-            if field not in MATERIAL_FIELDS:
-                raise dl.InputError(
-                    f"free: unknown material field '{field}' (choose from "
-                    f"{', '.join(MATERIAL_FIELDS)})"
-                )
-    for field in free_lights:
-        if field not in LIGHT_FIELDS:
-            choices = ", ".join(LIGHT_FIELDS)
-            raise dl.InputError(
-                f"free_lights: unknown light field '{field}' (choose from {choices})"
-            )
-    used = set(range(len(material_names))) if used is None else set(used)
-    materials = tuple(
-        (
-            field,
-            tuple(
-                i for i, name in enumerate(material_names)
-                if field in per_material.get(name, ()) and i in used
-            ),
-        )
-        for field in MATERIAL_FIELDS
-    )
-    lights = tuple(
-        (v, l, field)
-        for v, count in enumerate(light_counts)
-        for l in range(count)
-        for field in LIGHT_FIELDS
-        if field in free_lights
-    )
-    return FreeSet(tuple((f, ix) for f, ix in materials if ix), lights)
-
-
-def initial_params(problem: Problem, light_colors) -> dict:
-    """Unconstrained start `y0`: colours as themselves (see `natural`), log-shininess."""
-    y = {}
-    for field, indices in problem.free.materials:
-        value = getattr(problem.fixed, field)[jnp.asarray(indices)]
-        # A zero start would put the colour on the kink of |y| for the first step.
-        y[field] = (
-            jnp.log(jnp.maximum(value, 1e-3)) if field == "shininess" else jnp.maximum(value, 1e-3)
-        )
-    if problem.free.lights:
-        y["lights"] = jnp.maximum(jnp.stack(
-            [light_colors[v][LIGHT_FIELDS.index(f)][l] for v, l, f in problem.free.lights]
-        ), 1e-3)
-    return y
-
-
-def natural(y: dict) -> dict:
-    """Map unconstrained `y` to physical values: colours `|y|` (>= 0), shininess `exp(y)`.
-
-    `|y|` keeps unit slope, so no gradient shrinks near the solution as with a sigmoid or
-    softplus (or `y^2` near 0: that made multi_light take 377 LM steps instead of 16). Its kink
-    at 0 slows LM only along an undetermined direction (emission against ambient from one
-    image), where the fit then reports the step limit rather than a wrong answer.
-    """
-    # The clip only guards trial steps: exp of a huge log-shininess overflows to inf, and
-    # inf * log(1) = NaN at a mirror-aligned pixel. e^25 = 7e10 is far past any real lobe.
-    return {
-        k: jnp.exp(jnp.clip(v, -25.0, 25.0)) if k == "shininess" else jnp.abs(v)
-        for k, v in y.items()
-    }
-
-
-def assemble(problem: Problem, theta: dict) -> tuple[dl.Material, tuple]:
-    """Materials and per-view light colours with the free values `theta` (physical) put in."""
-    fields = [field for field, _ in problem.free.materials]
-    values = [
-        getattr(problem.fixed, field).at[jnp.asarray(indices)].set(theta[field])
-        for field, indices in problem.free.materials
-    ]
-    # tree_at swaps leaves without re-running `Material.__check_init__` (values may be tracers).
-    materials = eqx.tree_at(
-        lambda m: [getattr(m, f) for f in fields], problem.fixed, values
-    )
-    colors = [list(v.light_colors) for v in problem.views]
-    for row, (v, l, field) in enumerate(problem.free.lights):
-        k = LIGHT_FIELDS.index(field)
-        colors[v][k] = colors[v][k].at[l].set(theta["lights"][row])
-    return materials, tuple(tuple(c) for c in colors)
+    def start(self) -> Float[Array, " P"]:
+        """The unconstrained start `y` at the given values (`fixed`, the light colours)."""
+        return self.free.unconstrained(
+            self.free.values(self.fixed, [v.light_colors for v in self.views]))
 
 
 def _light_of_field(field: str, light_in, specular_in):
@@ -258,9 +129,11 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
     return jnp.sum(color.reshape(n, k, 3) * view.blend[:, :, None], axis=1)
 
 
-def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
-    """Weighted residuals `sqrt(w) * (render - target)` of all views, flattened."""
-    materials, colors = assemble(problem, theta)
+def residuals_natural(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
+    """Weighted residuals `sqrt(w) * (render - target)` of all views at physical values
+    `theta`, flattened."""
+    materials, colors = problem.free.assemble(
+        problem.fixed, [v.light_colors for v in problem.views], theta)
     return jnp.concatenate(
         [
             (
@@ -271,9 +144,9 @@ def residuals_natural(theta: dict, problem: Problem) -> Float[Array, " R"]:
     )
 
 
-def residuals(y: dict, problem: Problem) -> Float[Array, " R"]:
+def residuals(y: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
     """The optimistix residual function `fn(y, args)` over unconstrained parameters."""
-    return residuals_natural(natural(y), problem)
+    return residuals_natural(problem.free.physical(y), problem)
 
 
 def _target_array(target, view_index: int, camera: dl.Camera, clip_level):

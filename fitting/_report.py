@@ -1,28 +1,36 @@
-"""Human-facing output of a fit: the parameter table, the comparison picture, the plot."""
+"""Human-facing output of a fit: errors against a known truth, the parameter table, the
+comparison picture, the convergence plot (matplotlib, the optional `plot` extra)."""
 
-import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 import difflight as dl
 
-from ._fit import FitResult
+from ._analysis import FitResult
+from ._params import MATERIAL_FIELDS
 
 
-def load_truth(target_paths) -> dict[str, dl.Material] | None:
-    """True materials from a data_synth `truth.json` beside the first target, if there is one."""
-    for path in target_paths:
-        if path is None:
-            continue
-        truth_file = Path(path).parent / "truth.json"
-        if truth_file.is_file():
-            try:
-                block = json.loads(truth_file.read_text())["materials"]
-                return dl.parse_materials(block, file=str(truth_file))
-            except (KeyError, ValueError, TypeError):
-                return None
-    return None
+def relative_errors(result: FitResult, truth: Mapping[str, dl.Material], *,
+                    determined_only: bool = True) -> dict[str, float]:
+    """Per free scalar, `|fit - truth| / max(|truth|, 1e-3)` (absolute for zero truths),
+    keyed `material.field[c]` / `material.shininess`; with `determined_only` (default) only
+    those with a standard error (undetermined ones have none)."""
+    out = {}
+    for name, fields in result.std_errors.items():
+        for field in MATERIAL_FIELDS:
+            if field not in fields:
+                continue
+            fitted = np.atleast_1d(np.asarray(getattr(result.materials[name], field), np.float64))
+            true = np.atleast_1d(np.asarray(getattr(truth[name], field), np.float64))
+            errors = np.atleast_1d(np.asarray(fields[field], np.float64))
+            labels = ["shininess"] if field == "shininess" else [f"{field}[{c}]" for c in "rgb"]
+            for label, f, t, e in zip(labels, fitted, true, errors):
+                if determined_only and not np.isfinite(e):
+                    continue
+                out[f"{name}.{label}"] = float(abs(f - t) / max(abs(t), 1e-3))
+    return out
 
 
 def _fmt(x) -> str:
@@ -61,16 +69,18 @@ def comparison_image(target: np.ndarray, fitted: np.ndarray) -> np.ndarray:
 
 
 def convergence_plot(result: FitResult, path: Path) -> None:
-    """Loss against iteration and against time, log scale."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Loss against iteration and against time, log scale (needs `result.history`)."""
+    try:
+        # A `Figure` draws on its own canvas: no pyplot, and the caller's backend stays.
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise dl.InputError(f"{path}: the convergence plot needs matplotlib "
+                            "(pip install 'difflight[plot]')") from None
     steps = np.array([h[0] for h in result.history])
     seconds = np.array([h[1] for h in result.history])
     loss = np.maximum(np.array([h[2] for h in result.history]), 1e-300)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig = Figure(figsize=(9, 3.5))
+    axes = fig.subplots(1, 2)
     axes[0].semilogy(steps, loss)
     axes[0].set_xlabel("step")
     axes[1].loglog(np.maximum(seconds, 1e-6), loss)
@@ -82,5 +92,4 @@ def convergence_plot(result: FitResult, path: Path) -> None:
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     fig.savefig(tmp, dpi=100)
-    plt.close(fig)
     tmp.replace(path)

@@ -14,16 +14,16 @@ solves. With light colours and material colours both free the model is bilinear,
 projection does not apply.
 """
 
-import time
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optimistix as optx
+from jaxtyping import Array, Float
 
 import difflight as dl
 
-from ._problem import Problem, initial_params, natural
+from ._params import shininess_of
+from ._problem import Problem
+from ._solve import AbstractStrategy
 
 
 _LINEAR = ("emission", "ambient", "diffuse", "specular")
@@ -119,9 +119,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     shininess = fixed.shininess
     for field, indices in problem.free.materials:
         if field == "shininess":
-            shininess = shininess.at[jnp.asarray(indices)].set(
-                natural({"shininess": log_shininess})["shininess"]
-            )
+            shininess = shininess.at[jnp.asarray(indices)].set(shininess_of(log_shininess))
     count, dtype = shininess.shape[0], shininess.dtype
     free = _free_fields(problem, count)
     colors = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=1)  # (M, 4, 3)
@@ -179,113 +177,68 @@ def project(log_shininess, problem: Problem, static: _Static):
     return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual), losses
 
 
-def _outer_residual(y, args):
-    problem, static = args
-    return project(y.get("shininess"), problem, static)[1]
+class VariableProjection(AbstractStrategy):
+    """The solver's unknowns are the free log-shininess values; the colours are projected in
+    closed form at each of them (`project`). Needs the light colours fixed."""
 
+    name = "varpro"
 
-def _solve_and_project(y0, problem, solver, max_steps):
-    static = _static(problem, problem.fixed.shininess.shape[0])
-    if not y0:  # No free shininess: one projection is the whole fit.
-        y, result, steps = y0, optx.RESULTS.successful, jnp.array(0, jnp.int32)
-    else:
-        sol = optx.least_squares(
-            _outer_residual, solver, y0, args=(problem, static), max_steps=max_steps,
-            throw=False,
-        )
-        y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
-    return y, result, steps, project(y.get("shininess"), problem, static)[0]
+    def prepare(self, problem):
+        return problem, _static(problem, problem.fixed.shininess.shape[0])
+
+    def residual(self, y, args):
+        problem, static = args
+        return project(y, problem, static)[1]
+
+    def theta(self, y, args):
+        problem, static = args
+        colors = project(y, problem, static)[0]
+        blocks = {field: colors[field][jnp.asarray(indices)]
+                  for field, indices in problem.free.materials if field != "shininess"}
+        if y.size:
+            blocks["shininess"] = shininess_of(y)
+        return problem.free.join(blocks)
+
+    def start(self, problem, y):
+        return problem.free.split(y).get("shininess", y[:0])
 
 
 # The multi-start grid of shininess values, beside the given start: from broad to mirror-like.
 START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0)
 
 
-def _best_starts(problem: Problem):
+@eqx.filter_jit
+def _best_start(problem: Problem) -> Float[Array, " P"]:
     count = problem.fixed.shininess.shape[0]
     static = _static(problem, count)
-    start = initial_params(problem, None)["shininess"]
+    free = problem.free
+    start = free.split(problem.start())["shininess"]
     grid = jnp.log(jnp.asarray(START_GRID, start.dtype))
     candidates = jnp.concatenate([start[None], jnp.broadcast_to(grid[:, None],
                                                                 (grid.size, start.size))])
     colors, _, losses = jax.vmap(lambda c: project(c, problem, static))(candidates)
-    indices = dict(problem.free.materials)["shininess"]
+    indices = dict(free.materials)["shininess"]
     best = jnp.argmin(losses[:, jnp.asarray(indices)], axis=0)  # per free shininess
     chosen = candidates[best, jnp.arange(len(indices))]
     # Materials without a free shininess see the same value in every row: take row 0.
     rows = jnp.zeros((count,), best.dtype).at[jnp.asarray(indices)].set(best)
     picked = {f: c[rows, jnp.arange(count)] for f, c in colors.items()}
-    return chosen, picked
+    return free.unconstrained(free.join({
+        field: shininess_of(chosen) if field == "shininess"
+        else jnp.maximum(picked[field][jnp.asarray(ix)], 0.0)
+        for field, ix in free.materials
+    }))
 
 
-_best_starts_jit = eqx.filter_jit(_best_starts)
-
-
-def multistart(problem: Problem) -> Problem:
-    """The problem with a better start: per material, the shininess (the given one or one of
-    `START_GRID`) whose projected loss is least, and the colours projected there.
+def multistart(problem: Problem) -> Float[Array, " P"]:
+    """A better start `y` than `problem`'s own: per material, the shininess (the given one or
+    one of `START_GRID`) whose projected loss is least, and the colours projected there
+    (clipped at 0). Without a free shininess, or with free light colours (the projection needs
+    them fixed), `problem`'s own start.
 
     A start far off in shininess can leave a material's lobe on no pixel, where d/ds = 0 and
     a local solver stops on the spot; the projected loss sees every candidate at once.
     """
     if problem.free.lights or "shininess" not in dict(problem.free.materials):
-        return problem
-    chosen, picked = _best_starts_jit(problem)
-    fields, values = [], []
-    for field, indices in problem.free.materials:
-        ix = jnp.asarray(indices)
-        value = jnp.exp(chosen) if field == "shininess" else jnp.maximum(picked[field][ix], 0.0)
-        fields.append(field)
-        values.append(getattr(problem.fixed, field).at[ix].set(value))
-    start = eqx.tree_at(lambda m: [getattr(m, f) for f in fields], problem.fixed, values)
-    return eqx.tree_at(lambda p: p.fixed, problem, start)
-
-
-_solve_jit = eqx.filter_jit(_solve_and_project)
-
-
-def fit_varpro(scene, problem: Problem, *, rtol, atol, max_steps, dtype, noise_sigma, targets):
-    """`fit(..., solver="varpro")`: see the module docstring."""
-    from ._fit import _default_tolerance, _fit_problem, finish
-
-    if problem.free.lights:
-        raise dl.InputError(
-            "solver: varpro fits material colours in closed form with the light colours fixed; "
-            "with free light colours the model is bilinear (use lm)"
-        )
-    rtol = _default_tolerance(dtype) if rtol is None else rtol
-    atol = _default_tolerance(dtype) if atol is None else atol
-    max_steps = 256 if max_steps is None else max_steps
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    y0 = {k: v for k, v in initial_params(problem, None).items() if k == "shininess"}
-    start = time.perf_counter()
-    compiled = _solve_jit.lower(y0, problem, solver, max_steps).compile()
-    compile_seconds = time.perf_counter() - start
-    start = time.perf_counter()
-    y, result, steps, colors = jax.block_until_ready(compiled(y0, problem, solver, max_steps))
-    seconds = time.perf_counter() - start
-    theta = natural(y)
-    for field, indices in problem.free.materials:
-        if field != "shininess":
-            theta[field] = colors[field][jnp.asarray(indices)]
-    if any(bool(jnp.any(theta[f] < 0)) for f in theta if f != "shininess"):
-        # The unconstrained projection put a colour below zero (noise on a near-zero truth):
-        # polish with the constrained LM from the projected point, colours clipped at 0.
-        fields = [f for f, _ in problem.free.materials]
-        values = [
-            getattr(problem.fixed, f).at[jnp.asarray(ix)].set(
-                theta[f] if f == "shininess" else jnp.maximum(theta[f], 0.0)
-            )
-            for f, ix in problem.free.materials
-        ]
-        start_point = eqx.tree_at(lambda m: [getattr(m, f) for f in fields], problem.fixed, values)
-        return _fit_problem(
-            scene, eqx.tree_at(lambda p: p.fixed, problem, start_point), "lm", "varpro+lm",
-            rtol=rtol, atol=atol, max_steps=max_steps, learning_rate=0.0, dtype=dtype,
-            noise_sigma=noise_sigma, history=False, progress=False, targets=targets,
-        )
-    return finish(
-        scene, problem, theta, result=optx.RESULTS[result], iterations=int(steps),
-        solver_name="varpro", seconds=seconds, compile_seconds=compile_seconds, dtype=dtype,
-        noise_sigma=noise_sigma, history=[], targets=targets,
-    )
+        return problem.start()
+    return _best_start(problem)

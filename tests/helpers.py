@@ -9,7 +9,7 @@ import numpy as np
 
 import data_synth
 import difflight as dl
-from fitting import load_truth, neutral_scene
+from data_synth import load_truth, neutral_scene
 
 
 SMALL = (48, 48)

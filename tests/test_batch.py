@@ -15,7 +15,7 @@ from helpers import dataset, problem
 
 import difflight as dl
 import fitting
-from fitting._demo import NEUTRAL
+from data_synth import NEUTRAL
 
 
 FIELDS = ("ambient", "diffuse", "specular", "shininess")
@@ -52,6 +52,7 @@ def test_bucket_sizes():
     assert fitting.bucket(257) == 512 and fitting.bucket(5000) == 8192
 
 
+@pytest.mark.slow
 def test_batch_matches_each_fit_alone():
     scenes, targets, truths = _cases()
     batched, timing = _batched_on_two_devices()
@@ -73,6 +74,7 @@ def _assert_same_analysis(a: fitting.FitResult, b: fitting.FitResult):
     assert [u["parameters"] for u in a.undetermined] == [u["parameters"] for u in b.undetermined]
 
 
+@pytest.mark.slow
 def test_batch_analysis_matches_each_fit_alone():
     """Standard errors and undetermined combinations from the batch's Jacobians (padded
     pixels, lights and materials, columns reordered) equal each fit's own. Emission and
@@ -88,6 +90,7 @@ def test_batch_analysis_matches_each_fit_alone():
         _assert_same_analysis(result, fitting.fit(scene, target, free=free))
 
 
+@pytest.mark.slow
 def test_batch_multistart_rescues_poor_starting_shininess():
     """Every shininess 100x off the truth (see test_honest_failure): with the multi-start
     (the default, as in `fit`) the batch recovers the truth; without it the too-high start
@@ -109,6 +112,7 @@ def test_batch_multistart_rescues_poor_starting_shininess():
     assert max(fitting.relative_errors(stuck[0], truths[0]).values()) > 0.1
 
 
+@pytest.mark.slow
 def test_sharded_batch_matches_one_device():
     scenes, targets, _ = _cases()
     two, _ = _batched_on_two_devices()
@@ -151,6 +155,7 @@ def _assert_same_summary(got: dict, want: fitting.FitResult, rtol: float):
             np.testing.assert_allclose(value, want.std_errors[name][field], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process():
     """`fit_many` across hosts: two processes joined by `jax.distributed` (one CPU device
     each, the batch's global arrays split between them) give what one process with two
@@ -161,6 +166,7 @@ def test_two_processes_match_one_process():
             _assert_same_summary(got, want, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_fit_sharded_over_two_processes_matches_one_process():
     """One `fit(..., devices=jax.devices())` across hosts: its pixels split between two
     processes give what one process with its pixels on two devices gives."""
@@ -171,7 +177,7 @@ def test_fit_sharded_over_two_processes_matches_one_process():
 
 
 def test_batch_mesh_uses_auto_axes():
-    mesh = fitting.batch_mesh()
+    mesh = fitting.device_mesh("batch")
     assert mesh.shape == {"batch": 2}
     assert all(t == jax.sharding.AxisType.Auto for t in mesh.axis_types)
 
@@ -188,16 +194,17 @@ def test_chunked_shading_equals_whole_frame(shading):
     np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("solver", ["lm", "varpro"])
-def test_fit_with_pixels_sharded_matches_one_device(solver):
+@pytest.mark.slow
+@pytest.mark.parametrize("method", fitting.METHODS)
+def test_fit_with_pixels_sharded_matches_one_device(method):
     """`fit(..., devices=...)` splits each view's pixels over both devices (odd pixel counts
     are padded) and gives the one-device answer: parameters within 1e-7 relative. (Sums over
     pixels add in another order, so the last steps, and the step count, differ: both stop
     once a step changes the parameters by less than 1e-10 relative.)"""
     scene, targets, free = _sharded_fit_case()  # all five fields are separable here
     truth = problem("multi_light", (33, 33))[3]
-    one = fitting.fit(scene, targets, solver=solver, free=free)
-    two = fitting.fit(scene, targets, solver=solver, free=free, devices=jax.devices())
+    one = fitting.fit(scene, targets, method=method, free=free)
+    two = fitting.fit(scene, targets, method=method, free=free, devices=jax.devices())
     assert one.converged and two.converged, (one.reason, two.reason)
     assert _max_difference(two, one) <= 1e-7, _max_difference(two, one)
     assert max(fitting.relative_errors(two, truth).values()) <= 1e-6
@@ -207,7 +214,7 @@ def test_shard_problem_places_pixels_on_every_device():
     scene, targets, _, _ = problem("default", (33, 33))
     with jax.enable_x64(True):
         staged = fitting.build_problem(scene, targets)
-        sharded = fitting.shard_problem(staged, fitting.pixel_mesh())
+        sharded = fitting.shard_problem(staged, fitting.device_mesh("pixels"))
     view = sharded.views[0]
     assert view.target.shape[0] % 2 == 0 and view.target.shape[0] >= staged.views[0].target.shape[0]
     for x in (view.target, view.terms.log_cos, view.light_in[0], view.constant):
@@ -220,7 +227,7 @@ def test_shard_problem_places_pixels_on_every_device():
 @pytest.mark.parametrize("kwargs,message", [
     ({"dtype": "float16"}, "dtype: must be"),
     ({"max_steps": 0}, "max_steps: must be an integer >= 1"),
-    ({"rtol": -1.0}, "rtol: must be a finite number >= 0"),
+    ({"solver": "newton"}, "solver: unknown solver 'newton'"),
 ])
 def test_bad_options_are_one_line_errors(kwargs, message):
     scenes, targets, _ = _cases()

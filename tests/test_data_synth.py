@@ -229,7 +229,7 @@ def test_saturated_is_clipped_and_marked(tmp_path):
     levels = _srgb_encode(target.pixels) * 255
     assert np.abs(levels - np.rint(levels)).max() < 1e-3
     # Even a noisy capture keeps the preset's clipping.
-    noisy = ds.preset_capture("saturated", ds.Capture(noise_sigma=0.01, bits=16))
+    noisy = ds.preset_capture("saturated", capture=ds.Capture(noise_sigma=0.01, bits=16))
     assert noisy.clip and noisy.bits == 16
 
 

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import difflight as dl
 import fitting
@@ -37,6 +38,7 @@ def test_fit_preset(tmp_path, capsys):
     assert "worst relative error" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_fit_multi_light(tmp_path):
     out = _load("fit_multi_light").main(size=24, out=tmp_path)
     joint = out["joint"]
@@ -55,6 +57,7 @@ def test_fit_multi_light(tmp_path):
     assert max(out["first_view_errors"].values()) <= 1e-5  # the determined ones
 
 
+@pytest.mark.slow
 def test_fit_own_mesh(tmp_path):
     example = _load("fit_own_mesh")
     out = example.main(size=32, out=tmp_path / "synthetic")
@@ -75,6 +78,7 @@ def test_fit_own_mesh(tmp_path):
     assert (tmp_path / "own" / "fit.png").is_file()
 
 
+@pytest.mark.slow
 def test_inspect_identifiability(tmp_path):
     out = _load("inspect_identifiability").main(size=32, out=tmp_path)
     clean, noisy = out["clean"], out["noisy"]

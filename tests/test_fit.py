@@ -11,7 +11,7 @@ from helpers import dataset, problem
 import data_synth
 import difflight as dl
 import fitting
-from fitting._demo import NEUTRAL
+from data_synth import NEUTRAL
 
 
 ALL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
@@ -25,7 +25,9 @@ def _max_error(result, truth):
     return max(errors.values())
 
 
-@pytest.mark.parametrize("name", list(data_synth.PRESETS))
+@pytest.mark.parametrize("name", [name if name == "default" else
+                                  pytest.param(name, marks=pytest.mark.slow)
+                                  for name in data_synth.PRESETS])
 def test_noise_free_recovery_float64(name):
     """Every preset, from a neutral guess, to 1e-6 relative in every determined parameter."""
     scene, exact, files, truth = problem(name)
@@ -33,10 +35,11 @@ def test_noise_free_recovery_float64(name):
         pytest.skip("the saturated target is 8-bit by construction: see the noisy test")
     result = fitting.fit(scene, exact, free=FREE.get(name, fitting.DEFAULT_FREE))
     assert result.converged, result.reason
-    assert result.result == ""
+    assert result.result == optx.RESULTS.successful and result.message == ""
     assert _max_error(result, truth) <= 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["default", "spot", "gouraud", "multi_light"])
 def test_noise_free_recovery_float32(name):
     scene, exact, files, truth = problem(name)
@@ -45,6 +48,7 @@ def test_noise_free_recovery_float32(name):
     assert _max_error(result, truth) <= 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,capture", [
     ("default", {"noise_sigma": 0.01}),
     # Pure 8-bit rounding is deterministic, not independent noise: with read noise on top (as a
@@ -74,13 +78,15 @@ SOLVER_TOLERANCE = {
 }
 
 
-@pytest.mark.parametrize("solver", fitting.SOLVERS)
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", [*fitting.SOLVERS, "varpro"])
 def test_every_solver_recovers_default(solver):
     scene, exact, files, truth = problem("default")
     # optax's schedules mix int32 step counts with floats, which strict promotion rejects.
     promotion = "standard" if solver == "adam" else "strict"
+    options = {"method": "varpro"} if solver == "varpro" else {"solver": solver}
     with jax.numpy_dtype_promotion(promotion):
-        result = fitting.fit(scene, exact, solver=solver)
+        result = fitting.fit(scene, exact, **options)
     assert result.converged, result.reason
     assert _max_error(result, truth) <= SOLVER_TOLERANCE[solver]
 
@@ -107,6 +113,7 @@ def _without_attenuated_ambient(name):
                                                   dl.unstack_materials(truth_scene.materials)))
 
 
+@pytest.mark.slow
 def test_emission_ambient_confound_reported_from_one_image():
     """One image, ambient light the same everywhere: only emission + k * ambient is seen."""
     scene, target, truth = _without_attenuated_ambient("default")
@@ -123,6 +130,7 @@ def test_emission_ambient_confound_reported_from_one_image():
     assert _max_error(result, truth) <= 1e-6
 
 
+@pytest.mark.slow
 def test_multi_light_separates_emission_and_ambient():
     scene, exact, files, truth = problem("multi_light")
     result = fitting.fit(scene, exact, free=ALL_FIELDS)
@@ -132,6 +140,7 @@ def test_multi_light_separates_emission_and_ambient():
     assert max(errors.values()) <= 1e-6
 
 
+@pytest.mark.slow
 def test_specular_without_highlight_is_undetermined():
     """Move the lights behind the camera's view of the highlight: no pixel shows it."""
     data = json.loads((dataset("default") / "scene.json").read_text())

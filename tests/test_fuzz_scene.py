@@ -25,8 +25,10 @@ import difflight as dl
 from difflight import _scene
 
 
-# Huge generated numbers make numpy warn about overflow on the way to an InputError.
-pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+# Hypothesis stress: `make test` only. Huge generated numbers make numpy warn about overflow
+# on the way to an InputError.
+pytestmark = [pytest.mark.slow,
+              pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")]
 
 FILE = "fuzz.json"
 MAX_SUBDIVISIONS = 3

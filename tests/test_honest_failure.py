@@ -19,8 +19,8 @@ from helpers import dataset, problem
 
 import difflight as dl
 import fitting
+from data_synth import NEUTRAL
 from fitting._cli import main
-from fitting._demo import NEUTRAL
 
 
 SIZE = (32, 32)
@@ -55,6 +55,7 @@ def _saved(out: Path) -> dict:
     return json.loads(out.read_text())
 
 
+@pytest.mark.slow
 def test_step_limit_exits_1_with_reason(tmp_path, capfd):
     """`--max-steps 2` from a neutral start: exit 1, the reason on stderr, and the result file
     says `converged: false` with the same reason and 2 iterations."""
@@ -68,12 +69,13 @@ def test_step_limit_exits_1_with_reason(tmp_path, capfd):
     assert saved["iterations"] == 2
 
 
+@pytest.mark.slow
 def test_step_limit_api():
     """`fitting.fit(..., max_steps=2)`: not converged, the solver's reason, 2 iterations."""
     scene, exact, _, _ = problem("default", SIZE)
     result = fitting.fit(scene, exact, max_steps=2)
     assert not result.converged
-    assert "maximum number of steps" in result.reason and result.result
+    assert "maximum number of steps" in result.reason and result.message
     assert result.iterations == 2
 
 
@@ -85,6 +87,7 @@ def _without_attenuated_ambient(data):
             light["ambient"] = [0.0, 0.0, 0.0]
 
 
+@pytest.mark.slow
 def test_diverging_solve_exits_1(tmp_path, capfd):
     """Gauss-Newton (float32) on a rank-deficient problem (emission free alongside ambient, no
     attenuated ambient) blows up: exit 1 with the solver's reason, `converged: false`."""
@@ -120,6 +123,7 @@ def _wrong_emission(data):
     data["materials"]["clay"]["emission"] = [0.1, 0.1, 0.1]
 
 
+@pytest.mark.slow
 def test_residual_far_above_noise_exits_1(tmp_path, capfd):
     """Emission fixed 0.1 too high, `--noise-sigma 0.001`: the solver stops normally, but the
     residual (RMSE ~0.019) is far above 3 sigma, so exit 1 with that reason; the same fit with
@@ -139,16 +143,18 @@ def test_residual_far_above_noise_exits_1(tmp_path, capfd):
     assert _saved(out)["converged"] is True
 
 
+@pytest.mark.slow
 def test_residual_far_above_noise_api():
     """The same through `fitting.fit`: not converged, reason names the noise level."""
     data = json.loads((dataset("default", SIZE) / "scene.json").read_text())
     _wrong_emission(data)
     _, exact, _, _ = problem("default", SIZE)
     result = fitting.fit(dl.parse_scene(data), exact, noise_sigma=0.001)
-    assert result.result == ""  # the solver itself stopped normally
+    assert result.result == optx.RESULTS.successful  # the solver itself stopped normally
     assert not result.converged and "far above the noise level" in result.reason
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size,factor", [
     # Without the multi-start this case stopped at shininess 15000 (its lobe on no pixel,
     # d/ds = 0) reporting converged=True with the colours 100% off.

@@ -41,8 +41,14 @@ def _materials(scene, rng, **fixed):
     return dl.Material(**{k: jnp.asarray(v) for k, v in values.items()})
 
 
-def _theta(problem, materials):
-    return {f: getattr(materials, f)[jnp.asarray(ix)] for f, ix in problem.free.materials}
+def _theta(problem, materials, lights=None):
+    """Physical values of the free slots: from `materials` and the scene's light colours
+    (the truth), or light colours all `lights`."""
+    theta = problem.free.values(materials, [v.light_colors for v in problem.views])
+    if lights is None:
+        return theta
+    blocks = problem.free.split(theta)
+    return problem.free.join(blocks | {"lights": jnp.full_like(blocks["lights"], lights)})
 
 
 # (preset, free, free_lights, fixed values of the truth/start, light change, expected plan)
@@ -99,18 +105,11 @@ def test_staged_residual_matches_render_with_and_without_skips(case):
             for name, skips in (("all", SKIPS), ("none", ()))
         }
         for name, problem in built.items():
-            theta = _theta(problem, truth)
-            if free_lights:  # the scene's own light colours: the truth
-                theta["lights"] = jnp.stack([
-                    problem.views[v].light_colors[1][l] for v, l, _ in problem.free.lights
-                ])
-            at_truth = np.asarray(residuals_natural(theta, problem))
+            at_truth = np.asarray(residuals_natural(_theta(problem, truth), problem))
             peak = max(float(np.abs(t).max()) for t in targets)
             assert np.abs(at_truth).max() <= 1e-12 * peak, (name, np.abs(at_truth).max())
         elsewhere = [
-            np.asarray(residuals_natural(
-                {**_theta(p, start), **({"lights": 0.5 * jnp.ones((len(p.free.lights), 3))}
-                                        if free_lights else {})}, p))
+            np.asarray(residuals_natural(_theta(p, start, 0.5 if free_lights else None), p))
             for p in built.values()
         ]
         np.testing.assert_allclose(elsewhere[0], elsewhere[1], rtol=1e-12, atol=1e-13)

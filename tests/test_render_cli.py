@@ -230,6 +230,7 @@ def test_console_script_bad_scene(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_console_script_demo(tmp_path):
     """`difflight demo` (what `make demo` runs): synthesizes the default preset, fits it from
     the neutral start, and writes its report; every parameter comes back to 1e-5."""

@@ -24,6 +24,7 @@ given library.
 
 import jax
 import numpy as np
+import pytest
 from helpers import problem
 
 import fitting
@@ -70,6 +71,7 @@ def _band(per_draw: np.ndarray, p: float | None = None, values_per_draw: int = 1
     return 3.0 * max(cluster, binomial)
 
 
+@pytest.mark.slow
 def test_estimates_unbiased_and_standard_errors_calibrated(report_line):
     """Over DRAWS noise draws: 68% / 95% of estimates within 1 / 2 reported standard errors,
     mean z 0 per parameter, mean z^2 1 (bands in the module docstring)."""

@@ -32,6 +32,9 @@ from difflight._phong import specular_lobe
 from difflight._safe import safe_pow
 
 
+pytestmark = pytest.mark.slow  # hypothesis stress: `make test` only
+
+
 N = 16  # samples per example: also the pixel count of the 4x4 rasterizer property
 AXES = np.array(
     [[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, -1.0]]

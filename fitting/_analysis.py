@@ -1,0 +1,227 @@
+"""What a solution means: the residual's linearization there, identifiability, the verdict,
+and the `FitResult` that carries them."""
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float
+
+import difflight as dl
+
+from ._identify import Identifiability, identify
+from ._params import MATERIAL_FIELDS
+from ._problem import Problem, residuals_natural
+from ._shard import on_host
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """The outcome of `fit`.
+
+    - `materials`: fitted materials by name (free values fitted, the rest as given).
+    - `std_errors`: per material and free field, standard errors (NaN: undetermined).
+    - `undetermined`: parameter combinations the targets do not determine.
+    - `converged`: False on any solver failure, a non-finite loss, or (with `noise_sigma`)
+      a residual far above the noise level; `reason` says which.
+    - `loss`: `0.5 * sum(r^2)`; `rmse`: RMS of the usable residuals.
+    - `iterations`; `result`: optimistix's `RESULTS` item (`message` is its text, "" for
+      success); `solver`: the solver and strategy that ran; `seconds` (run, after compile),
+      `compile_seconds`; `dtype`.
+    - `light_colors`: fitted light colours, when any were free: `{"views[v].lights[l].field": rgb}`.
+    - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
+      solver's unconstrained `y` at each of those steps.
+    - `identifiability`: the full analysis (parameter names, singular values, ...).
+    """
+
+    materials: dict[str, dl.Material]
+    std_errors: dict[str, dict]
+    undetermined: list[dict]
+    converged: bool
+    reason: str
+    loss: float
+    rmse: float
+    iterations: int
+    result: optx.RESULTS
+    solver: str
+    seconds: float
+    compile_seconds: float
+    dtype: str
+    light_colors: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    history: list[tuple[int, float, float]] = dataclasses.field(default_factory=list)
+    identifiability: Identifiability | None = None
+    iterates: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
+
+    @property
+    def message(self) -> str:
+        """optimistix's message for `result`: "" for success."""
+        return optx.RESULTS[self.result]
+
+    def to_dict(self) -> dict:
+        """The JSON form; its `materials` block can be pasted into a scene file."""
+        return {
+            "converged": self.converged,
+            "reason": self.reason,
+            "materials": {k: dl.material_to_dict(m) for k, m in self.materials.items()},
+            "std_errors": self.std_errors,
+            "undetermined": self.undetermined,
+            "light_colors": self.light_colors,
+            "loss": self.loss,
+            "rmse": self.rmse,
+            "iterations": self.iterations,
+            "result": self.message or "successful",
+            "solver": self.solver,
+            "seconds": self.seconds,
+            "compile_seconds": self.compile_seconds,
+            "dtype": self.dtype,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write `to_dict()` as JSON, atomically (a temporary file renamed at the end)."""
+        path = Path(path)
+        if not path.parent.is_dir():
+            raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(_json_safe(self.to_dict()), indent=2) + "\n")
+        os.replace(tmp, path)
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+class Linearization(eqx.Module):
+    """What the analysis needs of the residual at a solution: the fitted `materials` (a
+    stack, in the fit's dtype), and in float64 the residual's sum of squares, the triangular
+    factor `R` of the Jacobian `J = Q R` (same singular values and right vectors as `J`,
+    `P x P` instead of `R x P`) and whether both were finite. On the device as computed, or
+    in numpy (`fit_many` hands out rows of a batch's)."""
+
+    materials: dl.Material
+    rss: Float[Array | np.ndarray, ""]
+    factor: Float[Array | np.ndarray, "P P"]
+    finite: Bool[Array | np.ndarray, ""]
+
+
+def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Linearization:
+    """`Linearization` at physical values `theta` (`jax.enable_x64` must be on: the analysis
+    runs in float64, as singular values of a float32 Jacobian bottom out at ~1e-7 and would
+    hide real null directions). `columns` reorders the Jacobian's columns first (`fit_many`
+    moves its padding's columns to the end, where they leave the leading block of `R`
+    alone)."""
+    materials, _ = problem.free.assemble(
+        problem.fixed, [v.light_colors for v in problem.views], theta)
+    cast = lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    problem = jax.tree.map(cast, problem)
+    fn = lambda t: residuals_natural(t, problem)
+    theta = cast(theta)
+    r, jac = fn(theta), jax.jacfwd(fn)(theta)
+    if columns is not None:
+        jac = jac[:, columns]
+    finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
+    factor = jnp.linalg.qr(jnp.where(finite, jac, 0.0), mode="r")
+    return Linearization(materials, jnp.sum(r**2), factor, finite)
+
+
+_linearize_jit = eqx.filter_jit(linearize)
+
+
+def _quantization_rms(targets) -> float:
+    bits = [t.bits for t in targets if isinstance(t, dl.Image) and not t.is_float]
+    # A float file can hold an LDR capture (data_synth records its bits in the header).
+    bits += [int(t.metadata["bits"]) for t in targets if isinstance(t, dl.Image)
+             and t.metadata.get("bits") in ("8", "16")]
+    # A uniform quantizer of step q has RMS error q / sqrt(12); sRGB's slope is at most 12.92.
+    return max((12.92 / (2**b - 1)) / math.sqrt(12) for b in bits) if bits else 0.0
+
+
+def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
+            iterations: int, solver_name: str, seconds: float, compile_seconds: float,
+            dtype: str, noise_sigma: float | None, targets, history=None,
+            linearization: Linearization | None = None) -> FitResult:
+    """The `FitResult` of a solution `theta` (physical values of `problem.free`'s slots):
+    loss, identifiability, standard errors and the verdict.
+
+    `linearization` at `theta` is computed here unless given (`fit_many` batches it)."""
+    if linearization is None:
+        with jax.enable_x64(True):
+            linearization = _linearize_jit(theta, problem)
+    rss, factor, finite = (np.asarray(x) for x in (linearization.rss, linearization.factor,
+                                                     linearization.finite))
+    theta = on_host(theta)
+    usable_mask = np.concatenate([on_host(v.sqrt_weight).reshape(-1) > 0
+                                  for v in problem.views])
+    targets_flat = np.concatenate([on_host(v.target).reshape(-1) for v in problem.views])
+    usable = int(usable_mask.sum())
+    loss = 0.5 * float(rss)
+    rmse = float(np.sqrt(rss / max(usable, 1)))
+    slots = problem.free.slots()
+    names = problem.free.names(scene.material_names)
+    scale = np.array([t if block == "shininess" else 1.0
+                      for (block, _, _), t in zip(slots, theta)])
+    if finite:
+        ident = identify(
+            factor, float(rss), float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
+            np.maximum(scale, 1e-12), usable=usable,
+        )
+    else:  # A diverged solve: nothing is determined, and the verdict below says why.
+        ident = Identifiability(tuple(names), np.full(len(names), np.nan), (), math.nan,
+                                np.full(len(names), np.nan))
+    message = optx.RESULTS[result]
+    reason = ""
+    if message:
+        reason = f"solver: {message}"
+    elif not math.isfinite(loss) or not np.all(np.isfinite(theta)):
+        reason = "the loss or the parameters are not finite"
+    elif noise_sigma is not None:
+        allowed = 3.0 * math.hypot(noise_sigma, _quantization_rms(targets)) + 1e-9
+        if rmse > allowed:
+            reason = (f"residual RMSE {rmse:.3g} is far above the noise level "
+                      f"(allowed {allowed:.3g})")
+    std_errors: dict[str, dict] = {}
+    light_colors: dict[str, list[float]] = {}
+    for (block, owner, channel), value, se in zip(slots, theta.tolist(),
+                                                   ident.std_errors.tolist()):
+        if block == "lights":
+            v, l, field = problem.free.lights[owner]
+            light_colors.setdefault(f"views[{v}].lights[{l}].{field}", []).append(value)
+        elif block == "shininess":
+            std_errors.setdefault(scene.material_names[owner], {})[block] = se
+        else:
+            std_errors.setdefault(scene.material_names[owner], {}).setdefault(
+                block, []).append(se)
+    materials = jax.tree.map(np.asarray, linearization.materials)
+    return FitResult(
+        materials=dict(zip(scene.material_names, dl.unstack_materials(materials))),
+        std_errors={name: {f: std_errors[name][f] for f in MATERIAL_FIELDS
+                           if f in std_errors[name]}
+                    for name in scene.material_names if name in std_errors},
+        undetermined=list(ident.undetermined),
+        converged=not reason,
+        reason=reason,
+        loss=loss,
+        rmse=rmse,
+        iterations=iterations,
+        result=result,
+        solver=solver_name,
+        seconds=seconds,
+        compile_seconds=compile_seconds,
+        dtype=dtype,
+        light_colors=light_colors,
+        history=list(history.rows) if history is not None else [],
+        iterates=list(history.iterates) if history is not None else [],
+        identifiability=ident,
+    )
