@@ -73,8 +73,6 @@ class ViewData(eqx.Module):
     specular_in: Float[Array, "NK 3"]  # staged `incoming_specular` (fixed shininess), or 0
     constant: Float[Array, "NK 3"]  # the light of the fixed colour fields (see `Plan`)
     plan: Plan = eqx.field(static=True)
-    # Pixels are sorted by material: `(material, start, stop)` slices of the pixel axis.
-    segments: tuple[tuple[int, int, int], ...] = eqx.field(static=True)
 
 
 class Problem(eqx.Module):
@@ -362,26 +360,18 @@ def build_problem(
         )
         k = frags.corners
         terms = _stage_padded(frags.samples, lights, view.model, k)
-        # Sort the pixels by the material that shades them: each material's pixels are then one
-        # static slice, so per-material sums are slices, not scatters (see `_varpro`).
+        # Sort the pixels by the material that shades them: the per-material segment sums of
+        # `_varpro` then add each material's pixels from one stretch of memory.
         rows = frags.weights.shape[0] * k
         pixel_material = np.asarray(terms.material)[:rows].reshape(-1, k)[:, 0]
         order = np.argsort(pixel_material, kind="stable")
         sample_order = np.concatenate([(order[:, None] * k + np.arange(k)).reshape(-1),
                                        np.arange(rows, terms.material.shape[0])])  # padding
         terms = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[sample_order]), terms)
-        sorted_material = pixel_material[order]
-        bounds = np.flatnonzero(np.diff(sorted_material)) + 1
-        starts = np.concatenate([[0], bounds])
-        stops = np.concatenate([bounds, [sorted_material.size]])
-        segments = tuple(
-            (int(sorted_material[a]), int(a), int(b)) for a, b in zip(starts, stops)
-        )
         views.append(_plan_view(
             terms, lights, view.model, fixed, free_set, skips,
             blend=jnp.asarray(np.asarray(frags.weights)[order]),
             target=jnp.asarray(np.where(usable_flat, target_flat, 0.0)[order], dtype),
             sqrt_weight=jnp.asarray(sqrt_weight[order], dtype),
-            segments=segments,
         ))
     return Problem(tuple(views), fixed, free_set)

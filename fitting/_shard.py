@@ -54,14 +54,12 @@ def _pad(x, rows: int, columns: int | None = None):
     return jnp.asarray(np.pad(x, pad))
 
 
-def pad_view(view: ViewData, pixels: int, lights: int, plan: Plan, *,
-             keep_segments: bool = False) -> ViewData:
+def pad_view(view: ViewData, pixels: int, lights: int, plan: Plan) -> ViewData:
     """`view` padded to `pixels` pixels and `lights` lights, computing `plan`.
 
     Padded pixels have zero weight (no residual) and padded lights zero colour, so the padded
-    view has the residual of the original. A batch needs one static plan (the union of its
-    members') and equal static fields, so its views drop their material segments; padding
-    rows at the end leaves them valid where the view is kept alone (`keep_segments`).
+    view has the residual of the original. A batch needs one static plan: the union of its
+    members'.
     """
     k = view.blend.shape[1]
     terms = jax.tree.map(lambda x: _pad(x, pixels * k, None if x.ndim == 1 else lights),
@@ -77,7 +75,6 @@ def pad_view(view: ViewData, pixels: int, lights: int, plan: Plan, *,
         specular_in=_pad(view.specular_in, pixels * k),
         constant=_pad(view.constant, pixels * k),
         plan=plan,
-        segments=view.segments if keep_segments else (),
     )
 
 
@@ -95,8 +92,7 @@ def shard_problem(problem: Problem, mesh: jax.sharding.Mesh) -> Problem:
     views = []
     for view in problem.views:
         n = view.blend.shape[0]
-        padded = pad_view(view, -(-n // count) * count, view.terms.factor.shape[1], view.plan,
-                          keep_segments=True)
+        padded = pad_view(view, -(-n // count) * count, view.terms.factor.shape[1], view.plan)
         per_pixel = (padded.terms, padded.blend, padded.target, padded.sqrt_weight,
                      padded.light_in, padded.specular_in, padded.constant)
         terms, blend, target, sqrt_weight, light_in, specular_in, constant = place(
@@ -107,6 +103,5 @@ def shard_problem(problem: Problem, mesh: jax.sharding.Mesh) -> Problem:
             terms=terms, blend=blend, target=target, sqrt_weight=sqrt_weight,
             light_colors=light_colors, global_ambient=global_ambient, light_in=light_in,
             specular_in=specular_in, constant=constant, plan=padded.plan,
-            segments=padded.segments,
         ))
     return Problem(tuple(views), place(problem.fixed, replicated), problem.free)

@@ -7,17 +7,19 @@ shows, per channel `c`,
 
 with the incoming ambient, diffuse and specular light `A, D, S` (`incoming_light`,
 `incoming_specular`). The best colours at given shininess are then `M x 3` independent 4x4
-linear least-squares problems, whose normal equations are sums over each material's pixels (a
-static slice: `build_problem` sorts the pixels by material). Levenberg-Marquardt (optimistix)
-works on the projected residual over log-shininess alone and differentiates through the small
-solves. With light colours and material colours both free the model is bilinear, and variable
+linear least-squares problems, whose normal equations are sums over each material's pixels:
+segment sums over the pixels' material indices, one program whatever the number of
+materials, solved as one batch of 4x4 systems. Levenberg-Marquardt (optimistix) works on the
+projected residual over log-shininess alone and differentiates through the small solves.
+With light colours and material colours both free the model is bilinear, and variable
 projection does not apply.
 """
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Bool, Float
 
 import difflight as dl
 
@@ -29,14 +31,13 @@ from ._solve import AbstractStrategy
 _LINEAR = ("emission", "ambient", "diffuse", "specular")
 
 
-def _free_fields(problem: Problem, count: int) -> list[tuple[int, ...]]:
-    """Per material, the positions in `_LINEAR` of its free colour fields (static)."""
-    free = [set() for _ in range(count)]
+def _free_mask(problem: Problem, count: int) -> np.ndarray:
+    """`(M, 4)`: whether each material's `_LINEAR` colour field is free (static)."""
+    mask = np.zeros((count, len(_LINEAR)), bool)
     for field, indices in problem.free.materials:
         if field in _LINEAR:
-            for i in indices:
-                free[i].add(_LINEAR.index(field))
-    return [tuple(sorted(f)) for f in free]
+            mask[list(indices), _LINEAR.index(field)] = True
+    return mask
 
 
 def _blend(view, per_sample):
@@ -51,32 +52,23 @@ def _pixel_material(view):
     return view.terms.material.reshape(view.blend.shape)[:, 0]
 
 
-def _per_material(view, count: int, reduce, *arrays):
-    """Per material `m`, `reduce(*(x[pixels of m] for x in arrays))` (a sum over pixels),
-    stacked to `(count, ...)`, zero where `m` has no pixel in this view.
-
-    A staged view's pixels are sorted by material (`segments`: static slices); a padded view
-    of `fit_many`'s batch has no segments, and zeroes the other materials' pixels instead."""
-    if view.segments:
-        sums = {m: reduce(*(x[a:b] for x in arrays)) for m, a, b in view.segments}
-        zero = jnp.zeros_like(next(iter(sums.values())))
-        return jnp.stack([sums.get(m, zero) for m in range(count)])
-    pixel_material = _pixel_material(view)
-    masked = lambda x, m: jnp.where((pixel_material == m).reshape(-1, *[1] * (x.ndim - 1)),
-                                    x, 0.0)
-    return jnp.stack([reduce(*(masked(x, m) for x in arrays)) for m in range(count)])
+def _per_material(view, count: int, values):
+    """Sums of `values` `(N, ...)` over each material's pixels: `(count, ...)`, zero for a
+    material without pixels. (Padded pixels of `fit_many`'s batch have zero weight, hence
+    zero values.)"""
+    return jax.ops.segment_sum(values, _pixel_material(view), num_segments=count)
 
 
 class _Static(eqx.Module):
     """The parts of the projection that do not depend on shininess, computed once per solve:
     per view the weighted emission/ambient/diffuse bases `(N, 3 fields, 3 channels)` and the
     weighted target, per material the Gram block and right-hand side of those three fields,
-    `(M, 3 channels, 3, 3)` and `(M, 3, 3)`."""
+    `(M, 3 channels, 3, 3)` and `(M, 3 channels, 3)`."""
 
     bases: tuple
     targets: tuple
-    gram: jax.Array
-    rhs: jax.Array
+    gram: Float[Array, "M 3 3 3"]
+    rhs: Float[Array, "M 3 3"]
 
 
 def _static(problem: Problem, count: int) -> _Static:
@@ -87,21 +79,35 @@ def _static(problem: Problem, count: int) -> _Static:
         per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in], axis=1)
         basis = _blend(view, per_sample) * view.sqrt_weight[:, None, :]
         target = view.target * view.sqrt_weight
-        gram = gram + _per_material(view, count, lambda b: jnp.einsum("nfc,ngc->cfg", b, b),
-                                    basis)
-        rhs = rhs + _per_material(view, count, lambda b, t: jnp.einsum("nfc,nc->cf", b, t),
-                                  basis, target)
+        gram = gram + _per_material(view, count, jnp.einsum("nfc,ngc->ncfg", basis, basis))
+        rhs = rhs + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, target))
         bases.append(basis)
         targets.append(target)
     return _Static(tuple(bases), tuple(targets), gram, rhs)
 
 
-def _shown(problem: Problem, count: int) -> list[bool]:
-    """Per material, whether any pixel may show it (statically known for sorted views)."""
-    if not all(view.segments for view in problem.views):
-        return [True] * count
-    seen = {m for view in problem.views for m, _, _ in view.segments}
-    return [m in seen for m in range(count)]
+def _solve_colours(gram: Float[Array, "M 3 4 4"], rhs: Float[Array, "M 3 4"],
+                   known: Float[Array, "M 3 4"], free: Bool[Array, "M 4"]):
+    """Per material and channel, the least-squares colours of the free fields given the
+    others (`known`): the normal equations restricted to the free fields, as one batch of
+    4x4 systems whose fixed rows and columns are the identity (so fixed fields keep their
+    value, and a material with no free field, or no pixel, keeps all of its)."""
+    dtype = gram.dtype
+    free_f = free[:, None, :].astype(dtype)  # (M, 1, 4)
+    both = free_f[..., :, None] * free_f[..., None, :]
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=dtype), gram.shape)
+    right = rhs - jnp.einsum("mcfg,mcg->mcf", gram, (1 - free_f) * known)
+    diagonal = jnp.diagonal(gram, axis1=-2, axis2=-1)
+    scale = jnp.max(jnp.where(free[:, None, :], diagonal, 0.0), axis=-1)  # (M, 3)
+    # A whisker of ridge keeps the factorisation alive when a trial step makes a column
+    # vanish (a huge shininess leaves no highlight in view).
+    ridge = jnp.finfo(dtype).eps * 16 * jnp.maximum(scale, jnp.finfo(dtype).tiny)
+    system = both * gram + eye * ((1 - free_f) + free_f * ridge[..., None])[..., None, :]
+    right = jnp.where(free[:, None, :], right, known)
+    empty = (scale == 0)[..., None, None]  # no pixel (a padded material of `fit_many`)
+    system = jnp.where(empty, eye, system)
+    right = jnp.where(empty[..., 0], known, right)
+    return jnp.linalg.solve(system, right[..., None])[..., 0]
 
 
 def project(log_shininess, problem: Problem, static: _Static):
@@ -109,7 +115,7 @@ def project(log_shininess, problem: Problem, static: _Static):
 
     Per material and channel the 4x4 normal equations of (emission, ambient, diffuse,
     specular) are the static 3x3 block plus the specular row, which is the only part that
-    changes with shininess: five dot products per material, channel and iteration.
+    changes with shininess: five segment sums per pixel and iteration.
 
     **Returns:** `(colours, residual, losses)`: `{field: (M, 3)}` for the four colour fields,
     the residual `(R,)`, and each material's share of the loss `(M,)` (materials are
@@ -120,9 +126,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     for field, indices in problem.free.materials:
         if field == "shininess":
             shininess = shininess.at[jnp.asarray(indices)].set(shininess_of(log_shininess))
-    count, dtype = shininess.shape[0], shininess.dtype
-    free = _free_fields(problem, count)
-    colors = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=1)  # (M, 4, 3)
+    count = shininess.shape[0]
     cross = square = spec_rhs = 0.0  # static basis . specular basis; its square; . target
     specular = []
     for view, basis, target in zip(problem.views, static.bases, static.targets):
@@ -130,51 +134,26 @@ def project(log_shininess, problem: Problem, static: _Static):
         spec = _blend(view, dl.incoming_specular(
             terms, shininess[terms.material], view.light_colors[2]
         )) * view.sqrt_weight
-        cross = cross + _per_material(
-            view, count, lambda b, sp: jnp.einsum("nfc,nc->cf", b, sp), basis, spec)
-        square = square + _per_material(view, count, lambda sp: jnp.sum(sp**2, axis=0), spec)
-        spec_rhs = spec_rhs + _per_material(
-            view, count, lambda sp, t: jnp.sum(sp * t, axis=0), spec, target)
+        cross = cross + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, spec))
+        square = square + _per_material(view, count, spec**2)
+        spec_rhs = spec_rhs + _per_material(view, count, spec * target)
         specular.append(spec)
-    for m, shown in enumerate(_shown(problem, count)):
-        if not free[m] or not shown:
-            continue
-        gram = jnp.zeros((3, 4, 4), dtype)
-        gram = gram.at[:, :3, :3].set(static.gram[m]).at[:, :3, 3].set(cross[m])
-        gram = gram.at[:, 3, :3].set(cross[m]).at[:, 3, 3].set(square[m])
-        rhs = jnp.concatenate([static.rhs[m], spec_rhs[m][:, None]], axis=1)  # (3, 4)
-        f_idx, x_idx = list(free[m]), [f for f in range(4) if f not in free[m]]
-        known = jnp.einsum("cfx,xc->cf", gram[:, f_idx][:, :, x_idx], colors[m, x_idx])
-        system = gram[:, f_idx][:, :, f_idx]
-        # A whisker of ridge keeps the factorisation alive when a trial step makes a column
-        # vanish (a huge shininess leaves no highlight in view).
-        eye = jnp.eye(len(f_idx), dtype=dtype)[None]
-        scale = jnp.max(jnp.diagonal(system, axis1=-2, axis2=-1), axis=-1)
-        ridge = jnp.finfo(dtype).eps * 16 * jnp.maximum(scale, jnp.finfo(dtype).tiny)
-        system = system + ridge[:, None, None] * eye
-        right = rhs[:, f_idx] - known
-        # A padded material of a `fit_many` batch has no pixel: it keeps its colours.
-        empty = scale == 0
-        system = jnp.where(empty[:, None, None], eye, system)
-        right = jnp.where(empty[:, None], colors[m, f_idx].T, right)
-        solved = jnp.linalg.solve(system, right[..., None])[..., 0]
-        colors = colors.at[m, f_idx].set(solved.T)
+    gram = jnp.concatenate([
+        jnp.concatenate([static.gram, cross[..., :, None]], axis=-1),
+        jnp.concatenate([cross, square[..., None]], axis=-1)[..., None, :],
+    ], axis=-2)  # (M, 3 channels, 4, 4)
+    rhs = jnp.concatenate([static.rhs, spec_rhs[..., None]], axis=-1)  # (M, 3, 4)
+    known = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=-1)  # (M, 3, 4)
+    colors = _solve_colours(gram, rhs, known, jnp.asarray(_free_mask(problem, count)))
     residual = []
-    losses = jnp.zeros((count,), dtype)
+    losses = jnp.zeros((count,), gram.dtype)
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
-        if view.segments:  # each material's pixels are one slice
-            for m, a, b in view.segments:
-                image = (jnp.einsum("nfc,fc->nc", basis[a:b], colors[m, :3])
-                         + spec[a:b] * colors[m, 3][None, :])
-                residual.append((image - target[a:b]).reshape(-1))
-                losses = losses.at[m].add(0.5 * jnp.sum(residual[-1] ** 2))
-        else:
-            own = colors[_pixel_material(view)]  # (N, 4, 3)
-            image = jnp.einsum("nfc,nfc->nc", basis, own[:, :3]) + spec * own[:, 3]
-            residual.append((image - target).reshape(-1))
-            losses = losses + _per_material(view, count, lambda r: 0.5 * jnp.sum(r**2),
-                                            image - target)
-    return {f: colors[:, i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual), losses
+        own = colors[_pixel_material(view)]  # (N, 3 channels, 4 fields)
+        image = jnp.einsum("nfc,ncf->nc", basis, own[..., :3]) + spec * own[..., 3]
+        residual.append((image - target).reshape(-1))
+        losses = losses + _per_material(view, count, 0.5 * jnp.sum((image - target)**2, axis=1))
+    return ({f: colors[..., i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual),
+            losses)
 
 
 class VariableProjection(AbstractStrategy):
