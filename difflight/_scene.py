@@ -7,6 +7,7 @@ are range-checked, and each error is one line naming the file and the field's pa
 
 import dataclasses
 import difflib
+import functools
 import json
 import math
 import os
@@ -183,13 +184,20 @@ class Scene:
         return out
 
     def gbuffers(self) -> list:
-        """One G-buffer per view (geometry only; materials and lights are not needed)."""
+        """One G-buffer per view (geometry only; materials and lights are not needed).
+
+        Rasterized on the first call and shared by later ones (a second fit of the scene,
+        to another target, skips the geometry): treat the buffers as read-only."""
+        return list(self._gbuffers)
+
+    @functools.cached_property
+    def _gbuffers(self) -> tuple:
         from ._raster import rasterize
 
-        return [
+        return tuple(
             rasterize(self.raster_objects(shading=view.model.shading), view.camera)
             for view in self.views
-        ]
+        )
 
     def render(self, materials: Material | None = None) -> list[np.ndarray]:
         """Render every view with `materials` (default: the scene's): `(H, W, 3)` linear HDR."""

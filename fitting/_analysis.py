@@ -35,6 +35,10 @@ class FitResult:
     - `iterations`; `result`: optimistix's `RESULTS` item (`message` is its text, "" for
       success); `solver`: the solver and strategy that ran; `seconds` (run, after compile),
       `compile_seconds`; `dtype`.
+    - `timings`: seconds per stage of the call, in order: `staging` (reading the targets and
+      staging the problem), `geometry` (rasterizing; part of staging's wall time in `fit_many`),
+      `multistart`, `compile` (the solver's), `solve`, `analysis`; the command line adds
+      `import` (process start to its first line) and `total` (the whole process).
     - `light_colors`: fitted light colours, when any were free: `{"views[v].lights[l].field": rgb}`.
     - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
       solver's unconstrained `y` at each of those steps.
@@ -58,6 +62,7 @@ class FitResult:
     history: list[tuple[int, float, float]] = dataclasses.field(default_factory=list)
     identifiability: Identifiability | None = None
     iterates: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def message(self) -> str:
@@ -81,6 +86,7 @@ class FitResult:
             "seconds": self.seconds,
             "compile_seconds": self.compile_seconds,
             "dtype": self.dtype,
+            "timings": self.timings,
         }
 
     def save(self, path: str | os.PathLike) -> None:

@@ -25,6 +25,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 import difflight as dl
 
 from ._analysis import FitResult, Linearization, analyse, linearize
+from ._cache import use_compilation_cache
 from ._fit import multistart_applies, read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
 from ._problem import Plan, Problem, bucket, build_problem
@@ -135,6 +136,7 @@ def fit_many(
     targets = [None] * len(scenes) if targets is None else targets
     if len(targets) != len(scenes):
         raise dl.InputError(f"targets: {len(targets)} given for {len(scenes)} scenes")
+    use_compilation_cache()
     mesh = device_mesh("batch", devices=devices)
     results: list[FitResult | None] = [None] * len(scenes)
     compile_total = run_total = analysis_total = start_total = 0.0

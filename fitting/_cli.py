@@ -5,12 +5,15 @@ not converge exits with status 1 and its reason.
 """
 
 import argparse
+import dataclasses
+import os
 import runpy
 import sys
 from pathlib import Path
 
 import difflight as dl
 
+from ._cache import use_compilation_cache
 from ._fit import fit
 from ._report import comparison_image, convergence_plot, parameter_table, relative_errors
 from ._solvers import make_solver
@@ -91,22 +94,33 @@ def _fit(args) -> int:
     # `--solver varpro` is the command line's name for `fit(..., method="varpro")` with LM.
     method = "varpro" if args.solver == "varpro" else "joint"
     name = "lm" if args.solver == "varpro" else args.solver
-    solver = make_solver(name, dtype=args.dtype, rtol=args.rtol, atol=args.atol,
-                         max_steps=args.max_steps if name == "adam" else None)
-    # NonlinearCG reports no steps, so it runs without progress (or a convergence plot).
+    solver = name
+    if args.rtol is not None or args.atol is not None:
+        solver = make_solver(name, dtype=args.dtype, rtol=args.rtol, atol=args.atol,
+                             max_steps=args.max_steps if name == "adam" else None)
+    # A per-step record is a host callback in the solve, which keeps the solve out of the
+    # compilation cache: only when a plot or progress is asked for (NonlinearCG has none).
     if name == "ncg" and args.convergence:
         raise dl.InputError("--convergence: the ncg solver reports no steps to plot")
+    history = False
+    if name != "ncg" and (args.convergence or args.verbose):
+        history = _progress() if args.verbose else True
     result = fit(
         scene, targets, solver=solver, method=method, max_steps=args.max_steps,
-        dtype=args.dtype, noise_sigma=args.noise_sigma,
-        history=False if name == "ncg" else _progress(), **kwargs,
+        dtype=args.dtype, noise_sigma=args.noise_sigma, history=history, **kwargs,
     )
+    since_start = _process_seconds()
+    if since_start is not None:
+        result = dataclasses.replace(result, timings={
+            "import": args.import_seconds, **result.timings, "total": since_start})
     print(parameter_table(result, load_truth(paths)))
     print(
         f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
         f"(+{result.compile_seconds:.2f} s compile)"
     )
+    if args.verbose:
+        print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     result.save(out)
     print(f"wrote {out}")
     if args.plot:
@@ -238,6 +252,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--atol", type=float, default=None)
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
+    p.add_argument("--verbose", action="store_true",
+                   help="print the loss of long fits as they run and the seconds of each stage "
+                   "(also in the result's 'timings'); the solve is then not cached")
     p.set_defaults(run=_fit)
 
     p = sub.add_parser("synth", help="write synthetic targets with known ground truth")
@@ -266,8 +283,23 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _process_seconds() -> float | None:
+    """Seconds since this process started (from Linux's /proc, to 10 ms), or `None`."""
+    try:
+        with open("/proc/self/stat") as stat, open("/proc/uptime") as uptime:
+            # Field 22, the start time in clock ticks after boot; the name before it may hold
+            # spaces, so count from the ")" that closes it.
+            started = int(stat.read().rsplit(")", 1)[1].split()[19])
+            return float(uptime.read().split()[0]) - started / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
+    import_seconds = _process_seconds()
+    use_compilation_cache()
     args = _parser().parse_args(argv)
+    args.import_seconds = import_seconds
     try:
         return args.run(args)
     except dl.InputError as e:
@@ -275,5 +307,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def console() -> None:
+    """The `difflight` console script: `main`, then exit at once, without Python's teardown
+    of jax's runtime and threads (~0.4 s that a user of the command line would wait for:
+    everything is written and flushed by then)."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

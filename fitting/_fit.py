@@ -1,5 +1,6 @@
 """`fit`: recover materials from target images with optimistix, and say what is determined."""
 
+import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 
@@ -11,6 +12,7 @@ import optimistix as optx
 import difflight as dl
 
 from ._analysis import FitResult, analyse
+from ._cache import use_compilation_cache
 from ._params import DEFAULT_FREE
 from ._problem import Problem, build_problem
 from ._shard import device_mesh, shard_problem
@@ -20,6 +22,7 @@ from ._solvers import (
     INSTANCE_MAX_STEPS,
     History,
     Solver,
+    Stopwatch,
     check_options,
     make_solver,
 )
@@ -134,15 +137,18 @@ def fit(
     solver, label, steps = resolve_solver(solver, dtype=dtype, max_steps=max_steps)
     if method == "varpro" and max_steps is None:
         steps = _VARPRO_MAX_STEPS
-    targets = read_targets(scene, targets)
+    use_compilation_cache()
+    clock = Stopwatch()
+    targets = clock.time("staging", lambda: read_targets(scene, targets))
     recorder = None
     if history:
         recorder = History(on_step=history if callable(history) else None)
     with jax.enable_x64(dtype == "float64"):
-        problem = build_problem(
+        gbuffers = clock.time("geometry", scene.gbuffers)
+        problem = clock.time("staging", lambda: build_problem(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
-            clip_level=clip_level,
-        )
+            clip_level=clip_level, gbuffers=gbuffers,
+        ))
         if method == "varpro" and problem.free.lights:
             raise dl.InputError(
                 "method: varpro solves material colours in closed form with the light colours "
@@ -151,7 +157,8 @@ def fit(
         if multistart and not multistart_applies(problem):
             raise dl.InputError("multistart: needs a free shininess and fixed light colours")
         use_multistart = multistart_applies(problem) if multistart is None else multistart
-        y0 = best_start(problem) if use_multistart else problem.start()
+        y0 = clock.time("multistart", lambda: jax.block_until_ready(
+            best_start(problem) if use_multistart else problem.start()))
         if devices is not None and len(devices) > 1:
             problem = shard_problem(problem, device_mesh("pixels", devices=devices))
         strategy = VariableProjection() if method == "varpro" else Joint()
@@ -160,11 +167,13 @@ def fit(
             solved, polished = _polish_negative_colours(solved, solver, problem, steps)
             label = ("varpro" if label == "lm" else f"varpro({label})") + (
                 f"+{label}" if polished else "")
-        return analyse(
+        clock.add(compile=solved.compile_seconds, solve=solved.seconds)
+        result = clock.time("analysis", lambda: analyse(
             scene, problem, solved.theta, result=solved.result, iterations=solved.steps,
             solver_name=label, seconds=solved.seconds, compile_seconds=solved.compile_seconds,
             dtype=dtype, noise_sigma=noise_sigma, targets=targets, history=recorder,
-        )
+        ))
+    return dataclasses.replace(result, timings=clock.seconds)
 
 
 def _polish_negative_colours(solved: Solved, solver, problem: Problem,

@@ -91,6 +91,24 @@ def check_options(**options) -> None:
             raise dl.InputError(f"{name}: must be a finite number >= 0, got {value}")
 
 
+class Stopwatch:
+    """Seconds per named stage, in the order the stages ran (a stage timed twice adds up)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def add(self, **seconds: float) -> None:
+        for name, value in seconds.items():
+            self.seconds[name] = self.seconds.get(name, 0.0) + value
+
+    def time(self, name: str, fn):
+        """`fn()`, timed as stage `name`."""
+        start = time.perf_counter()
+        out = fn()
+        self.add(**{name: time.perf_counter() - start})
+        return out
+
+
 class History:
     """Host-side record of a solve's steps, `(step, seconds, loss)` and the iterate `y`, fed by
     optimistix's `verbose` callback; `on_step(step, seconds, loss)` sees each row as it

@@ -1,5 +1,12 @@
+import os
+
 import jax
 import pytest
+
+
+# Tests compile afresh: the persistent compilation cache that fits turn on by default is off
+# here (tests/test_render_cli.py turns it on in a child process to test it).
+os.environ["DIFFLIGHT_CACHE"] = "off"
 
 
 # Two CPU devices for the sharding tests; this must run before any JAX operation.

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import dataset
 
 import difflight as dl
 from fitting._cli import main
@@ -244,3 +245,29 @@ def test_console_script_demo(tmp_path):
     assert report["converged"] and not report["undetermined"]
     worst = re.search(r"worst relative error (\S+) ", result.stdout)
     assert worst and float(worst.group(1)) <= 1e-5, result.stdout[-500:]
+
+
+@pytest.mark.slow
+def test_console_script_fit_fills_and_reuses_the_compilation_cache(tmp_path):
+    """`difflight fit` keeps its compiled programs in `$DIFFLIGHT_CACHE` (default: on); a
+    second process reads them back, adds few, and gets the same answer. Its result carries
+    the seconds of every stage, the process's own included."""
+    folder = dataset("default", (24, 24))
+    cache = tmp_path / "cache"
+    env = dict(os.environ, DIFFLIGHT_CACHE=str(cache))
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"result{i}.json"
+        done = subprocess.run([str(SCRIPT), "fit", str(folder / "scene.json"), "-o", str(out),
+                               "--verbose"], capture_output=True, text=True, timeout=600,
+                              cwd=tmp_path, env=env)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert "seconds: import" in done.stdout
+        runs.append((json.loads(out.read_text()), len(list(cache.rglob("*")))))
+    (first, entries_first), (second, entries_second) = runs
+    assert entries_first > 5  # the cache was on and filled
+    assert entries_second - entries_first < entries_first / 4  # and mostly reused
+    assert first["materials"] == second["materials"]
+    assert list(first["timings"]) == ["import", "staging", "geometry", "multistart", "compile",
+                                      "solve", "analysis", "total"]
+    assert all(v >= 0 for v in first["timings"].values())
