@@ -376,6 +376,10 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
         (out / "bench.json").write_text(json.dumps(results, indent=1))  # partial, as it goes
         print(render_markdown(results[-1:]).split("\n\n")[0], flush=True)
     table = render_markdown(results)
+    print("bench time to result: 256², whole processes and in process ...", flush=True)
+    ttr = run_time_to_result(size=256, repeats=1 if quick else 3)
+    table = render_time_to_result(ttr, 256) + "\n\n" + table
+    results.append({"time_to_result": ttr})
     if not quick:
         print("bench fit_many: 64 random scenes, 1 and 2 devices ...", flush=True)
         many = run_many()
@@ -386,6 +390,147 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
     plot(results, out / "error_vs_time.png")
     print(table)
     return results
+
+
+PEERS = Path(__file__).resolve().parent / "peers"
+
+
+def _ttr_case(size: int) -> Path:
+    """The default preset (sphere + torus, two materials, three lights) at `size`², and its
+    scene with every material at data_synth's neutral guess (`neutral.json`)."""
+    folder = data_synth.write_preset("default", Path(tempfile.mkdtemp()) / "ttr",
+                                     size=(size, size))
+    data = json.loads((folder / "scene.json").read_text())
+    data["materials"] = {name: dict(data_synth.NEUTRAL) for name in data["materials"]}
+    (folder / "neutral.json").write_text(json.dumps(data, indent=1))
+    return folder
+
+
+def _truth_error(result_json: dict, folder: Path) -> float:
+    """Worst relative error of a result file's free parameters against the truth."""
+    truth = data_synth.load_truth([folder / "view0.exr"])
+    worst = 0.0
+    for name, fields in result_json["std_errors"].items():
+        for field in fields:
+            fit = np.atleast_1d(result_json["materials"][name][field])
+            true = np.atleast_1d(np.asarray(getattr(truth[name], field)))
+            worst = max(worst, float(np.max(np.abs(fit - true) / np.maximum(np.abs(true), 1e-3))))
+    return worst
+
+
+def _whole_process(cmd, folder: Path, env=None) -> tuple[float, dict]:
+    """Wall seconds of one whole process, and what it reported (a result file's JSON or the
+    peer's last line)."""
+    start = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=folder, timeout=900,
+                          env=None if env is None else dict(os.environ, **env))
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"{cmd[:3]}: exit {done.returncode}: {done.stderr[-500:]}")
+    if (folder / "r.json").exists():
+        report = json.loads((folder / "r.json").read_text())
+        (folder / "r.json").unlink()
+        return wall, {"error": _truth_error(report, folder), "steps": report["iterations"],
+                      "timings": report["timings"]}
+    return wall, json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
+    """What a user waits for: whole processes (`difflight fit` cold, with an empty
+    compilation cache, and warm; the two peer scripts), medians of `repeats` rounds run in
+    alternation; then, in one process, the in-process repeat and the after-compile solves."""
+    folder = _ttr_case(size)
+    fit = [str(Path(sys.executable).parent / "difflight"), "fit", "neutral.json", "-o", "r.json"]
+    warm_cache = folder / "cache-warm"
+    for extra in ([], ["--solver", "varpro"]):  # populate the warm cache (not timed)
+        _whole_process(fit + extra, folder, {"DIFFLIGHT_CACHE": str(warm_cache)})
+    cases = {
+        "difflight fit, cold (empty cache)": lambda i: _whole_process(
+            fit, folder, {"DIFFLIGHT_CACHE": str(folder / f"cache-cold-{i}")}),
+        "difflight fit, warm": lambda i: _whole_process(
+            fit, folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
+        "difflight fit --solver varpro, warm": lambda i: _whole_process(
+            fit + ["--solver", "varpro"], folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
+        "peer: jitted unstaged model + jacfwd + scipy LM": lambda i: _whole_process(
+            [sys.executable, str(PEERS / "scipy_lm.py"), "neutral.json"], folder),
+        "peer: tuned optax Adam on the unstaged model": lambda i: _whole_process(
+            [sys.executable, str(PEERS / "optax_adam.py"), "neutral.json"], folder),
+    }
+    samples: dict[str, list] = {name: [] for name in cases}
+    for i in range(repeats):
+        for name, case in cases.items():
+            samples[name].append(case(i))
+    rows = []
+    for name, runs in samples.items():
+        walls = [w for w, _ in runs]
+        median = runs[int(np.argsort(walls)[len(walls) // 2])][1]
+        rows.append({"case": name, "wall_s": float(np.median(walls)), "runs": walls} | median)
+    done = subprocess.run([sys.executable, __file__, "ttr-inprocess", str(folder)],
+                          capture_output=True, text=True, timeout=1800,
+                          env=dict(os.environ, DIFFLIGHT_CACHE="off"))
+    if done.returncode != 0:
+        raise RuntimeError(f"time to result, in process: {done.stderr[-500:]}")
+    return rows + json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _ttr_inprocess(folder: Path, repeats: int = 5) -> list[dict]:
+    """In one process: `fit` again on the same scene with another target (the truth's
+    render with the colours 10% brighter), per method; each method's solve after compile;
+    and `optimistix.least_squares` with LM on the unstaged model after compile."""
+    import optimistix as optx
+
+    sys.path.insert(0, str(PEERS))
+    from common import load
+
+    scene = dl.load_scene(folder / "neutral.json")
+    truth = dl.load_scene(folder / "scene.json")
+    brighter = eqx.tree_at(lambda m: (m.ambient, m.diffuse),
+                           truth.materials, replace_fn=lambda x: 1.1 * x)
+    with jax.enable_x64(True):
+        other = [np.asarray(t) for t in truth.render(brighter)]
+    rows = []
+    for method in fitting.METHODS:
+        fitting.fit(scene, method=method)  # compile
+        walls, results = [], []
+        for i in range(repeats):
+            targets = other if i % 2 else None
+            start = time.perf_counter()
+            results.append(fitting.fit(scene, targets, method=method))
+            walls.append(time.perf_counter() - start)
+        solve = [r.seconds for r in results]
+        rows.append({"case": f"fitting.fit(method={method!r}) again in the process",
+                     "wall_s": float(np.median(walls)), "runs": walls,
+                     "steps": results[0].iterations,
+                     "timings": {k: float(np.median([r.timings[k] for r in results]))
+                                 for k in results[0].timings}})
+        rows.append({"case": f"its solve after compile ({method})",
+                     "wall_s": float(np.median(solve)), "runs": solve,
+                     "steps": results[0].iterations})
+    residual, theta0, error = load(str(folder / "neutral.json"))
+    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+    run = jax.jit(lambda t: optx.least_squares(lambda y, _: residual(y), solver, t,
+                                               max_steps=256, throw=False).value)
+    theta = jax.block_until_ready(run(jnp.asarray(theta0)))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(run(jnp.asarray(theta0)))
+        times.append(time.perf_counter() - start)
+    rows.append({"case": "optimistix LM on the unstaged model, after compile",
+                 "wall_s": float(np.median(times)), "runs": times,
+                 "error": error(theta)})
+    return rows
+
+
+def render_time_to_result(rows: list[dict], size: int) -> str:
+    lines = [f"| what the user runs ({size}², default preset, neutral start) | wall s (median) | "
+             "worst rel. error | steps | seconds by stage (median run) |", "|---|---|---|---|---|"]
+    for r in rows:
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in r.get("timings", {}).items())
+        error = f"{r['error']:.1e}" if "error" in r else "–"
+        lines.append(f"| {r['case']} | {r['wall_s']:.3f} | {error} | {r.get('steps', '–')} | "
+                     f"{stages or '–'} |")
+    return "\n".join(lines)
 
 
 def _bench_many(count: int, size: int) -> dict:
@@ -456,6 +601,10 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["many"]:
         print(json.dumps(_bench_many(int(sys.argv[2]), int(sys.argv[3]))))
+    elif sys.argv[1:2] == ["ttr-inprocess"]:
+        print(json.dumps(_ttr_inprocess(Path(sys.argv[2]))))
+    elif sys.argv[1:2] == ["ttr"]:  # this section alone: `python benchmarks/bench.py ttr`
+        print(render_time_to_result(run_time_to_result(), 256))
     elif sys.argv[1:2] == ["child"]:
         preset, size, runs, solvers = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
         print(json.dumps(_bench_one(preset, size, runs, solvers.split(","))))
