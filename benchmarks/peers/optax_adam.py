@@ -1,6 +1,6 @@
 """Peer: tuned first-order fitting. Adam (optax) on the unstaged model, colours as they are
 and log-shininess, learning rate 0.3 under a cosine decay (the best of a sweep on this case),
-in one `lax.scan` of 400 steps."""
+in one `lax.scan` of 600 steps (400 stop at 2e-5; 600 reach the float32 target limit, 2e-7)."""
 
 import sys
 
@@ -10,7 +10,7 @@ import optax
 from common import load, report
 
 
-STEPS = 400
+STEPS = 600
 residual, theta0, error = load(sys.argv[1])
 loss = lambda t: 0.5 * jnp.sum(residual(t) ** 2)
 optimizer = optax.adam(optax.cosine_decay_schedule(0.3, STEPS))
