@@ -381,6 +381,10 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
     table = render_time_to_result(ttr, 256) + "\n\n" + table
     results.append({"time_to_result": ttr})
     if not quick:
+        print("bench many materials: 2 to 128 at 192² ...", flush=True)
+        materials = run_many_materials()
+        table += "\n\n" + render_many_materials(materials)
+        results.append({"many_materials": materials})
         print("bench fit_many: 64 random scenes, 1 and 2 devices ...", flush=True)
         many = run_many()
         table += "\n\n" + render_many(many)
@@ -533,6 +537,83 @@ def render_time_to_result(rows: list[dict], size: int) -> str:
     return "\n".join(lines)
 
 
+def _grid_scene(materials: int, size: int) -> dict:
+    """`materials` icospheres in a square grid, one material each, under a directional and a
+    point light, seen by an orthographic camera that frames the grid (a scene-file dict)."""
+    side = math.ceil(math.sqrt(materials))
+    rng = np.random.default_rng(materials)
+    objects, table = [], {}
+    for i in range(materials):
+        row, col = divmod(i, side)
+        name = f"m{i}"
+        table[name] = {"ambient": [0.1] * 3, "diffuse": rng.uniform(0.2, 0.8, 3).round(3).tolist(),
+                       "specular": rng.uniform(0.2, 0.6, 3).round(3).tolist(),
+                       "shininess": round(float(rng.uniform(10, 120)), 1)}
+        objects.append({"mesh": {"primitive": "icosphere", "subdivisions": 3},
+                        "scale": 0.45, "material": name,
+                        "translate": [col - (side - 1) / 2, (side - 1) / 2 - row, 0.0]})
+    return {
+        "version": 1,
+        "camera": {"eye": [0, 0, 10], "look_at": [0, 0, 0], "width": size, "height": size,
+                   "projection": "orthographic", "ortho_height": float(side)},
+        "objects": objects, "materials": table,
+        "lights": [{"type": "directional", "direction": [-1, -1, -2]},
+                   {"type": "point", "position": [side, side, 6], "attenuation": [1, 0.05, 0],
+                    "specular": [0.8, 0.8, 0.8], "diffuse": [0.6, 0.6, 0.6]}],
+    }
+
+
+def _many_materials_one(materials: int, size: int, method: str) -> dict:
+    """One fit of the grid scene in this (fresh) process, from the neutral guess."""
+    folder = data_synth.write_dataset(_grid_scene(materials, size),
+                                      Path(tempfile.mkdtemp()) / "grid")
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    truth = data_synth.load_truth([folder / "view0.exr"])
+    start = time.perf_counter()
+    result = fitting.fit(scene, method=method)
+    wall = time.perf_counter() - start
+    errors = fitting.relative_errors(result, truth)
+    return {"materials": materials, "size": size, "method": method, "wall_s": wall,
+            "pixels": int(sum(np.count_nonzero(g.mask) for g in scene.gbuffers())),
+            "steps": result.iterations, "error": max(errors.values()),
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "timings": result.timings}
+
+
+def run_many_materials(*, size: int = 192, counts=(2, 8, 32, 128),
+                       joint_up_to: int = 32) -> list[dict]:
+    """The many-materials case, each fit in its own process (its compiles its own): variable
+    projection for every count, the joint LM up to `joint_up_to` (its dense Jacobian grows
+    with pixels x parameters)."""
+    rows = []
+    for count in counts:
+        for method in fitting.METHODS:
+            if method == "joint" and count > joint_up_to:
+                continue
+            done = subprocess.run([sys.executable, __file__, "materials", str(count), str(size),
+                                   method], capture_output=True, text=True, timeout=1800,
+                                  env=dict(os.environ, DIFFLIGHT_CACHE="off"))
+            if done.returncode != 0:
+                raise RuntimeError(f"materials {count} {method}: {done.stderr[-500:]}")
+            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(render_many_materials(rows[-1:]).splitlines()[-1], flush=True)
+    return rows
+
+
+def render_many_materials(rows: list[dict]) -> str:
+    lines = ["| materials | size | covered px | method | fit call s | compile s | multi-start s "
+             "| solve s | solve µs / px | steps | analysis s | worst rel. error | peak RSS MiB |",
+             "|---" * 13 + "|"]
+    for r in rows:
+        t = r["timings"]
+        lines.append(
+            f"| {r['materials']} | {r['size']}² | {r['pixels']} | {r['method']} | "
+            f"{r['wall_s']:.2f} | {t['compile']:.2f} | {t['multistart']:.2f} | "
+            f"{t['solve']:.3f} | {1e6 * t['solve'] / r['pixels']:.1f} | {r['steps']} | "
+            f"{t['analysis']:.2f} | {r['error']:.1e} | {r['peak_rss_mib']:.0f} |")
+    return "\n".join(lines)
+
+
 def _bench_many(count: int, size: int) -> dict:
     """Throughput of `fit_many` on `count` random data_synth scenes (in this process's
     devices: the parent sets `--xla_force_host_platform_device_count`)."""
@@ -603,6 +684,11 @@ if __name__ == "__main__":
         print(json.dumps(_bench_many(int(sys.argv[2]), int(sys.argv[3]))))
     elif sys.argv[1:2] == ["ttr-inprocess"]:
         print(json.dumps(_ttr_inprocess(Path(sys.argv[2]))))
+    elif sys.argv[1:2] == ["materials"]:
+        count, size, method = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+        print(json.dumps(_many_materials_one(count, size, method)))
+    elif sys.argv[1:2] == ["many-materials"]:  # this section alone
+        print(render_many_materials(run_many_materials()))
     elif sys.argv[1:2] == ["ttr"]:  # this section alone: `python benchmarks/bench.py ttr`
         print(render_time_to_result(run_time_to_result(), 256))
     elif sys.argv[1:2] == ["child"]:

@@ -6,7 +6,6 @@ import time
 import equinox as eqx
 import jax
 import numpy as np
-import optax
 import optimistix as optx
 
 import difflight as dl
@@ -70,6 +69,8 @@ def make_solver(name: str, *, dtype: str = "float64", rtol: float | None = None,
     if name == "ncg":
         return optx.NonlinearCG(rtol=rtol, atol=atol)
     check_options(learning_rate=learning_rate, max_steps=max_steps)
+    import optax  # only Adam needs it: 60 ms of every other fit's start-up
+
     schedule = optax.cosine_decay_schedule(0.05 if learning_rate is None else learning_rate,
                                            max_steps or DEFAULT_MAX_STEPS["adam"])
     return optx.OptaxMinimiser(optax.adam(schedule), rtol=rtol, atol=atol)
