@@ -42,6 +42,10 @@ class AbstractStrategy(eqx.Module):
     def start(self, problem: Problem, y: Float[Array, " P"]):
         """The solver's start, from an unconstrained start `y` of every free parameter."""
 
+    @abc.abstractmethod
+    def adapt(self, solver: Solver) -> Solver:
+        """`solver`, with linear algebra suited to this strategy's Jacobian."""
+
 
 class Joint(AbstractStrategy):
     """Every free parameter is the solver's, unconstrained (`FreeSet.physical`)."""
@@ -60,12 +64,16 @@ class Joint(AbstractStrategy):
     def start(self, problem, y):
         return y
 
+    def adapt(self, solver):
+        return solver
+
 
 def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Problem,
                   max_steps: int):
     """`(theta, result, steps)` of one solve: traced inside the caller's program (`fit_many`
     maps it over a batch); `solve` compiles and times it alone."""
     args = strategy.prepare(problem)
+    solver = strategy.adapt(solver)
     if jnp.size(y0) == 0:  # nothing for the solver: the strategy's closed form is the fit
         return strategy.theta(y0, args), optx.RESULTS.successful, jnp.array(0, jnp.int32)
     solution = optx.least_squares(strategy.residual, solver, y0, args=args,
