@@ -446,15 +446,15 @@ def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
     folder = _ttr_case(size)
     fit = [str(Path(sys.executable).parent / "difflight"), "fit", "neutral.json", "-o", "r.json"]
     warm_cache = folder / "cache-warm"
-    for extra in ([], ["--solver", "varpro"]):  # populate the warm cache (not timed)
+    for extra in ([], ["--solver", "lm"]):  # populate the warm cache (not timed)
         _whole_process(fit + extra, folder, {"DIFFLIGHT_CACHE": str(warm_cache)})
     cases = {
         "difflight fit, cold (empty cache)": lambda i: _whole_process(
             fit, folder, {"DIFFLIGHT_CACHE": str(folder / f"cache-cold-{i}")}),
         "difflight fit, warm": lambda i: _whole_process(
             fit, folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
-        "difflight fit --solver varpro, warm": lambda i: _whole_process(
-            fit + ["--solver", "varpro"], folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
+        "difflight fit --solver lm (joint), warm": lambda i: _whole_process(
+            fit + ["--solver", "lm"], folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
         "peer: jitted unstaged model + jacfwd + scipy LM": lambda i: _whole_process(
             [sys.executable, str(PEERS / "scipy_lm.py"), "neutral.json"], folder),
         "peer: tuned optax Adam on the unstaged model": lambda i: _whole_process(
@@ -493,7 +493,7 @@ def _ttr_inprocess(folder: Path, repeats: int = 5) -> list[dict]:
     with jax.enable_x64(True):
         other = [np.asarray(t) for t in truth.render(brighter)]
     rows = []
-    for method in fitting.METHODS:
+    for method in ("joint", "varpro"):  # "auto" is varpro here
         fitting.fit(scene, method=method)  # compile
         walls, results = [], []
         for i in range(repeats):
@@ -587,7 +587,7 @@ def run_many_materials(*, size: int = 192, counts=(2, 8, 32, 128),
     with pixels x parameters)."""
     rows = []
     for count in counts:
-        for method in fitting.METHODS:
+        for method in ("joint", "varpro"):  # "auto" is varpro here
             if method == "joint" and count > joint_up_to:
                 continue
             done = subprocess.run([sys.executable, __file__, "materials", str(count), str(size),

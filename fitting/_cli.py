@@ -91,9 +91,10 @@ def _fit(args) -> int:
     ]
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else None
     kwargs = {} if free is None else {"free": free}
-    # `--solver varpro` is the command line's name for `fit(..., method="varpro")` with LM.
-    method = "varpro" if args.solver == "varpro" else "joint"
-    name = "lm" if args.solver == "varpro" else args.solver
+    # No --solver: fit's default (variable projection where it applies, else LM); `--solver
+    # varpro` is the command line's name for `fit(..., method="varpro")` with LM.
+    method = {None: "auto", "varpro": "varpro"}.get(args.solver, "joint")
+    name = args.solver if args.solver not in (None, "varpro") else "lm"
     solver = name
     if args.rtol is not None or args.atol is not None:
         solver = make_solver(name, dtype=args.dtype, rtol=args.rtol, atol=args.atol,
@@ -203,7 +204,7 @@ def _demo(args) -> int:
     errors = relative_errors(result, truth)
     worst = max(errors, key=errors.get)
     print(
-        f"levenberg-marquardt: {result.iterations} steps in {result.seconds * 1e3:.1f} ms "
+        f"{result.solver}: {result.iterations} steps in {result.seconds * 1e3:.1f} ms "
         f"(+{result.compile_seconds:.2f} s compile); worst relative error "
         f"{errors[worst]:.2e} ({worst})"
     )
@@ -239,9 +240,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene JSON file (its materials are the starting guess)")
     p.add_argument("--target", nargs="+", help="target images, paired with the views in order")
     p.add_argument("-o", "--output", required=True, help="result JSON file")
-    p.add_argument("--solver", default="lm",
-                   help="lm (default), varpro (variable projection: colours in closed form, "
-                   "LM over shininess), gauss_newton, dogleg, bfgs, lbfgs, ncg, adam")
+    p.add_argument("--solver", default=None,
+                   help="default: varpro where it applies (light colours fixed), else lm; lm "
+                   "(Levenberg-Marquardt on every parameter), varpro (variable projection: "
+                   "colours in closed form, LM over shininess), gauss_newton, dogleg, bfgs, "
+                   "lbfgs, ncg, adam")
     p.add_argument("--free", help="comma-separated material fields to fit "
                    "(default: ambient,diffuse,specular,shininess)")
     p.add_argument("--plot", help="write a target | fit | residual picture (PNG or any format)")

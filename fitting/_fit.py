@@ -29,7 +29,7 @@ from ._solvers import (
 from ._varpro import VariableProjection, multistart as best_start
 
 
-METHODS = ("joint", "varpro")
+METHODS = ("auto", "joint", "varpro")
 # Variable projection's outer problem has one unknown per material: LM's step limit.
 _VARPRO_MAX_STEPS = 256
 
@@ -83,7 +83,7 @@ def fit(
     weights: Sequence | None = None,
     clip_level: float | None = None,
     solver: str | Solver = "lm",
-    method: str = "joint",
+    method: str = "auto",
     max_steps: int | None = None,
     dtype: str = "float64",
     multistart: bool | None = None,
@@ -105,11 +105,14 @@ def fit(
     - `solver`: keyword only; a name from `SOLVERS` (`"lm"` default, tolerances by `dtype`;
       `make_solver` builds one with your own) or any optimistix least-squares solver or
       minimiser instance.
-    - `method`: keyword only; `"joint"` (default): the solver moves every free parameter;
-      `"varpro"`: variable projection, the colours solved in closed form and the solver over
-      the shininess values alone (needs fixed light colours; see `fitting._varpro`). Should
-      it leave a colour below zero (noise on a near-zero truth), a joint solve polishes from
-      there with the colours clipped at 0 (reported as `varpro+NAME`).
+    - `method`: keyword only; `"joint"`: the solver moves every free parameter; `"varpro"`:
+      variable projection, the colours solved in closed form and the solver over the
+      shininess values alone (needs fixed light colours; see `fitting._varpro`). Should it
+      leave a colour below zero (noise on a near-zero truth), a joint solve polishes from
+      there with the colours clipped at 0 (reported as `varpro+NAME`). `"auto"` (default):
+      `varpro` for Levenberg-Marquardt (the default solver) with fixed light colours in
+      float64 (in float32 its normal equations lose ~1e-3), else `joint`; `FitResult.solver`
+      says which ran (`varpro` or `lm`, ...).
     - `max_steps`: keyword only; the solver's step limit (default per solver, `DEFAULT_MAX_STEPS`;
       for Adam also the length of its learning-rate schedule).
     - `dtype`: keyword only; `"float64"` (default) or `"float32"`. x64 is switched on for the
@@ -135,8 +138,6 @@ def fit(
     if method not in METHODS:
         raise dl.InputError(f"method: must be one of {', '.join(METHODS)}, got {method!r}")
     solver, label, steps = resolve_solver(solver, dtype=dtype, max_steps=max_steps)
-    if method == "varpro" and max_steps is None:
-        steps = _VARPRO_MAX_STEPS
     use_compilation_cache()
     clock = Stopwatch()
     targets = clock.time("staging", lambda: read_targets(scene, targets))
@@ -149,6 +150,13 @@ def fit(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
             clip_level=clip_level, gbuffers=gbuffers,
         ))
+        if method == "auto":  # variable projection is faster wherever it applies (BENCHMARKS)
+            # In float32 its normal equations, formed in float32, lose ~1e-3 (the joint LM
+            # keeps 1e-5): joint there.
+            method = ("varpro" if isinstance(solver, optx.LevenbergMarquardt)
+                      and not problem.free.lights and dtype == "float64" else "joint")
+        if method == "varpro" and max_steps is None:
+            steps = _VARPRO_MAX_STEPS
         if method == "varpro" and problem.free.lights:
             raise dl.InputError(
                 "method: varpro solves material colours in closed form with the light colours "
@@ -183,7 +191,8 @@ def _polish_negative_colours(solved: Solved, solver, problem: Problem,
     Its steps and seconds add to the projection's; the flag says whether it ran."""
     theta = np.asarray(solved.theta)
     colours = np.array([block != "shininess" for block, _, _ in problem.free.slots()], bool)
-    if not np.any(theta[colours] < 0):
+    # A projection that stopped short (its step limit) is reported as it is.
+    if optx.RESULTS[solved.result] or not np.any(theta[colours] < 0):
         return solved, False
     clipped = np.where(colours, np.maximum(theta, 0.0), theta)
     start = problem.free.unconstrained(jnp.asarray(clipped))

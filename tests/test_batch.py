@@ -87,7 +87,8 @@ def test_batch_analysis_matches_each_fit_alone():
     assert timing.groups == 1
     assert any(r.undetermined for r in batched)
     for scene, target, result in zip(scenes, targets, batched):
-        _assert_same_analysis(result, fitting.fit(scene, target, free=free))
+        # fit_many solves jointly; so does this fit (its default would project the colours).
+        _assert_same_analysis(result, fitting.fit(scene, target, free=free, method="joint"))
 
 
 @pytest.mark.slow

@@ -130,7 +130,7 @@ def test_residual_far_above_noise_exits_1(tmp_path, capfd):
     the right emission exits 0 (the check is not trivially failing)."""
     out = tmp_path / "out.json"
     rc, _, err = _fit_cli(capfd, _scene_json(tmp_path, _wrong_emission, neutral=False),
-                          _target(), out, "--noise-sigma", "0.001")
+                          _target(), out, "--noise-sigma", "0.001", "--solver", "lm")
     assert rc == 1, err
     assert "fit did not converge" in err and "far above the noise level" in err, err
     saved = _saved(out)
@@ -149,7 +149,10 @@ def test_residual_far_above_noise_api():
     data = json.loads((dataset("default", SIZE) / "scene.json").read_text())
     _wrong_emission(data)
     _, exact, _, _ = problem("default", SIZE)
-    result = fitting.fit(dl.parse_scene(data), exact, noise_sigma=0.001)
+    # The joint LM, which stops normally here: variable projection puts ambient below zero
+    # to make up for the emission, and its polish crawls to the step limit (also "not
+    # converged", for another reason).
+    result = fitting.fit(dl.parse_scene(data), exact, noise_sigma=0.001, method="joint")
     assert result.result == optx.RESULTS.successful  # the solver itself stopped normally
     assert not result.converged and "far above the noise level" in result.reason
 

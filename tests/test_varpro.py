@@ -1,0 +1,52 @@
+"""Variable projection's structure: its one-JVP Jacobian equals plain forward-mode autodiff of
+the projection, and its projected colours are the least-squares colours."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import problem as preset_problem
+
+import fitting
+from fitting._problem import residuals_natural
+from fitting._varpro import _static, project
+
+
+@pytest.mark.parametrize("preset,free", [
+    ("default", fitting.DEFAULT_FREE),
+    ("multi_light", ("emission", "ambient", "diffuse", "specular", "shininess")),
+    # One material's shininess fixed: its pixels' residuals move with no solver unknown.
+    ("spot", {"floor": ("diffuse", "specular"), "plastic": fitting.DEFAULT_FREE,
+              "metal": fitting.DEFAULT_FREE}),
+])
+def test_separable_jacobian_equals_autodiff(preset, free):
+    scene, targets, _, _ = preset_problem(preset, (24, 24))
+    with jax.enable_x64(True):
+        staged = fitting.build_problem(scene, targets, free=free)
+        strategy = fitting.VariableProjection()
+        args = strategy.prepare(staged)
+        y = strategy.start(staged, staged.start()) + jnp.linspace(0.1, 0.9, staged.free.split(
+            staged.start())["shininess"].size)
+        structured = jax.jacfwd(strategy.residual)(y, args)
+        plain = jax.jacfwd(lambda l: project(l, *args)[1])(y)
+        linearized = jax.linearize(lambda l: strategy.residual(l, args), y)[1](jnp.ones_like(y))
+    np.testing.assert_allclose(structured, plain, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(linearized, plain.sum(axis=1), rtol=1e-12, atol=1e-12)
+    assert np.count_nonzero(np.abs(np.asarray(plain)).sum(axis=0)) == y.size  # each moves
+
+
+def test_projected_colours_are_the_least_squares_colours():
+    """At fixed shininess the projection's colours minimise the residual: the joint residual's
+    gradient with respect to every free colour vanishes there."""
+    scene, targets, _, _ = preset_problem("default", (24, 24))
+    with jax.enable_x64(True):
+        staged = fitting.build_problem(scene, targets)
+        static = _static(staged, staged.fixed.shininess.shape[0])
+        log_s = jnp.log(jnp.asarray([30.0, 90.0]))
+        colours, _, _ = project(log_s, staged, static)
+        blocks = {f: colours[f][jnp.asarray(ix)] for f, ix in staged.free.materials
+                  if f != "shininess"} | {"shininess": jnp.exp(log_s)}
+        theta = staged.free.join(blocks)
+        gradient = jax.grad(lambda t: 0.5 * jnp.sum(residuals_natural(t, staged) ** 2))(theta)
+    colour_slots = [i for i, (b, _, _) in enumerate(staged.free.slots()) if b != "shininess"]
+    assert np.max(np.abs(np.asarray(gradient)[colour_slots])) < 1e-9
