@@ -70,13 +70,15 @@ def world():
         scene = data_synth.neutral_scene(folder / "scene.json")
         targets = [dl.read_image(v.target) for v in scene.views]
         problem = fitting.build_problem(scene, targets)
+    result = fitting.fit(scene, targets, max_steps=3)
     return dict(camera=camera, gbuffer=gbuffer, material=material, materials=materials,
                 lights=lights, model=model, frags=frags, terms=terms, colors=colors,
-                folder=folder, scene=scene, targets=targets, problem=problem)
+                folder=folder, scene=scene, targets=targets, problem=problem, result=result)
 
 
 def _fit_result(w):
-    return fitting.fit(w["scene"], w["targets"], max_steps=3)
+    """The world's fit (run once), for the smoke calls that take a result."""
+    return w["result"]
 
 
 def _tmp(w, name):
@@ -177,7 +179,7 @@ SMOKE = {
         fitting.fit(w["scene"], w["targets"], max_steps=3, history=True),
         _tmp(w, "c.png")) or _tmp(w, "c.png").is_file(),
     "fitting.device_mesh": lambda w: fitting.device_mesh("pixels").size == jax.device_count(),
-    "fitting.fit": _fit_result,
+    "fitting.fit": lambda w: fitting.fit(w["scene"], w["targets"], max_steps=3),
     "fitting.fit_many": lambda w: fitting.fit_many([w["scene"]], [w["targets"]], max_steps=2),
     "fitting.make_solver": lambda w: isinstance(fitting.make_solver("dogleg"), optx.Dogleg),
     "fitting.multistart": lambda w: fitting.multistart(w["problem"]).shape

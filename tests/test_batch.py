@@ -231,12 +231,12 @@ def test_shard_problem_places_pixels_on_every_device():
     ({"solver": "newton"}, "solver: unknown solver 'newton'"),
 ])
 def test_bad_options_are_one_line_errors(kwargs, message):
-    scenes, targets, _ = _cases()
+    scene = dl.load_scene(dataset("default", (16, 16)) / "scene.json")  # checked before staging
     with pytest.raises(dl.InputError, match=message):
-        fitting.fit_many(scenes[:1], targets[:1], **kwargs)
+        fitting.fit_many([scene], **kwargs)
 
 
 def test_target_count_must_match_scene_count():
-    scenes, targets, _ = _cases()
+    scene = dl.load_scene(dataset("default", (16, 16)) / "scene.json")
     with pytest.raises(dl.InputError, match="targets: 1 given for 2 scenes"):
-        fitting.fit_many(scenes[:2], targets[:1])
+        fitting.fit_many([scene, scene], [[None]])

@@ -107,6 +107,7 @@ def test_diverging_solve_exits_1(tmp_path, capfd):
     assert saved["converged"] is False and "non-finite" in saved["reason"]
 
 
+@pytest.mark.slow
 def test_diverging_solver_instance_reports_not_converged():
     """Gradient descent with a step of 1e3 diverges: `fit` returns `converged=False` with a
     reason (it does not raise)."""
@@ -182,6 +183,7 @@ def test_poor_starting_shininess_still_converges(size, factor):
     assert errors and max(errors.values()) <= 1e-6, max(errors.items(), key=lambda kv: kv[1])
 
 
+@pytest.mark.slow
 def test_stuck_shininess_is_flagged_given_the_noise_level():
     """Without the multi-start the 32x32 fit from 100x too high a shininess gets stuck; it
     is then reported as not converged once the noise level is known: its residual is far
