@@ -26,13 +26,13 @@ import difflight as dl
 
 from ._analysis import FitResult, Linearization, analyse, linearize
 from ._cache import use_compilation_cache
-from ._fit import multistart_applies, read_targets, resolve_solver
+from ._fit import read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
 from ._problem import Plan, Problem, bucket, build_problem
 from ._shard import device_mesh, on_host, pad_view, place
 from ._solve import Joint, compile_and_run, solve_problem
 from ._solvers import Solver, check_options
-from ._varpro import multistart as best_start
+from ._varpro import multistart as best_start, use_multistart
 
 
 def _pad_problem(problem: Problem, pixels, lights, plans, materials: int, free_fields) -> Problem:
@@ -49,11 +49,11 @@ def _structure(problem: Problem):
 
 
 @eqx.filter_jit
-def _starts(problems, use_multistart: bool):
+def _starts(problems, started: bool):
     """Each stacked problem's unconstrained start `y0` (after `multistart`, if asked), one
     problem after another on one device (the multi-start's batched 4x4 solves, run from two
     CPU devices at once, could deadlock jaxlib 0.10)."""
-    return jax.lax.map(lambda p: best_start(p) if use_multistart else p.start(), problems)
+    return jax.lax.map(lambda p: best_start(p) if started else p.start(), problems)
 
 
 @eqx.filter_jit
@@ -157,9 +157,7 @@ def fit_many(
             materials = max(problems[i].fixed.shininess.shape[0] for i in members)
             padded = [_pad_problem(problems[i], pixels, lights, plans, materials, free)
                       for i in members]
-            if multistart and not multistart_applies(padded[0]):
-                raise dl.InputError("multistart: needs a free shininess")
-            use_multistart = multistart_applies(padded[0]) if multistart is None else multistart
+            started = use_multistart(padded[0], multistart)
             columns = [_column_order(problems[i].free, padded[0].free) for i in members]
             # The fits are independent: the batch is laid out `(devices, per_device)` and
             # sharded on its first axis, so the one SPMD program solves each device's slice
@@ -176,7 +174,7 @@ def fit_many(
             stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *padded)
             start = time.perf_counter()
             y0 = np.asarray(_starts(jax.device_put(stacked, jax.local_devices()[0]),
-                                    use_multistart))
+                                    started))
             start_total += time.perf_counter() - start
             by_device = lambda x: x.reshape(device_count, per_device, *x.shape[1:])
             y0, stacked, cols = place(

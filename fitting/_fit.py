@@ -26,7 +26,7 @@ from ._solvers import (
     check_options,
     make_solver,
 )
-from ._varpro import VariableProjection, multistart as best_start
+from ._varpro import VariableProjection, multistart as best_start, use_multistart
 
 
 METHODS = ("auto", "joint", "varpro")
@@ -66,11 +66,6 @@ def read_targets(scene: dl.Scene, targets: Sequence | None) -> list:
         if isinstance(t, str | os.PathLike) else t
         for t, v in zip(targets, scene.views)
     ]
-
-
-def multistart_applies(problem: Problem) -> bool:
-    """The multi-start needs a free shininess and fixed light colours (it projects colours)."""
-    return not problem.free.lights and "shininess" in dict(problem.free.materials)
 
 
 def fit(
@@ -162,11 +157,9 @@ def fit(
                 "method: varpro solves material colours in closed form with the light colours "
                 "fixed; with free light colours the model is bilinear (use method='joint')"
             )
-        if multistart and not multistart_applies(problem):
-            raise dl.InputError("multistart: needs a free shininess and fixed light colours")
-        use_multistart = multistart_applies(problem) if multistart is None else multistart
+        started = use_multistart(problem, multistart)
         y0 = clock.time("multistart", lambda: jax.block_until_ready(
-            best_start(problem) if use_multistart else problem.start()))
+            best_start(problem) if started else problem.start()))
         if devices is not None and len(devices) > 1:
             problem = shard_problem(problem, device_mesh("pixels", devices=devices))
         strategy = VariableProjection() if method == "varpro" else Joint()

@@ -255,6 +255,19 @@ def _best_start(problem: Problem) -> Float[Array, " P"]:
     }))
 
 
+def multistart_applies(problem: Problem) -> bool:
+    """The multi-start needs a free shininess and fixed light colours (it projects colours)."""
+    return not problem.free.lights and "shininess" in dict(problem.free.materials)
+
+
+def use_multistart(problem: Problem, requested: bool | None) -> bool:
+    """`fit`'s `multistart` option: `None` is wherever it applies; `True` where it does not
+    is a one-line error."""
+    if requested and not multistart_applies(problem):
+        raise dl.InputError("multistart: needs a free shininess and fixed light colours")
+    return multistart_applies(problem) if requested is None else requested
+
+
 def multistart(problem: Problem) -> Float[Array, " P"]:
     """A better start `y` than `problem`'s own: per material, the shininess (the given one or
     one of `START_GRID`) whose projected loss is least, and the colours projected there
@@ -264,6 +277,4 @@ def multistart(problem: Problem) -> Float[Array, " P"]:
     A start far off in shininess can leave a material's lobe on no pixel, where d/ds = 0 and
     a local solver stops on the spot; the projected loss sees every candidate at once.
     """
-    if problem.free.lights or "shininess" not in dict(problem.free.materials):
-        return problem.start()
-    return _best_start(problem)
+    return _best_start(problem) if multistart_applies(problem) else problem.start()
