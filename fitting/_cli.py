@@ -14,7 +14,7 @@ from pathlib import Path
 import difflight as dl
 
 from ._cache import use_compilation_cache
-from ._fit import fit
+from ._fit import fit, read_targets
 from ._report import comparison_image, convergence_plot, parameter_table, relative_errors
 from ._solvers import make_solver
 
@@ -85,10 +85,7 @@ def _fit(args) -> int:
                 raise dl.InputError(
                     f"{args.scene}: views[{i}] has no 'target' and no --target was given"
                 )
-    targets = [
-        dl.read_image(p, size=(v.camera.width, v.camera.height))
-        for p, v in zip(paths, scene.views)
-    ]
+    targets = read_targets(scene, paths)  # read once: the --plot picture shows them too
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else None
     kwargs = {} if free is None else {"free": free}
     # No --solver: fit's default (variable projection where it applies, else LM); `--solver
