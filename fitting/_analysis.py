@@ -12,12 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
 
 from ._identify import Identifiability, identify
-from ._params import MATERIAL_FIELDS
+from ._params import MATERIAL_FIELDS, FreeSet
 from ._problem import Problem, residuals_natural
 from ._shard import on_host
 
@@ -122,18 +122,37 @@ class Linearization(eqx.Module):
     finite: Bool[Array | np.ndarray, ""]
 
 
-def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Linearization:
-    """`Linearization` at physical values `theta` (`jax.enable_x64` must be on: the analysis
-    runs in float64, as singular values of a float32 Jacobian bottom out at ~1e-7 and would
-    hide real null directions). `columns` reorders the Jacobian's columns first (`fit_many`
-    moves its padding's columns to the end, where they leave the leading block of `R`
-    alone)."""
+class SeparableLinearization(eqx.Module):
+    """`Linearization` of a residual whose materials are independent (the light colours
+    fixed): each residual moves with its own material's parameters only, so the Jacobian is
+    block diagonal once its rows are grouped by material, and `K` products with it (one per
+    kind of parameter, `_kinds`: `diffuse[r]` of every material at once, ...) give all of
+    it. `jacobian[r, k]` is the derivative of residual `r` by the parameter of kind `k` of
+    its own material, `row_material[r]` that material."""
+
+    materials: dl.Material
+    rss: Float[Array, ""]
+    jacobian: Float[Array, "R K"]
+    row_material: Int[Array, " R"]
+    finite: Bool[Array, ""]
+
+
+def _float64_problem(theta, problem: Problem):
+    """The fitted materials, and `theta` and `problem` in float64 (`jax.enable_x64` must be
+    on: the analysis runs in float64, as singular values of a float32 Jacobian bottom out at
+    ~1e-7 and would hide real null directions)."""
     materials, _ = problem.free.assemble(
         problem.fixed, [v.light_colors for v in problem.views], theta)
     cast = lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x
-    problem = jax.tree.map(cast, problem)
+    return materials, cast(theta), jax.tree.map(cast, problem)
+
+
+def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Linearization:
+    """`Linearization` at physical values `theta` (in float64, see `_float64_problem`), from
+    the dense Jacobian. `columns` reorders the Jacobian's columns first (`fit_many` moves its
+    padding's columns to the end, where they leave the leading block of `R` alone)."""
+    materials, theta, problem = _float64_problem(theta, problem)
     fn = lambda t: residuals_natural(t, problem)
-    theta = cast(theta)
     r, jac = fn(theta), jax.jacfwd(fn)(theta)
     if columns is not None:
         jac = jac[:, columns]
@@ -142,7 +161,54 @@ def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Line
     return Linearization(materials, jnp.sum(r**2), factor, finite)
 
 
+def _kinds(free: FreeSet) -> tuple[list[tuple[str, int]], list[int]]:
+    """The kinds of parameter `(block, channel)` in order of first appearance, and each
+    slot's kind (a material has at most one slot of each kind)."""
+    kinds = list(dict.fromkeys((block, channel) for block, _, channel in free.slots()))
+    return kinds, [kinds.index((block, channel)) for block, _, channel in free.slots()]
+
+
+def linearize_separable(theta: Float[Array, " P"], problem: Problem) -> SeparableLinearization:
+    """`SeparableLinearization` at physical values `theta` (in float64): one JVP per kind
+    of parameter, whatever the number of materials (the dense Jacobian is `R x P`). Needs
+    the light colours fixed."""
+    materials, theta, problem = _float64_problem(theta, problem)
+    kinds, kind_of_slot = _kinds(problem.free)
+    tangents = np.zeros((len(kinds), theta.size))
+    tangents[kind_of_slot, np.arange(theta.size)] = 1.0
+    fn = lambda t: residuals_natural(t, problem)
+    r = fn(theta)
+    jac = jax.vmap(lambda t: jax.jvp(fn, (theta,), (t,))[1], out_axes=1)(jnp.asarray(tangents))
+    finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
+    row_material = jnp.concatenate([jnp.repeat(v.pixel_material, 3) for v in problem.views])
+    return SeparableLinearization(materials, jnp.sum(r**2), jac, row_material, finite)
+
+
 _linearize_jit = eqx.filter_jit(linearize)
+_linearize_separable_jit = eqx.filter_jit(linearize_separable)
+
+
+def factor_blocks(linearization: Linearization | SeparableLinearization,
+                  free: FreeSet) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The Jacobian as `identify`'s independent column blocks: the dense one whole, the
+    separable one per material (the triangular factor of its own rows, by a QR each)."""
+    if isinstance(linearization, Linearization):
+        return [(np.arange(free.size), np.asarray(linearization.factor))]
+    jac = on_host(linearization.jacobian)
+    row_material = on_host(linearization.row_material)
+    _, kind_of_slot = _kinds(free)
+    columns: dict[int, list[int]] = {}
+    for slot, (_, owner, _) in enumerate(free.slots()):
+        columns.setdefault(owner, []).append(slot)
+    order = np.argsort(row_material, kind="stable")
+    counts = np.bincount(row_material, minlength=max(columns) + 1)
+    ends = np.cumsum(counts)
+    blocks = []
+    for owner, own in sorted(columns.items()):
+        rows = order[ends[owner] - counts[owner]:ends[owner]]
+        block = jac[np.ix_(rows, [kind_of_slot[j] for j in own])]
+        blocks.append((np.asarray(own), np.linalg.qr(block, mode="r")))
+    return blocks
 
 
 def _quantization_rms(targets) -> float:
@@ -164,9 +230,9 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     `linearization` at `theta` is computed here unless given (`fit_many` batches it)."""
     if linearization is None:
         with jax.enable_x64(True):
-            linearization = _linearize_jit(theta, problem)
-    rss, factor, finite = (np.asarray(x) for x in (linearization.rss, linearization.factor,
-                                                     linearization.finite))
+            linearization = (_linearize_jit(theta, problem) if problem.free.lights
+                             else _linearize_separable_jit(theta, problem))
+    rss, finite = np.asarray(linearization.rss), np.asarray(linearization.finite)
     theta = on_host(theta)
     usable_mask = np.concatenate([on_host(v.sqrt_weight).reshape(-1) > 0
                                   for v in problem.views])
@@ -180,7 +246,8 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
                       for (block, _, _), t in zip(slots, theta)])
     if finite:
         ident = identify(
-            factor, float(rss), float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
+            factor_blocks(linearization, problem.free), float(rss),
+            float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
             np.maximum(scale, 1e-12), usable=usable,
         )
     else:  # A diverged solve: nothing is determined, and the verdict below says why.

@@ -13,6 +13,7 @@ standard errors from `sigma^2 (J^T J)^-1` restricted to the determined subspace.
 """
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -31,9 +32,10 @@ class Identifiability:
         return bool(np.isfinite(self.std_errors[self.names.index(name)]))
 
 
-def _rref(rows: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+def _rref(rows: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, list[int]]:
+    """Reduced row echelon form of `rows`, and the pivot column of each of its rows."""
     a = rows.copy()
-    pivot_row = 0
+    pivot_row, pivots = 0, []
     for col in range(a.shape[1]):
         if pivot_row == a.shape[0]:
             break
@@ -46,7 +48,8 @@ def _rref(rows: np.ndarray, tol: float = 1e-9) -> np.ndarray:
             if r != pivot_row:
                 a[r] -= a[r, col] * a[pivot_row]
         pivot_row += 1
-    return a[:pivot_row]
+        pivots.append(col)
+    return a[:pivot_row], pivots
 
 
 def _describe(weights: dict[str, float]) -> str:
@@ -59,7 +62,7 @@ def _describe(weights: dict[str, float]) -> str:
 
 
 def identify(
-    jacobian: np.ndarray,
+    blocks: Sequence[tuple[np.ndarray, np.ndarray]],
     rss: float,
     target_rms: float,
     names: list[str],
@@ -69,40 +72,53 @@ def identify(
     threshold: float = 0.5,
     noise_floor: float = 1e-6,
 ) -> Identifiability:
-    """Analyse `jacobian` (`R x P`, float64, or its triangular factor: the same singular
-    values and right vectors) at the solution.
+    """Analyse the Jacobian at the solution, given as independent column blocks.
 
     **Arguments:**
 
-    - `jacobian`: at the solution, in physical parameter units.
+    - `blocks`: `(columns, factor)` pairs that partition the `P` parameters: `factor` is the
+      Jacobian's block of those columns (float64, in physical units, its rows those the
+      columns touch), or its triangular factor (the same singular values and right
+      vectors). One block is the whole Jacobian; with the light colours fixed each material
+      is its own block, since its parameters move only its own pixels, and the SVD of a
+      block-diagonal matrix is its blocks' SVDs.
     - `rss`: the residual's sum of squares there.
     - `target_rms`: RMS of the usable target values (sets the noise floor).
     - `names`: the `P` parameter names.
     - `scale`: per-parameter unit: 1 for colours, the value itself for shininess.
     - `usable`: keyword only; the number of residuals that carry data (weight > 0).
     """
-    p = jacobian.shape[1]
+    p = len(names)
     dof = max(usable - p, 1)
     sigma = max(float(np.sqrt(rss / dof)), noise_floor * target_rms)
-    scaled = jacobian * scale[None, :]
-    _, s, vt = np.linalg.svd(scaled, full_matrices=False)
-    with np.errstate(divide="ignore"):
-        direction_error = np.where(s > 0, sigma / np.maximum(s, 1e-300), np.inf)
-    bad = direction_error > threshold
-    std_errors = np.sqrt(
-        np.sum((vt[~bad] / np.maximum(s[~bad], 1e-300)[:, None]) ** 2 * sigma**2, axis=0)
-    ) * scale
+    std_errors = np.empty(p)
+    singular_values, null = [], []  # null: (pivot column, row over all P) per combination
+    for columns, factor in blocks:
+        k = len(columns)
+        # A block with fewer rows than columns has k - rows zero singular values as well.
+        factor = np.concatenate([factor, np.zeros((max(k - factor.shape[0], 0), k))])
+        _, s, vt = np.linalg.svd(factor * scale[columns][None, :], full_matrices=False)
+        with np.errstate(divide="ignore"):
+            direction_error = np.where(s > 0, sigma / np.maximum(s, 1e-300), np.inf)
+        bad = direction_error > threshold
+        own = np.sqrt(np.sum(
+            (vt[~bad] / np.maximum(s[~bad], 1e-300)[:, None]) ** 2 * sigma**2, axis=0
+        )) * scale[columns]
+        if bad.any():
+            rows, pivots = _rref(vt[bad])
+            for row, pivot in zip(rows, pivots):
+                whole = np.zeros(p)
+                whole[columns] = row
+                null.append((int(columns[pivot]), whole))
+                own = np.where(np.abs(row) > 1e-6, np.nan, own)
+        std_errors[columns] = own
+        singular_values.append(s)
     undetermined = []
-    if bad.any():
-        null = _rref(vt[bad])
-        involved = np.zeros(p, bool)
-        for row in null:
-            keep = np.abs(row) > 1e-6
-            involved |= keep
-            weights = {names[j]: float(row[j] * scale[j]) for j in np.flatnonzero(keep)}
-            undetermined.append(
-                {"parameters": list(weights), "combination": weights,
-                 "description": _describe(weights)}
-            )
-        std_errors = np.where(involved, np.nan, std_errors)
-    return Identifiability(tuple(names), std_errors, tuple(undetermined), sigma, s)
+    for _, row in sorted(null, key=lambda item: item[0]):  # by pivot, as one RREF orders them
+        weights = {names[j]: float(row[j] * scale[j]) for j in np.flatnonzero(np.abs(row) > 1e-6)}
+        undetermined.append(
+            {"parameters": list(weights), "combination": weights,
+             "description": _describe(weights)}
+        )
+    return Identifiability(tuple(names), std_errors, tuple(undetermined), sigma,
+                           np.sort(np.concatenate(singular_values))[::-1])

@@ -13,7 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 import difflight as dl
 
@@ -73,6 +73,11 @@ class ViewData(eqx.Module):
     specular_in: Float[Array, "NK 3"]  # staged `incoming_specular` (fixed shininess), or 0
     constant: Float[Array, "NK 3"]  # the light of the fixed colour fields (see `Plan`)
     plan: Plan = eqx.field(static=True)
+
+    @property
+    def pixel_material(self) -> Int[Array, " N"]:
+        """Each pixel's material index (its samples, the corners of its triangle, share it)."""
+        return self.terms.material.reshape(self.blend.shape)[:, 0]
 
 
 class Problem(eqx.Module):

@@ -18,7 +18,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from ._problem import Problem, residuals
-from ._solvers import History, Solver, with_history
+from ._solvers import History, Solver, use_block_normal, with_history
 
 
 class AbstractStrategy(eqx.Module):
@@ -43,7 +43,7 @@ class AbstractStrategy(eqx.Module):
         """The solver's start, from an unconstrained start `y` of every free parameter."""
 
     @abc.abstractmethod
-    def adapt(self, solver: Solver) -> Solver:
+    def adapt(self, solver: Solver, problem: Problem) -> Solver:
         """`solver`, with linear algebra suited to this strategy's Jacobian."""
 
 
@@ -64,8 +64,18 @@ class Joint(AbstractStrategy):
     def start(self, problem, y):
         return y
 
-    def adapt(self, solver):
-        return solver
+    def adapt(self, solver, problem):
+        """With the light colours fixed each material's parameters move only its own pixels,
+        so `J^T J` is block diagonal, a block per material (`BlockNormal`): in float64,
+        Levenberg-Marquardt solves its normal equations by blocks, whatever the number of
+        materials. In float32 it keeps its QR (normal equations square the condition number,
+        and float32 has none to spare)."""
+        if problem.free.lights or problem.fixed.shininess.dtype != jnp.float64:
+            return solver
+        slots = problem.free.slots()
+        kinds = list(dict.fromkeys((block, channel) for block, _, channel in slots))
+        return use_block_normal(solver, [owner for _, owner, _ in slots],
+                                [kinds.index((block, channel)) for block, _, channel in slots])
 
 
 def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Problem,
@@ -73,7 +83,7 @@ def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Probl
     """`(theta, result, steps)` of one solve: traced inside the caller's program (`fit_many`
     maps it over a batch); `solve` compiles and times it alone."""
     args = strategy.prepare(problem)
-    solver = strategy.adapt(solver)
+    solver = strategy.adapt(solver, problem)
     if jnp.size(y0) == 0:  # nothing for the solver: the strategy's closed form is the fit
         return strategy.theta(y0, args), optx.RESULTS.successful, jnp.array(0, jnp.int32)
     solution = optx.least_squares(strategy.residual, solver, y0, args=args,

@@ -5,8 +5,11 @@ import time
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
+from jaxtyping import Array, Float
 
 import difflight as dl
 
@@ -140,3 +143,84 @@ def with_history(solver: Solver, history: History) -> Solver:
         raise dl.InputError(
             f"history: {type(solver).__name__} reports no steps (it has no `verbose` field)")
     return eqx.tree_at(lambda s: s.verbose, solver, history)
+
+
+class _BlockNormalState(eqx.Module):
+    inverse: Float[Array, "G K K"]  # the pseudo-inverse of each block of A^T A
+    apply: lx.AbstractLinearOperator  # A^T, or A once transposed
+    transposed: bool = eqx.field(static=True)
+
+
+class BlockNormal(lx.AbstractLinearSolver):
+    """Least squares `min |A x - b|` for an operator whose normal matrix `A^T A` is block
+    diagonal, without materialising `A`: unknown `j` is entry `kinds[j]` of block
+    `groups[j]` (a block holds at most one unknown of each kind; `A`'s columns in different
+    blocks have disjoint supports). With `K` kinds, the `K` products `A^T A t_k` (`t_k` the
+    indicator of kind `k`) hold every block (the rest of `A^T A t_k` is zero), so a step
+    costs `K` passes through `A` and `A^T` whatever the number of blocks, where a QR of `A`
+    costs `rows x P^2`. Each block is inverted by its eigenvalues, dropping those below
+    `eps * K` of its largest (a pseudo-inverse, as lineax's QR gives for a singular `A`)."""
+
+    groups: tuple[int, ...] = eqx.field(static=True)
+    kinds: tuple[int, ...] = eqx.field(static=True)
+
+    def _shape(self):
+        return max(self.groups, default=-1) + 1, max(self.kinds, default=-1) + 1
+
+    def init(self, operator, options):
+        del options
+        operator = lx.linearise(operator)
+        count, kinds = self._shape()
+        groups, kind = np.asarray(self.groups, int), np.asarray(self.kinds, int)
+        dtype = operator.in_structure().dtype
+        indicators = jnp.asarray(np.arange(kinds)[:, None] == kind[None, :], dtype)
+        transpose = operator.transpose()
+        columns = jax.vmap(lambda t: transpose.mv(operator.mv(t)))(indicators)  # (K, P)
+        present = np.zeros((count, kinds), bool)
+        present[groups, kind] = True
+        # Kinds a block lacks get a unit diagonal, which the solve never touches.
+        blocks = jnp.zeros((count, kinds, kinds), dtype).at[groups, kind].set(columns.T)
+        blocks = blocks + jnp.asarray(np.eye(kinds)[None] * ~present[:, None, :], dtype)
+        values, vectors = jnp.linalg.eigh(blocks)
+        cutoff = jnp.finfo(dtype).eps * kinds * jnp.max(jnp.abs(values), axis=-1, keepdims=True)
+        kept = values > cutoff
+        scaled = vectors * jnp.where(kept, 1 / jnp.where(kept, values, 1), 0)[..., None, :]
+        inverse = jnp.einsum("gik,gjk->gij", scaled, vectors)
+        return _BlockNormalState(inverse, transpose, False)
+
+    def _solve_blocks(self, inverse, vector):
+        count, kinds = self._shape()
+        groups, kind = np.asarray(self.groups, int), np.asarray(self.kinds, int)
+        stacked = jnp.zeros((count, kinds), vector.dtype).at[groups, kind].set(vector)
+        return jnp.einsum("gij,gj->gi", inverse, stacked)[groups, kind]
+
+    def compute(self, state, vector, options):
+        del options
+        # A^+ = (A^T A)^+ A^T, and its transpose A (A^T A)^+.
+        if state.transposed:
+            solution = state.apply.mv(self._solve_blocks(state.inverse, vector))
+        else:
+            solution = self._solve_blocks(state.inverse, state.apply.mv(vector))
+        return solution, lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        return _BlockNormalState(state.inverse, state.apply.transpose(),
+                                 not state.transposed), options
+
+    def conj(self, state, options):  # real operators only
+        return state, options
+
+    def assume_full_rank(self):
+        return False
+
+
+def use_block_normal(solver: Solver, groups, kinds=None) -> Solver:
+    """`solver` with `BlockNormal(groups, kinds)` (default: one kind) in place of
+    Levenberg-Marquardt's default QR; other solvers as they are."""
+    if isinstance(solver, optx.LevenbergMarquardt) and isinstance(
+            solver.descent.linear_solver, lx.QR):
+        kinds = [0] * len(groups) if kinds is None else kinds
+        return eqx.tree_at(lambda s: s.descent.linear_solver, solver,
+                           BlockNormal(tuple(int(g) for g in groups),
+                                       tuple(int(k) for k in kinds)))
+    return solver

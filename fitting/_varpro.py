@@ -18,9 +18,7 @@ projection does not apply.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
@@ -28,6 +26,7 @@ import difflight as dl
 from ._params import shininess_of
 from ._problem import Problem
 from ._solve import AbstractStrategy
+from ._solvers import use_block_normal
 
 
 _LINEAR = ("emission", "ambient", "diffuse", "specular")
@@ -49,16 +48,11 @@ def _blend(view, per_sample):
     return jnp.sum(x * w, axis=1)
 
 
-def _pixel_material(view):
-    """Each pixel's material index `(N,)` (its samples share it)."""
-    return view.terms.material.reshape(view.blend.shape)[:, 0]
-
-
 def _per_material(view, count: int, values):
     """Sums of `values` `(N, ...)` over each material's pixels: `(count, ...)`, zero for a
     material without pixels. (Padded pixels of `fit_many`'s batch have zero weight, hence
     zero values.)"""
-    return jax.ops.segment_sum(values, _pixel_material(view), num_segments=count)
+    return jax.ops.segment_sum(values, view.pixel_material, num_segments=count)
 
 
 class _Static(eqx.Module):
@@ -150,7 +144,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     residual = []
     losses = jnp.zeros((count,), gram.dtype)
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):
-        own = colors[_pixel_material(view)]  # (N, 3 channels, 4 fields)
+        own = colors[view.pixel_material]  # (N, 3 channels, 4 fields)
         image = jnp.einsum("nfc,ncf->nc", basis, own[..., :3]) + spec * own[..., 3]
         residual.append((image - target).reshape(-1))
         losses = losses + _per_material(view, count, 0.5 * jnp.sum((image - target)**2, axis=1))
@@ -167,7 +161,7 @@ def _owners(problem: Problem) -> Int[Array, " R"]:
     indices = dict(problem.free.materials).get("shininess", ())
     slot[list(indices)] = np.arange(len(indices), dtype=np.int32)
     slot = jnp.asarray(slot)
-    return jnp.concatenate([jnp.repeat(slot[_pixel_material(view)], 3)
+    return jnp.concatenate([jnp.repeat(slot[view.pixel_material], 3)
                             for view in problem.views])
 
 
@@ -216,16 +210,13 @@ class VariableProjection(AbstractStrategy):
     def start(self, problem, y):
         return problem.free.split(y).get("shininess", y[:0])
 
-    def adapt(self, solver):
+    def adapt(self, solver, problem):
         """Levenberg-Marquardt (by default a QR of the whole `(R + S) x S` damped Jacobian)
-        solves its normal equations instead: the Jacobian is separable (one non-zero per
-        row), so `J^T J` is diagonal and well conditioned, and forming it costs `R x S` where
-        the QR costs `R x S^2` (2.6 -> 1.1 s for 128 materials at 192²)."""
-        if isinstance(solver, optx.LevenbergMarquardt) and isinstance(
-                solver.descent.linear_solver, lx.QR):
-            return eqx.tree_at(lambda s: s.descent.linear_solver, solver,
-                               lx.Normal(lx.Cholesky()))
-        return solver
+        solves its normal equations as a diagonal instead: the Jacobian is separable (one
+        non-zero per row), so `J^T J` is diagonal, and a step costs two passes over the
+        residual whatever the number of materials (a QR costs `R x S^2`)."""
+        return use_block_normal(solver, range(len(dict(problem.free.materials).get(
+            "shininess", ()))))
 
 
 # The multi-start grid of shininess values, beside the given start: from broad to mirror-like.
