@@ -16,6 +16,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
 
+from ._cache import Program
 from ._identify import Identifiability, identify
 from ._params import MATERIAL_FIELDS, FreeSet
 from ._problem import Problem, residuals_natural
@@ -184,8 +185,8 @@ def linearize_separable(theta: Float[Array, " P"], problem: Problem) -> Separabl
     return SeparableLinearization(materials, jnp.sum(r**2), jac, row_material, finite)
 
 
-_linearize_jit = eqx.filter_jit(linearize)
-_linearize_separable_jit = eqx.filter_jit(linearize_separable)
+_linearize_jit = Program(linearize)
+_linearize_separable_jit = Program(linearize_separable)
 
 
 def factor_blocks(linearization: Linearization | SeparableLinearization,

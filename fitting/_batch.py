@@ -17,7 +17,6 @@ import math
 import time
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
@@ -25,7 +24,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 import difflight as dl
 
 from ._analysis import FitResult, Linearization, analyse, linearize
-from ._cache import use_compilation_cache
+from ._cache import Program, use_compilation_cache
 from ._fit import read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
 from ._problem import Plan, Problem, bucket, build_problem
@@ -48,7 +47,7 @@ def _structure(problem: Problem):
     return tuple(v.blend.shape[1] for v in problem.views)
 
 
-@eqx.filter_jit
+@Program
 def _starts(problems, started: bool):
     """Each stacked problem's unconstrained start `y0` (after `multistart`, if asked), one
     problem after another on one device (the multi-start's batched 4x4 solves, run from two
@@ -56,7 +55,7 @@ def _starts(problems, started: bool):
     return jax.lax.map(lambda p: best_start(p) if started else p.start(), problems)
 
 
-@eqx.filter_jit
+@Program
 def _solve_batch(y0, problems, solver, max_steps, sequential: bool):
     """Solve a `(devices, per_device)` batch: `vmap` over the leading (sharded) axis, which
     GSPMD splits one slice per device; within a device `lax.map` (`sequential`) or `vmap`."""
@@ -70,7 +69,7 @@ def _solve_batch(y0, problems, solver, max_steps, sequential: bool):
     return jax.vmap(on_device)(y0, problems)
 
 
-@eqx.filter_jit
+@Program
 def _linearize_batch(theta, problems, columns):
     """Each solution's `Linearization`, laid out as in `_solve_batch`; within a device one
     problem after another (`lax.map`: one Jacobian in memory at a time)."""

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.sharding import NamedSharding, PartitionSpec
 
 import difflight as dl
 
@@ -15,7 +16,7 @@ from ._analysis import FitResult, analyse
 from ._cache import use_compilation_cache
 from ._params import DEFAULT_FREE
 from ._problem import Problem, build_problem
-from ._shard import device_mesh, shard_problem
+from ._shard import device_mesh, place, shard_problem
 from ._solve import Joint, Solved, solve
 from ._solvers import (
     DEFAULT_MAX_STEPS,
@@ -161,7 +162,11 @@ def fit(
         y0 = clock.time("multistart", lambda: jax.block_until_ready(
             best_start(problem) if started else problem.start()))
         if devices is not None and len(devices) > 1:
-            problem = shard_problem(problem, device_mesh("pixels", devices=devices))
+            mesh = device_mesh("pixels", devices=devices)
+            problem = shard_problem(problem, mesh)
+            # Replicated like the problem's small arrays (a start computed by a program
+            # loaded from the cache is committed to its one device).
+            y0 = place(y0, NamedSharding(mesh, PartitionSpec()))
         strategy = VariableProjection() if method == "varpro" else Joint()
         solved = solve(strategy, solver, y0, problem, max_steps=steps, history=recorder)
         if method == "varpro":

@@ -17,6 +17,7 @@ from jaxtyping import Array, Float, Int
 
 import difflight as dl
 
+from ._cache import Program
 from ._params import DEFAULT_FREE, MATERIAL_FIELDS, FreeSet, resolve_free
 
 
@@ -213,7 +214,7 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
 
 # One light's columns at a time: compiled once per padded size, light type and model, so
 # scenes that mix light types in any order and number share the compiled staging.
-_stage_lights = eqx.filter_jit(dl.stage)
+_stage_lights = Program(dl.stage)
 
 
 def _stage_padded(samples, lights, model, corners: int) -> dl.LightTerms:
@@ -233,7 +234,7 @@ def _stage_padded(samples, lights, model, corners: int) -> dl.LightTerms:
         *columns)
 
 
-@eqx.filter_jit
+@Program
 def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
           has_specular: bool):
     """The staged arrays of one view under `plan` (see `_plan_view`)."""

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from ._cache import Program
 from ._problem import Problem, residuals
 from ._solvers import History, Solver, use_block_normal, with_history
 
@@ -91,7 +92,7 @@ def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Probl
     return strategy.theta(solution.value, args), solution.result, solution.stats["num_steps"]
 
 
-_solve_jit = eqx.filter_jit(solve_problem)
+_solve_jit = Program(solve_problem)
 
 
 def compile_and_run(jitted, *args, before_run=None):
@@ -101,7 +102,7 @@ def compile_and_run(jitted, *args, before_run=None):
     host callbacks it made (`before_run` is called just before it starts).
     """
     start = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
+    compiled = jitted.compile(*args)
     compile_seconds = time.perf_counter() - start
     if before_run is not None:
         before_run()

@@ -23,6 +23,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
 
+from ._cache import Program
 from ._params import shininess_of
 from ._problem import Problem
 from ._solve import AbstractStrategy
@@ -223,7 +224,7 @@ class VariableProjection(AbstractStrategy):
 START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0)
 
 
-@eqx.filter_jit
+@Program
 def _best_start(problem: Problem) -> Float[Array, " P"]:
     count = problem.fixed.shininess.shape[0]
     static = _static(problem, count)

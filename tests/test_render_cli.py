@@ -249,8 +249,8 @@ def test_console_script_demo(tmp_path):
 
 @pytest.mark.slow
 def test_console_script_fit_fills_and_reuses_the_compilation_cache(tmp_path):
-    """`difflight fit` keeps its compiled programs in `$DIFFLIGHT_CACHE` (default: on); a
-    second process reads them back, adds few, and gets the same answer. Its result carries
+    """`difflight fit` keeps its compiled and traced programs in `$DIFFLIGHT_CACHE` (default:
+    on); a second process reads them back, adds few, and gets the same answer. Its result carries
     the seconds of every stage, the process's own included."""
     folder = dataset("default", (24, 24))
     cache = tmp_path / "cache"
@@ -263,10 +263,14 @@ def test_console_script_fit_fills_and_reuses_the_compilation_cache(tmp_path):
                               cwd=tmp_path, env=env)
         assert done.returncode == 0, done.stderr[-2000:]
         assert "seconds: import" in done.stdout
-        runs.append((json.loads(out.read_text()), len(list(cache.rglob("*")))))
-    (first, entries_first), (second, entries_second) = runs
+        runs.append((json.loads(out.read_text()), len(list(cache.rglob("*"))),
+                     sorted((cache / "programs").glob("*.bin"))))
+    (first, entries_first, programs_first), (second, entries_second, programs_second) = runs
     assert entries_first > 5  # the cache was on and filled
     assert entries_second - entries_first < entries_first / 4  # and mostly reused
+    # Traced programs too (the solve's not: --verbose's progress callback has no name
+    # across processes), all of them loaded by the second run.
+    assert len(programs_first) >= 4 and programs_second == programs_first
     assert first["materials"] == second["materials"]
     assert list(first["timings"]) == ["import", "staging", "geometry", "multistart", "compile",
                                       "solve", "analysis", "total"]
