@@ -474,7 +474,27 @@ def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
                           env=dict(os.environ, DIFFLIGHT_CACHE="off"))
     if done.returncode != 0:
         raise RuntimeError(f"time to result, in process: {done.stderr[-500:]}")
-    return rows + json.loads(done.stdout.strip().splitlines()[-1])
+    rows += json.loads(done.stdout.strip().splitlines()[-1])
+    large = _ttr_case(1024)
+    for label in ("cold (empty cache)", "warm"):  # the same cache folder: filled, then read
+        done = subprocess.run([sys.executable, __file__, "ttr-first-fit", str(large)],
+                              capture_output=True, text=True, timeout=1800,
+                              env=dict(os.environ, DIFFLIGHT_CACHE=str(large / "cache")))
+        if done.returncode != 0:
+            raise RuntimeError(f"time to result, 1024²: {done.stderr[-500:]}")
+        rows.append({"case": f"1024²: first fitting.fit in a fresh process, {label}"}
+                    | json.loads(done.stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def _ttr_first_fit(folder: Path) -> dict:
+    """The first `fitting.fit` call of a process on a case folder (`_ttr_case`): its wall
+    time from the loaded scene, and the result's stages."""
+    scene = dl.load_scene(folder / "neutral.json")
+    start = time.perf_counter()
+    result = fitting.fit(scene)
+    return {"wall_s": time.perf_counter() - start, "steps": result.iterations,
+            "timings": result.timings}
 
 
 def _ttr_inprocess(folder: Path, repeats: int = 5) -> list[dict]:
@@ -580,23 +600,21 @@ def _many_materials_one(materials: int, size: int, method: str) -> dict:
             "timings": result.timings}
 
 
-def run_many_materials(*, size: int = 192, counts=(2, 8, 32, 128),
-                       joint_up_to: int = 32) -> list[dict]:
-    """The many-materials case, each fit in its own process (its compiles its own): variable
-    projection for every count, the joint LM up to `joint_up_to` (its dense Jacobian grows
-    with pixels x parameters)."""
+def run_many_materials(*, sizes=(192, 512), counts=(2, 8, 32, 128)) -> list[dict]:
+    """The many-materials case, each fit in its own process (it compiles its own), with
+    the joint LM and with variable projection (the default here)."""
     rows = []
-    for count in counts:
-        for method in ("joint", "varpro"):  # "auto" is varpro here
-            if method == "joint" and count > joint_up_to:
-                continue
-            done = subprocess.run([sys.executable, __file__, "materials", str(count), str(size),
-                                   method], capture_output=True, text=True, timeout=1800,
-                                  env=dict(os.environ, DIFFLIGHT_CACHE="off"))
-            if done.returncode != 0:
-                raise RuntimeError(f"materials {count} {method}: {done.stderr[-500:]}")
-            rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
-            print(render_many_materials(rows[-1:]).splitlines()[-1], flush=True)
+    for size in sizes:
+        for count in counts:
+            for method in ("joint", "varpro"):
+                done = subprocess.run(
+                    [sys.executable, __file__, "materials", str(count), str(size), method],
+                    capture_output=True, text=True, timeout=1800,
+                    env=dict(os.environ, DIFFLIGHT_CACHE="off"))
+                if done.returncode != 0:
+                    raise RuntimeError(f"materials {count} {method}: {done.stderr[-500:]}")
+                rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+                print(render_many_materials(rows[-1:]).splitlines()[-1], flush=True)
     return rows
 
 
@@ -682,6 +700,8 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["many"]:
         print(json.dumps(_bench_many(int(sys.argv[2]), int(sys.argv[3]))))
+    elif sys.argv[1:2] == ["ttr-first-fit"]:
+        print(json.dumps(_ttr_first_fit(Path(sys.argv[2]))))
     elif sys.argv[1:2] == ["ttr-inprocess"]:
         print(json.dumps(_ttr_inprocess(Path(sys.argv[2]))))
     elif sys.argv[1:2] == ["materials"]:
