@@ -4,6 +4,7 @@ import copy
 import json
 import os
 import re
+import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 
@@ -122,6 +123,20 @@ def write_dataset(
     """
     seed = _check_seed(seed, "write_dataset")
     out = Path(out_dir)
+    before = set(out.rglob("*")) if out.exists() else None
+    try:
+        return _write_dataset(scene, out, capture, seed, preset, extra_files, info)
+    except dl.InputError:
+        # A refused scene (a bad field, too large for the memory limit) leaves nothing new.
+        if before is None:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            for path in sorted(set(out.rglob("*")) - before, reverse=True):
+                path.rmdir() if path.is_dir() else path.unlink()
+        raise
+
+
+def _write_dataset(scene, out: Path, capture, seed, preset, extra_files, info) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for name, contents in (extra_files or {}).items():
         path = out / _check_relative(name)

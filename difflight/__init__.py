@@ -24,6 +24,12 @@ from ._light import (
     PointLight as PointLight,
     SpotLight as SpotLight,
 )
+from ._limits import (
+    MAX_MEMORY_ENV as MAX_MEMORY_ENV,
+    Budget as Budget,
+    memory_limit as memory_limit,
+    parse_size as parse_size,
+)
 from ._material import (
     Material as Material,
     stack_materials as stack_materials,

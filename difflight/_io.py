@@ -30,6 +30,7 @@ import OpenImageIO as oiio
 
 from ._color import srgb_decode, srgb_encode
 from ._errors import InputError
+from ._limits import Budget
 
 
 SUPPORTED_EXTENSIONS = (".exr", ".hdr", ".tif", ".tiff", ".png")
@@ -91,6 +92,7 @@ def read_image(
     size: tuple[int, int] | None = None,
     encoding: str | None = None,
     allow_nonfinite: bool = False,
+    max_memory=None,
 ) -> Image:
     """Read an image file into linear float32 RGB plus optional alpha.
 
@@ -104,6 +106,8 @@ def read_image(
         only an sRGB tag: read an integer TIFF written with `encoding="linear"` the same way);
         otherwise float files are linear and integer files sRGB. Keyword only argument.
     - `allow_nonfinite`: keep NaN/inf pixels instead of failing. Keyword only argument.
+    - `max_memory`: the memory limit the image's size (from its header) is checked against
+        before its pixels are read (see `load_scene`). Keyword only argument.
 
     **Returns:**
 
@@ -142,6 +146,12 @@ def read_image(
                 f"{path}: image is {width}x{height} but {size[0]}x{size[1]} was expected"
             )
         color_idx, alpha_idx = _channel_layout(path, tuple(spec.channelnames), spec.alpha_channel)
+        # float32 as read, its RGB and alpha copies, and the linear conversion's.
+        try:
+            Budget(max_memory).add(f"a {width}x{height} image of {spec.nchannels} channels",
+                                   width * height * (spec.nchannels + 8) * 4)
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
         with _c_stderr_silenced():
             raw = inp.read_image(oiio.FLOAT)
         if raw is None:

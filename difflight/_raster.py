@@ -9,6 +9,7 @@ import difflib
 import inspect
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -17,6 +18,7 @@ import trimesh
 from ._camera import Camera
 from ._errors import InputError
 from ._gbuffer import GBuffer
+from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, mesh_file_estimate, primitive_faces
 
 
 _MESH_FORMATS = ("obj", "ply", "stl", "off", "glb")
@@ -53,7 +55,7 @@ def _one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
-def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
+def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
     """Load a triangle mesh from an OBJ, PLY, STL, OFF or GLB file.
 
     The mesh is used as stored: no vertices are merged, dropped or reordered
@@ -64,6 +66,8 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
     **Arguments:**
 
     - `path`: the mesh file; the format is chosen by its extension.
+    - `budget`: keyword only; counts the memory the file will take (from its size and
+      header) before trimesh reads it, and refuses it over the limit.
 
     **Returns:**
 
@@ -85,6 +89,12 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
         raise InputError(
             f"{path}: unsupported mesh format {'.' + ext!r}; expected one of {expected}"
         )
+    if budget is not None:
+        estimate, what = mesh_file_estimate(Path(path))
+        try:
+            budget.add(what, estimate)
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
     try:
         mesh = trimesh.load_mesh(path, file_type=ext, process=False)
     # trimesh's loaders raise whatever their parser hits (ValueError, IndexError, KeyError,
@@ -109,7 +119,8 @@ def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
     return mesh
 
 
-def primitive_mesh(name: str, params: Mapping) -> trimesh.Trimesh:
+def primitive_mesh(name: str, params: Mapping, *, budget: Budget | None = None
+                   ) -> trimesh.Trimesh:
     """Build one of trimesh's primitive meshes, centred on the origin.
 
     **Arguments:**
@@ -117,6 +128,8 @@ def primitive_mesh(name: str, params: Mapping) -> trimesh.Trimesh:
     - `name`: one of `"icosphere"`, `"uv_sphere"`, `"torus"`, `"box"`, `"cylinder"`,
         `"capsule"`.
     - `params`: keyword arguments of `trimesh.creation.<name>`, e.g. `{"subdivisions": 4}`.
+    - `budget`: keyword only; counts the mesh's memory (its face count from the keywords)
+      before trimesh builds it, and refuses it over the limit.
 
     **Returns:**
 
@@ -162,6 +175,10 @@ def primitive_mesh(name: str, params: Mapping) -> trimesh.Trimesh:
             raise InputError(f"{what} must be a number, got {value!r}")
         if key in counts and any(isinstance(v, float) and not v.is_integer() for v in flat):
             raise InputError(f"{what} must be an integer, got {value!r}")
+    if budget is not None:
+        faces = primitive_faces(name, dict(params))
+        budget.add(f"primitive {name!r} {dict(params)} ({faces:,} faces)",
+                   faces * (BYTES_PER_FACE + BYTES_PER_VERTEX))
     try:
         mesh = function(**params)
     except Exception as e:

@@ -21,6 +21,7 @@ import numpy as np
 from ._camera import Camera
 from ._errors import InputError
 from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
+from ._limits import RENDER_BYTES_PER_PIXEL, Budget, json_depth_error
 from ._material import Material, stack_materials
 from ._model import SHADING_MODES, SPECULAR_MODELS, LightingModel
 
@@ -56,8 +57,9 @@ _MATERIAL_DEFAULTS = {
 class _Reader:
     """Typed access to a JSON value with its path, so every error names the field."""
 
-    def __init__(self, file: str):
+    def __init__(self, file: str, budget: Budget | None = None):
         self.file = file
+        self.budget = budget  # what the scene's meshes and frames will take
 
     def fail(self, where: str, message: str):
         # Names come from the file and may hold newlines: keep the error on one line.
@@ -336,12 +338,13 @@ def _mesh(r: _Reader, value, where: str, folder: Path):
         path = Path(r.string(value["file"], f"{where}.file"))
         path = path if path.is_absolute() else folder / path
         try:
-            return load_mesh(path)
+            return load_mesh(path, budget=r.budget)
         except InputError as e:
             r.fail(f"{where}.file", str(e))
     params = {k: v for k, v in value.items() if k != "primitive"}
     try:
-        return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params)
+        return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params,
+                              budget=r.budget)
     except InputError as e:
         r.fail(where, str(e))
 
@@ -384,18 +387,19 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict) -> Sce
     )
 
 
-def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None) -> Scene:
+def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
+                max_memory=None) -> Scene:
     """Build a `Scene` from already-parsed JSON `data` (see `load_scene`).
 
     Materials and lights hold float64 values whatever the caller's x64 mode, so the file's
     numbers are kept exactly; rendering and fitting cast them to the dtype they compute in.
     """
     with jax.enable_x64(True):
-        return _parse_scene(data, file=file, folder=folder)
+        return _parse_scene(data, file=file, folder=folder, budget=Budget(max_memory))
 
 
-def _parse_scene(data: Any, *, file: str, folder: Path | None) -> Scene:
-    r = _Reader(file)
+def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -> Scene:
+    r = _Reader(file, budget)
     folder = Path(".") if folder is None else folder
     r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
@@ -444,6 +448,14 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None) -> Scene:
         views = tuple(view(v, f"views[{i}]") for i, v in enumerate(data["views"]))
     else:
         views = (view({}, "scene"),)
+    for i, v in enumerate(views):  # before any frame-sized buffer is allocated
+        where = f"views[{i}].camera" if "views" in data and "camera" in data["views"][i] \
+            else "camera"
+        try:
+            budget.add(f"a {v.camera.width}x{v.camera.height} frame",
+                       v.camera.width * v.camera.height * RENDER_BYTES_PER_PIXEL)
+        except InputError as e:
+            r.fail(where, str(e))
     return Scene(
         path=None,
         objects=objects,
@@ -454,8 +466,12 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None) -> Scene:
     )
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
+def load_scene(path: str | os.PathLike, *, max_memory=None) -> Scene:
     """Load a JSON scene file (format in README). Relative paths resolve against its folder.
+
+    `max_memory` (keyword only): the memory limit its meshes and frames are checked against
+    before they are built (bytes or a size like `"8G"`; default: `DIFFLIGHT_MAX_MEMORY`, else
+    a share of the memory available; see `difflight._limits`).
 
     **Raises:** `InputError` with one line naming the file and the field for any problem.
     """
@@ -466,12 +482,16 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise InputError(f"{path}: no such scene file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read scene file ({e})") from None
+    # Python's JSON parser recurses: a file nested 100,000 deep would end in RecursionError.
+    too_deep = json_depth_error(text)
+    if too_deep:
+        raise InputError(f"{path}: invalid scene file: {too_deep}")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         where = f"line {e.lineno} column {e.colno}"
         raise InputError(f"{path}: invalid JSON at {where}: {e.msg}") from None
-    scene = parse_scene(data, file=str(path), folder=path.parent)
+    scene = parse_scene(data, file=str(path), folder=path.parent, max_memory=max_memory)
     return dataclasses.replace(scene, path=path)
 
 

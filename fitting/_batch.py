@@ -112,6 +112,7 @@ def fit_many(
     dtype: str = "float64",
     multistart: bool | None = None,
     devices=None,
+    max_memory: int | str | None = None,
 ) -> tuple[list[FitResult], BatchTiming]:
     """Fit many independent scenes at once (a joint solve of each).
 
@@ -124,6 +125,8 @@ def fit_many(
     - `devices`: keyword only; the devices to shard the batch over (default: all of them,
       on every host once `jax.distributed.initialize()` has run; then every process calls
       `fit_many` with the same scenes and gets every result).
+    - `max_memory`: keyword only; as in `fit`, for the whole batch: every scene's staged
+      problem counts against one limit.
 
     **Returns:** `(results, timing)`: one `FitResult` per scene, in order (its `seconds` is the
     batch's run time divided by the batch size), and a `BatchTiming`.
@@ -141,8 +144,10 @@ def fit_many(
     compile_total = run_total = analysis_total = start_total = 0.0
     with jax.enable_x64(dtype == "float64"):
         start = time.perf_counter()
-        loaded = [read_targets(s, t) for s, t in zip(scenes, targets)]
-        problems = [build_problem(s, t, free=free) for s, t in zip(scenes, loaded)]
+        loaded = [read_targets(s, t, max_memory) for s, t in zip(scenes, targets)]
+        budget = dl.Budget(max_memory)
+        problems = [build_problem(s, t, free=free, budget=budget)
+                    for s, t in zip(scenes, loaded)]
         staging_total = time.perf_counter() - start
         groups: dict = {}
         for i, p in enumerate(problems):

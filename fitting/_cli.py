@@ -222,6 +222,13 @@ def _demo(args) -> int:
     return 0
 
 
+def _add_max_memory(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-memory", metavar="SIZE",
+                   help="memory limit for the input's frames, meshes, images and fits, checked "
+                   "before they are allocated, e.g. 8G or 500M (default: $DIFFLIGHT_MAX_MEMORY, "
+                   "else 75%% of the memory available)")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="difflight", description="Differentiable GL Phong lighting: render and fit materials."
@@ -231,6 +238,7 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a scene file's views to images")
     p.add_argument("scene", help="scene JSON file")
     p.add_argument("-o", "--output", required=True, help="output image (.exr .hdr .tif .png)")
+    _add_max_memory(p)
     p.set_defaults(run=_render)
 
     p = sub.add_parser("fit", help="fit materials of a scene to target images")
@@ -255,6 +263,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true",
                    help="print the loss of long fits as they run and the seconds of each stage "
                    "(also in the result's 'timings'); the solve is then not cached")
+    _add_max_memory(p)
     p.set_defaults(run=_fit)
 
     p = sub.add_parser("synth", help="write synthetic targets with known ground truth")
@@ -267,6 +276,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bits", type=int, choices=(8, 16), default=None, help="sRGB quantization")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"))
+    _add_max_memory(p)
     p.set_defaults(run=_synth)
 
     p = sub.add_parser("bench", help="run time against error for every solver (BENCHMARKS.md)")
@@ -279,6 +289,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"),
                    help="image size (default: the preset's)")
+    _add_max_memory(p)
     p.set_defaults(run=_demo)
     return parser
 
@@ -301,9 +312,17 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     args.import_seconds = import_seconds
     try:
+        if getattr(args, "max_memory", None) is not None:
+            # Every check of this process (scene, meshes, images, fits) reads it there.
+            limit = dl.parse_size(args.max_memory, what="--max-memory")
+            os.environ[dl.MAX_MEMORY_ENV] = str(limit)
         return args.run(args)
     except dl.InputError as e:
         print(f"difflight: error: {e}", file=sys.stderr)
+        return 2
+    except (MemoryError, RecursionError) as e:  # past the checks: still one line, exit 2
+        print(f"difflight: error: the input is too large for this machine "
+              f"({type(e).__name__}; see --max-memory)", file=sys.stderr)
         return 2
 
 

@@ -51,9 +51,10 @@ def resolve_solver(solver: str | Solver, *, dtype: str,
     return solver, type(solver).__name__, max_steps or INSTANCE_MAX_STEPS
 
 
-def read_targets(scene: dl.Scene, targets: Sequence | None) -> list:
-    """One target per view: paths read at the view's camera size, arrays and images as they
-    are; default: each view's `target` file."""
+def read_targets(scene: dl.Scene, targets: Sequence | None, max_memory=None) -> list:
+    """One target per view: paths read at the view's camera size (checked against
+    `max_memory` before their pixels are), arrays and images as they are; default: each
+    view's `target` file."""
     if targets is None:
         targets = [view.target for view in scene.views]
         missing = [i for i, t in enumerate(targets) if t is None]
@@ -63,7 +64,7 @@ def read_targets(scene: dl.Scene, targets: Sequence | None) -> list:
         raise dl.InputError(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)")
     return [
-        dl.read_image(t, size=(v.camera.width, v.camera.height))
+        dl.read_image(t, size=(v.camera.width, v.camera.height), max_memory=max_memory)
         if isinstance(t, str | os.PathLike) else t
         for t, v in zip(targets, scene.views)
     ]
@@ -86,6 +87,7 @@ def fit(
     noise_sigma: float | None = None,
     history: bool | Callable[[int, float, float], None] = False,
     devices: Sequence | None = None,
+    max_memory: int | str | None = None,
 ) -> FitResult:
     """Fit materials (and optionally light colours) of `scene` to its targets.
 
@@ -127,6 +129,9 @@ def fit(
       one SPMD solve; for many views or large frames), on several hosts too after
       `jax.distributed.initialize()` (every process then calls `fit` alike). Default: one
       device.
+    - `max_memory`: keyword only; the memory limit the targets and the staged problem are
+      checked against before they are allocated (bytes or a size like `"8G"`; default:
+      `DIFFLIGHT_MAX_MEMORY`, else a share of the memory available; `difflight.memory_limit`).
 
     **Returns:** a `FitResult`.
     """
@@ -136,7 +141,7 @@ def fit(
     solver, label, steps = resolve_solver(solver, dtype=dtype, max_steps=max_steps)
     use_compilation_cache()
     clock = Stopwatch()
-    targets = clock.time("staging", lambda: read_targets(scene, targets))
+    targets = clock.time("staging", lambda: read_targets(scene, targets, max_memory))
     recorder = None
     if history:
         recorder = History(on_step=history if callable(history) else None)
@@ -144,7 +149,7 @@ def fit(
         gbuffers = clock.time("geometry", scene.gbuffers)
         problem = clock.time("staging", lambda: build_problem(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
-            clip_level=clip_level, gbuffers=gbuffers,
+            clip_level=clip_level, gbuffers=gbuffers, budget=dl.Budget(max_memory),
         ))
         if method == "auto":  # variable projection is faster wherever it applies (BENCHMARKS)
             # In float32 its normal equations, formed in float32, lose ~1e-3 (the joint LM

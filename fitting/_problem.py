@@ -28,6 +28,10 @@ _COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
 SKIPS = ("specular_lights", "zero_specular", "fixed_lobe", "fixed_fields")
 # Below this, 1 - x is not representable in float32: LDR values this close to 1 are clipped.
 _CLIP_MARGIN = 1e-6
+# Measured: a fit of the default preset (three lights) holds ~2.2 kB per covered pixel
+# beyond its G-buffer (staged terms, targets, the solver's and the analysis's passes).
+_FIT_BYTES_PER_PIXEL = 1024
+_FIT_BYTES_PER_PIXEL_LIGHT = 512
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,6 +292,7 @@ def build_problem(
     clip_level: float | None = None,
     gbuffers: Sequence[dl.GBuffer] | None = None,
     skips: Collection[str] = SKIPS,
+    budget: dl.Budget | None = None,
 ) -> Problem:
     """Stage a scene's views against their targets (in the current default float dtype).
 
@@ -306,6 +311,9 @@ def build_problem(
     - `gbuffers`: keyword only; precomputed `scene.gbuffers()` to reuse.
     - `skips`: keyword only; the static skips to apply (all by default; see `Plan` and
       `SKIPS`). Fewer skips give the same residual with more work: for checks and the benchmark.
+    - `budget`: keyword only; the `difflight.Budget` the staged problem's memory is counted
+      against before it is built (default: one at the default limit; `fit_many` shares one
+      over its batch).
     """
     unknown = set(skips) - set(SKIPS)
     if unknown:
@@ -315,12 +323,20 @@ def build_problem(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
         )
     gbuffers = scene.gbuffers() if gbuffers is None else gbuffers
-    for i, g in enumerate(gbuffers):
-        if not g.mask.any():
+    budget = dl.Budget() if budget is None else budget
+    for i, (g, view) in enumerate(zip(gbuffers, scene.views)):
+        covered = int(np.count_nonzero(g.mask))
+        if not covered:
             raise dl.InputError(
                 f"{scene.path or 'scene'}: views[{i}]: no pixel of the image is covered by an "
                 "object"
             )
+        try:
+            budget.add(f"fitting {covered:,} covered pixels under {len(view.lights)} lights",
+                       covered * (_FIT_BYTES_PER_PIXEL + _FIT_BYTES_PER_PIXEL_LIGHT
+                                  * len(view.lights)))
+        except dl.InputError as e:
+            raise dl.InputError(f"{scene.path or 'scene'}: views[{i}]: {e}") from None
     used = sorted(
         {int(m) for g in gbuffers for m in np.unique(g.material[g.mask])}
         | {

@@ -21,7 +21,7 @@ PACKAGES = (dl, fitting, data_synth)
 # Data arguments that have a default (a default target, no truth to compare with): everything
 # else with a default is an option, and options are keyword only.
 DATA_WITH_DEFAULT = {"fit": {"targets"}, "fit_many": {"targets"},
-                     "parameter_table": {"truth"}}
+                     "parameter_table": {"truth"}, "memory_limit": {"max_memory"}}
 
 
 def _public(package):
@@ -128,6 +128,9 @@ SMOKE = {
         w["terms"], jnp.full(w["terms"].material.shape, 10.0), w["colors"][2]),
     "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
+    "dl.Budget": lambda w: dl.Budget("1M").limit == 2**20,
+    "dl.memory_limit": lambda w: dl.memory_limit() > 0,
+    "dl.parse_size": lambda w: dl.parse_size("2K") == 2048,
     "dl.load_scene": lambda w: dl.load_scene(w["folder"] / "scene.json"),
     "dl.material_to_dict": lambda w: dl.material_to_dict(w["material"]),
     "dl.parse_materials": lambda w: dl.parse_materials({"clay": {"diffuse": [0.5, 0.4, 0.3]}}),
