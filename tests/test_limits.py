@@ -207,3 +207,13 @@ def test_the_environment_sets_the_default_limit(monkeypatch):
     monkeypatch.setenv(dl.MAX_MEMORY_ENV, "nonsense")
     with pytest.raises(dl.InputError, match=dl.MAX_MEMORY_ENV):
         dl.memory_limit()
+
+
+@pytest.mark.slow
+def test_legitimate_large_work_passes_the_checks(tmp_path):
+    """A 4096² frame (measured: 5.1 GB at its peak) and a 1.3M-face mesh (0.9 GB) fit in 8
+    and 2 GB."""
+    dl.load_scene(_scene(tmp_path, width=4096, height=4096), max_memory="8G")
+    scene = dl.load_scene(_scene(tmp_path, mesh={"primitive": "icosphere", "subdivisions": 8},
+                                 name="fine.json"), max_memory="2G")
+    assert len(scene.objects[0].mesh.faces) == 20 * 4**8
