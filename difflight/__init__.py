@@ -76,6 +76,7 @@ from ._shade import (
     shade_fragments as shade_fragments,
     shade_gbuffer as shade_gbuffer,
     to_image as to_image,
+    vertex_colors as vertex_colors,
 )
 
 

@@ -31,6 +31,7 @@ _FLOAT32_MAX = 3.4028234663852886e38
 _TOP_FIELDS = {
     "version", "camera", "objects", "materials", "lights", "global_ambient", "local_viewer",
     "two_sided", "specular_model", "shading", "background", "views", "separate_specular",
+    "clamp_vertex_color",
 }
 _CAMERA_FIELDS = {
     "eye", "look_at", "up", "fov_y_deg", "width", "height", "projection", "ortho_height",
@@ -168,8 +169,8 @@ class Scene:
     def material_index(self, name: str) -> int:
         return self.material_names.index(name)
 
-    def raster_objects(self, *, shading: str = "phong") -> list:
-        """The objects as `RasterObject`s for `rasterize` (flat shading forces face normals)."""
+    def raster_objects(self) -> list:
+        """The objects as `RasterObject`s for `rasterize`."""
         from ._raster import RasterObject
 
         out = []
@@ -180,7 +181,7 @@ class Scene:
                     mesh=obj.mesh,
                     material=self.material_index(obj.material),
                     back_material=None if back is None else self.material_index(back),
-                    flat=obj.normals == "flat" or shading == "flat",
+                    flat=obj.normals == "flat",
                 )
             )
         return out
@@ -197,7 +198,7 @@ class Scene:
         from ._raster import rasterize
 
         return tuple(
-            rasterize(self.raster_objects(shading=view.model.shading), view.camera)
+            rasterize(self.raster_objects(), view.camera)
             for view in self.views
         )
 
@@ -418,6 +419,7 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
             data.get("specular_model", "blinn"), "specular_model", SPECULAR_MODELS
         ),
         shading=r.choice(data.get("shading", "phong"), "shading", SHADING_MODES),
+        clamp_vertex_color=r.boolean(data.get("clamp_vertex_color", True), "clamp_vertex_color"),
     )
     camera = _camera(r, data["camera"], "camera")
     lights = _lights(r, data.get("lights", []), "lights")

@@ -12,13 +12,14 @@ from ._gbuffer import GBuffer
 from ._light import AbstractLight
 from ._material import Material
 from ._model import LightingModel
-from ._phong import Samples, shade_samples
+from ._phong import Samples, shade_components
 
 
 class Fragments(eqx.Module):
     """The covered pixels of a G-buffer, compacted, as the samples the equation runs on.
 
-    Phong and flat shading have one sample per pixel (`K = 1`); Gouraud shading has the hit
+    Phong shading has one sample per pixel, the hit point (`K = 1`); flat shading one, the hit
+    face's provoking vertex (its last corner, GL's `GL_FLAT`); Gouraud shading has the hit
     face's three corners (`K = 3`), whose colours are blended with the barycentric `weights`.
 
     - `samples`: `N * K` samples, pixel-major.
@@ -44,28 +45,32 @@ def _unit_rows(v: np.ndarray) -> np.ndarray:
 def fragments(gbuffer: GBuffer, camera: Camera, model: LightingModel) -> Fragments:
     """Compact a G-buffer's covered pixels into the samples `model.shading` needs.
 
-    The view vector is the G-buffer's per-point one for a local viewer, and GL's fixed
-    infinite-viewer direction (the camera axis, toward the eye) otherwise.
+    The view vector is toward the camera's eye from each sample for a local viewer (GL's
+    eye-space origin, for an orthographic camera too), and GL's fixed infinite-viewer
+    direction (the camera axis, toward the eye) otherwise.
     """
     index = gbuffer.pixel_index
     flat = lambda a: a.reshape(-1, *a.shape[2:])[index]
     n = index.size
-    axis = np.broadcast_to(camera.view_axis, (n, 3))
-    if model.shading == "gouraud":
-        k = 3
-        position = flat(gbuffer.corner_position).reshape(-1, 3)
-        normal = flat(gbuffer.corner_normal).reshape(-1, 3)
-        if not model.local_viewer or camera.projection == "orthographic":
-            view = np.repeat(axis, k, axis=0)
-        else:
-            view = _unit_rows(np.asarray(camera.eye)[None, :] - position)
-        weights = flat(gbuffer.barycentric)
+    if model.shading in ("gouraud", "flat"):
+        # The equation at the face's vertices: all three, or GL_FLAT's provoking vertex, the
+        # last of the face's corners (`c` of trimesh's `(a, b, c)`, as GL_TRIANGLES takes it).
+        k = 3 if model.shading == "gouraud" else 1
+        corners = slice(3 - k, 3)
+        position = flat(gbuffer.corner_position)[:, corners].reshape(-1, 3)
+        normal = flat(gbuffer.corner_normal)[:, corners].reshape(-1, 3)
+        weights = flat(gbuffer.barycentric) if model.shading == "gouraud" else np.ones((n, 1))
     else:
         k = 1
         position = flat(gbuffer.position)
-        normal = flat(gbuffer.face_normal if model.shading == "flat" else gbuffer.normal)
-        view = flat(gbuffer.view) if model.local_viewer else axis
+        normal = flat(gbuffer.normal)
         weights = np.ones((n, 1))
+    # GL's local viewer sits at the eye-space origin, the camera's eye, whatever the
+    # projection (an orthographic camera's too); the infinite one looks along the axis.
+    if model.local_viewer:
+        view = _unit_rows(np.asarray(camera.eye, np.float64)[None, :] - position)
+    else:
+        view = np.broadcast_to(camera.view_axis, (n * k, 3))
     repeat = lambda a: np.repeat(flat(a), k, axis=0)
     samples = Samples(
         position=jnp.asarray(position),
@@ -80,8 +85,31 @@ def fragments(gbuffer: GBuffer, camera: Camera, model: LightingModel) -> Fragmen
 
 def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N C"]:
     """Blend per-sample colours into per-pixel colours with the fragments' weights."""
-    n, k = fragments.weights.shape
-    return jnp.sum(colors.reshape(n, k, colors.shape[-1]) * fragments.weights[:, :, None], axis=1)
+    return blend_weights(fragments.weights, colors)
+
+
+def blend_weights(weights: Float[Array, "N K"], colors: Float[Array, "NK C"]
+                  ) -> Float[Array, "N C"]:
+    n, k = weights.shape
+    return jnp.sum(colors.reshape(n, k, colors.shape[-1]) * weights[:, :, None], axis=1)
+
+
+def vertex_colors(weights: Float[Array, "N K"], primary: Float[Array, "NK 3"],
+                  secondary: Float[Array, "NK 3"], *, clamp: bool, separate: bool
+                  ) -> Float[Array, "N 3"]:
+    """GL's colour path from the samples' primary and secondary colours to the pixels'.
+
+    Without `clamp`, the blend of their sum. With `clamp` (`LightingModel.clamps_vertices`),
+    each vertex colour is clamped to [0, 1] before it is blended: the sum's, or with
+    `separate` (`GL_SEPARATE_SPECULAR_COLOR`) the primary's and the secondary's apart, summed
+    after blending (their sum can exceed 1: a fixed-point framebuffer clamps it on writing,
+    an LDR file here)."""
+    if not clamp:
+        return blend_weights(weights, primary + secondary)
+    if separate:
+        return (blend_weights(weights, jnp.clip(primary, 0.0, 1.0))
+                + blend_weights(weights, jnp.clip(secondary, 0.0, 1.0)))
+    return blend_weights(weights, jnp.clip(primary + secondary, 0.0, 1.0))
 
 
 def to_image(
@@ -102,8 +130,11 @@ def shade_fragments(
     lights: tuple[AbstractLight, ...],
     model: LightingModel,
 ) -> Float[Array, "N 3"]:
-    """The lighting equation on compacted fragments: `(N, 3)` linear RGB per covered pixel."""
-    return blend(fragments, shade_samples(fragments.samples, materials, lights, model))
+    """The lighting equation on compacted fragments: `(N, 3)` linear RGB per covered pixel
+    (vertex colours clamped where `model.clamps_vertices`)."""
+    primary, secondary = shade_components(fragments.samples, materials, lights, model)
+    return vertex_colors(fragments.weights, primary, secondary, clamp=model.clamps_vertices,
+                         separate=model.separate_specular)
 
 
 def shade_gbuffer(

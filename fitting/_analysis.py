@@ -19,7 +19,7 @@ import difflight as dl
 from ._cache import Program
 from ._identify import Identifiability, identify
 from ._params import MATERIAL_FIELDS, FreeSet
-from ._problem import Problem, residuals_natural
+from ._problem import Problem, residuals_natural, saturated_pixels
 from ._shard import on_host
 
 
@@ -44,6 +44,9 @@ class FitResult:
     - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
       solver's unconstrained `y` at each of those steps.
     - `identifiability`: the full analysis (parameter names, singular values, ...).
+    - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
+      `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
+      (those vertices pass no gradient); 0 otherwise.
     """
 
     materials: dict[str, dl.Material]
@@ -64,6 +67,7 @@ class FitResult:
     identifiability: Identifiability | None = None
     iterates: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    saturated_pixels: int = 0
 
     @property
     def message(self) -> str:
@@ -88,6 +92,7 @@ class FitResult:
             "compile_seconds": self.compile_seconds,
             "dtype": self.dtype,
             "timings": self.timings,
+            "saturated_pixels": self.saturated_pixels,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -298,4 +303,5 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
         history=list(history.rows) if history is not None else [],
         iterates=list(history.iterates) if history is not None else [],
         identifiability=ident,
+        saturated_pixels=saturated_pixels(theta, problem),
     )

@@ -44,7 +44,7 @@ def _pad_problem(problem: Problem, pixels, lights, plans, materials: int, free_f
 
 
 def _structure(problem: Problem):
-    return tuple(v.blend.shape[1] for v in problem.views)
+    return tuple((v.blend.shape[1], v.plan.clamp, v.plan.separate) for v in problem.views)
 
 
 @Program

@@ -117,6 +117,9 @@ def _fit(args) -> int:
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
         f"(+{result.compile_seconds:.2f} s compile)"
     )
+    if result.saturated_pixels:
+        print(f"{result.saturated_pixels} pixels have a vertex colour clamped at 1 or 0 "
+              "(clamp_vertex_color): those vertices pass no gradient")
     if args.verbose:
         print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     result.save(out)

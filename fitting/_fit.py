@@ -155,13 +155,20 @@ def fit(
             # In float32 its normal equations, formed in float32, lose ~1e-3 (the joint LM
             # keeps 1e-5): joint there.
             method = ("varpro" if isinstance(solver, optx.LevenbergMarquardt)
-                      and not problem.free.lights and dtype == "float64" else "joint")
+                      and not problem.free.lights and not problem.clamps
+                      and dtype == "float64" else "joint")
         if method == "varpro" and max_steps is None:
             steps = _VARPRO_MAX_STEPS
         if method == "varpro" and problem.free.lights:
             raise dl.InputError(
                 "method: varpro solves material colours in closed form with the light colours "
                 "fixed; with free light colours the model is bilinear (use method='joint')"
+            )
+        if method == "varpro" and problem.clamps:
+            raise dl.InputError(
+                "method: varpro solves material colours in closed form, but clamped vertex "
+                "colours (Gouraud or flat shading with clamp_vertex_color) are not linear in "
+                "them (use method='joint', or clamp_vertex_color: false)"
             )
         started = use_multistart(problem, multistart)
         y0 = clock.time("multistart", lambda: jax.block_until_ready(

@@ -7,6 +7,7 @@ multiply-adds per pixel and one `exp` per pixel-light.
 """
 
 import dataclasses
+import functools
 from collections.abc import Collection, Mapping, Sequence
 
 import equinox as eqx
@@ -44,7 +45,11 @@ class Plan:
     - `lobe`: the specular lobe (one `exp` per pixel and specular light) is evaluated per
       iteration; without a free shininess its light is staged (`ViewData.specular_in`).
     - `constant`: the staged light of the fixed fields (`ViewData.constant`) is not all zero.
-    - `general`: light colours are free, so nothing is folded: the full `combine` runs.
+    - `general`: light colours are free, or vertex colours are clamped, so nothing is
+      folded: the full `combine` runs.
+    - `clamp`, `separate`: vertex colours are clamped before they are blended
+      (`LightingModel.clamps_vertices`), the secondary apart (`separate_specular`); see
+      `difflight.vertex_colors`.
 
     Lights without a specular colour are dropped from the specular terms, and a specular colour
     fixed at zero (or no specular light) drops the specular term altogether.
@@ -54,13 +59,17 @@ class Plan:
     lobe: bool
     constant: bool
     general: bool = False
+    clamp: bool = False
+    separate: bool = False
 
     def union(self, other: "Plan") -> "Plan":
-        """The plan that computes everything either does (for a batch of problems)."""
+        """The plan that computes everything either does (for a batch of problems, which
+        share their colour path: `fit_many` groups them by `clamp` and `separate`)."""
+        assert (self.clamp, self.separate) == (other.clamp, other.separate)
         return Plan(
             tuple(f for f in MATERIAL_FIELDS if f in self.fields or f in other.fields),
             self.lobe or other.lobe, self.constant or other.constant,
-            self.general or other.general,
+            self.general or other.general, self.clamp, self.separate,
         )
 
 
@@ -97,6 +106,11 @@ class Problem(eqx.Module):
     free: FreeSet = eqx.field(static=True)
 
     @property
+    def clamps(self) -> bool:
+        """Whether some view clamps its vertex colours (then colours enter nonlinearly)."""
+        return any(v.plan.clamp for v in self.views)
+
+    @property
     def residual_count(self) -> int:
         return sum(int(np.prod(v.target.shape)) for v in self.views)
 
@@ -120,7 +134,8 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
     plan, terms = view.plan, view.terms
     if plan.general:
         primary, secondary = dl.combine(terms, materials, colors, view.global_ambient)
-        color = primary + secondary
+        return dl.vertex_colors(view.blend, primary, secondary, clamp=plan.clamp,
+                                separate=plan.separate)
     else:
         m = terms.material
         color = jnp.zeros_like(view.constant)
@@ -150,6 +165,31 @@ def residuals_natural(theta: Float[Array, " P"], problem: Problem) -> Float[Arra
             for view, c in zip(problem.views, colors)
         ]
     )
+
+
+@Program
+def _saturated(theta: Float[Array | np.ndarray, " P"], problem: Problem) -> Int[Array, ""]:
+    materials, colors = problem.free.assemble(
+        problem.fixed, [v.light_colors for v in problem.views], theta)
+    count = jnp.zeros((), jnp.int32)
+    for view, c in zip(problem.views, colors):
+        if not view.plan.clamp:
+            continue
+        primary, secondary = dl.combine(view.terms, materials, c, view.global_ambient)
+        parts = (primary, secondary) if view.plan.separate else (primary + secondary,)
+        outside = functools.reduce(jnp.logical_or, [jnp.any((x < 0) | (x > 1), axis=-1)
+                                                    for x in parts])
+        n, k = view.blend.shape
+        usable = jnp.any(view.sqrt_weight > 0, axis=-1)
+        count = count + jnp.sum(jnp.any(outside.reshape(n, k), axis=1) & usable,
+                                dtype=jnp.int32)
+    return count
+
+
+def saturated_pixels(theta: Float[Array | np.ndarray, " P"], problem: Problem) -> int:
+    """How many usable pixels have a vertex whose colour is clamped at `theta` (they pass no
+    gradient through that vertex); 0 without vertex clamping."""
+    return int(_saturated(theta, problem)) if problem.clamps else 0
 
 
 def residuals(y: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
@@ -271,6 +311,10 @@ def _plan_view(terms, lights, model, fixed, free: FreeSet, skips, **data) -> Vie
     ambient = jnp.asarray(model.global_ambient, dtype)
     plan, keep, has_specular = _decide_plan(tuple(map(np.asarray, colors)),
                                             jax.tree.map(np.asarray, fixed), free, skips)
+    if model.clamps_vertices:  # clamping is not linear in the colours: fold nothing
+        fields = tuple(f for f, _ in free.materials if f != "shininess")
+        plan = Plan(fields, True, False, True, True, model.separate_specular)
+        keep, has_specular = tuple(range(colors[2].shape[0])), True
     terms, colors, light_in, specular_in, constant = _fold(
         terms, colors, ambient, fixed, plan, keep, has_specular)
     trim = lambda x: jnp.asarray(np.asarray(x)[:n * k])  # drop the padding (no compile)

@@ -129,6 +129,9 @@ SMOKE = {
     "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
     "dl.Budget": lambda w: dl.Budget("1M").limit == 2**20,
+    "dl.vertex_colors": lambda w: abs(float(dl.vertex_colors(
+        jnp.ones((1, 1)), jnp.full((1, 3), 1.8), jnp.full((1, 3), 0.5), clamp=True,
+        separate=True)[0, 0]) - 1.5) < 1e-6,
     "dl.memory_limit": lambda w: dl.memory_limit() > 0,
     "dl.parse_size": lambda w: dl.parse_size("2K") == 2048,
     "dl.load_scene": lambda w: dl.load_scene(w["folder"] / "scene.json"),

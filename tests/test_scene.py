@@ -176,8 +176,7 @@ def test_example_objects(example):
     raster = example.raster_objects()
     assert [r.material for r in raster] == [0, 1, 0]
     assert [r.back_material for r in raster] == [None, 2, None]
-    assert [r.flat for r in raster] == [False] * 3
-    assert all(r.flat for r in example.raster_objects(shading="flat"))
+    assert [r.flat for r in raster] == [False] * 3  # flat shading keeps vertex normals
 
 
 def test_example_materials_with_gl_defaults(example):
@@ -781,9 +780,13 @@ def _reference_image(data, view_data, g, shading):
         points = rows(g.corner_position)  # (N, 3 corners, 3)
         normals = rows(g.corner_normal)
         weights = rows(g.barycentric)
+    elif shading == "flat":  # GL_FLAT: the provoking vertex, the face's last corner
+        points = rows(g.corner_position)[:, 2:]
+        normals = rows(g.corner_normal)[:, 2:]
+        weights = np.ones((len(obj), 1))
     else:
         points = rows(g.position)[:, None, :]
-        normals = rows(g.face_normal if shading == "flat" else g.normal)[:, None, :]
+        normals = rows(g.normal)[:, None, :]
         weights = np.ones((len(obj), 1))
     color = np.zeros((len(obj), 3))
     for c in range(points.shape[1]):
@@ -794,6 +797,8 @@ def _reference_image(data, view_data, g, shading):
         else:
             v = np.broadcast_to(axis, p.shape)
         rgb = _gl_color(p, n, v, m, lights, global_ambient, data.get("specular_model", "blinn"))
+        if shading != "phong" and data.get("clamp_vertex_color", True):
+            rgb = np.clip(rgb, 0.0, 1.0)  # GL_CLAMP_VERTEX_COLOR, before interpolation
         color += weights[:, c, None] * rgb
     image.reshape(h * w, 3)[covered] = color
     return image

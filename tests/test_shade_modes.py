@@ -1,6 +1,7 @@
 """Shading modes over a G-buffer (`difflight._shade`): flat, Gouraud and Phong shading,
 background, shapes; Phong shading of the analytic sphere."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,16 +93,15 @@ MODEL_VARIANTS = [
 
 
 @pytest.mark.parametrize("variant", MODEL_VARIANTS)
-@pytest.mark.parametrize("shading", ["flat", "phong"])
-def test_flat_and_phong_shading_per_pixel(shading, variant):
-    """Flat shading evaluates the equation on the face normal, Phong shading on the
-    interpolated normal, once per covered pixel at the hit point; the view vector is the
-    G-buffer's (local viewer) or the camera axis (infinite viewer)."""
+def test_phong_shading_per_pixel(variant):
+    """Phong shading evaluates the equation on the interpolated normal, once per covered
+    pixel at the hit point; the view vector is the G-buffer's (local viewer) or the camera
+    axis (infinite viewer)."""
     g = _hand_gbuffer()
-    model = dl.LightingModel(shading=shading, **variant)
+    model = dl.LightingModel(shading="phong", **variant)
     image = np.asarray(dl.shade_gbuffer(g, CAMERA, MATERIALS, LIGHTS, model))
     m = g.mask
-    normal = g.face_normal if shading == "flat" else g.normal
+    normal = g.normal
     view = g.view[m] if model.local_viewer else np.broadcast_to(AXIS, (m.sum(), 3))
     expected = _shade(
         _samples(g.position[m], normal[m], view, g.front_facing[m], g.material[m],
@@ -109,6 +109,63 @@ def test_flat_and_phong_shading_per_pixel(shading, variant):
         model,
     )
     np.testing.assert_allclose(image[m], expected, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("variant", MODEL_VARIANTS)
+def test_flat_is_the_provoking_vertex(variant):
+    """GL_FLAT: every pixel of a triangle takes the equation at its provoking vertex, the
+    last corner (`c` of `(a, b, c)`), with that vertex's position and normal (the view
+    vector toward the eye from it, for a local viewer)."""
+    g = _hand_gbuffer()
+    model = dl.LightingModel(shading="flat", clamp_vertex_color=False, **variant)
+    image = np.asarray(dl.shade_gbuffer(g, CAMERA, MATERIALS, LIGHTS, model))
+    m = g.mask
+    position, normal = g.corner_position[m][:, 2], g.corner_normal[m][:, 2]
+    view = (_unit(np.asarray(CAMERA.eye) - position) if model.local_viewer
+            else np.broadcast_to(AXIS, position.shape))
+    expected = _shade(_samples(position, normal, view, g.front_facing[m], g.material[m],
+                               g.back_material[m]), model)
+    np.testing.assert_allclose(image[m], expected, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+@pytest.mark.parametrize("separate", [False, True])
+def test_vertex_colours_are_clamped_before_blending(shading, separate):
+    """GL_CLAMP_VERTEX_COLOR (on by default): each vertex colour is clamped to [0, 1], the
+    primary and the secondary apart with GL_SEPARATE_SPECULAR_COLOR, then blended; off,
+    the unclamped blend. Under a light bright enough to take most vertices past 1."""
+    g = _hand_gbuffer()
+    bright = tuple(eqx_scale(light, 4.0) for light in LIGHTS)
+    m = g.mask
+    k = 3 if shading == "gouraud" else 1
+    corners = slice(3 - k, 3)
+    position = g.corner_position[m][:, corners].reshape(-1, 3)
+    normal = g.corner_normal[m][:, corners].reshape(-1, 3)
+    view = np.broadcast_to(AXIS, position.shape)
+    per_corner = lambda a: np.repeat(a[m], k)
+    samples = _samples(position, normal, view, per_corner(g.front_facing),
+                       per_corner(g.material), per_corner(g.back_material))
+    model = dl.LightingModel(shading=shading, separate_specular=separate)
+    primary, secondary = (np.asarray(x).reshape(-1, k, 3) for x in dl.shade_components(
+        samples, MATERIALS, bright, model))
+    weights = g.barycentric[m] if shading == "gouraud" else np.ones((m.sum(), 1))
+    mix = lambda c: np.einsum("pc,pcj->pj", weights, c)
+    if separate:
+        expected = mix(np.clip(primary, 0, 1)) + mix(np.clip(secondary, 0, 1))
+    else:
+        expected = mix(np.clip(primary + secondary, 0, 1))
+    image = np.asarray(dl.shade_gbuffer(g, CAMERA, MATERIALS, bright, model))
+    np.testing.assert_allclose(image[m], expected, rtol=1e-13, atol=1e-15)
+    assert np.mean(primary + secondary > 1) > 0.3  # the clamp is exercised
+    off = np.asarray(dl.shade_gbuffer(g, CAMERA, MATERIALS, bright, dl.LightingModel(
+        shading=shading, separate_specular=separate, clamp_vertex_color=False)))
+    np.testing.assert_allclose(off[m], mix(primary + secondary), rtol=1e-13, atol=1e-15)
+
+
+def eqx_scale(light, factor):
+    """`light` with its ambient, diffuse and specular colours times `factor`."""
+    return eqx.tree_at(lambda l: (l.ambient, l.diffuse, l.specular), light,
+                       replace_fn=lambda c: c * factor)
 
 
 def test_flat_differs_from_phong_when_normals_differ():
@@ -125,7 +182,7 @@ def test_gouraud_is_the_barycentric_blend_of_corner_colors(variant):
     normal; per-corner view vector toward the eye for a local viewer), blended with the
     pixel's barycentric weights."""
     g = _hand_gbuffer()
-    model = dl.LightingModel(shading="gouraud", **variant)
+    model = dl.LightingModel(shading="gouraud", clamp_vertex_color=False, **variant)
     image = np.asarray(dl.shade_gbuffer(g, CAMERA, MATERIALS, LIGHTS, model))
     m = g.mask
     k = m.sum()
@@ -240,11 +297,11 @@ def test_phong_shading_of_the_analytic_sphere(center, radius, local_viewer):
 
 def test_sphere_gouraud_and_flat_equal_phong():
     """The analytic sphere has no triangles (corners = hit point, face normal = normal), so
-    all three modes agree."""
+    all three modes agree (with vertex colours unclamped, as Phong shading's are)."""
     g = dl.sphere_gbuffer(SPHERE_CAMERA)
     images = [
-        np.asarray(dl.shade_gbuffer(g, SPHERE_CAMERA, MATERIALS, LIGHTS,
-                                    dl.LightingModel(shading=s, local_viewer=True)))
+        np.asarray(dl.shade_gbuffer(g, SPHERE_CAMERA, MATERIALS, LIGHTS, dl.LightingModel(
+            shading=s, local_viewer=True, clamp_vertex_color=False)))
         for s in ("phong", "gouraud", "flat")
     ]
     np.testing.assert_allclose(images[1], images[0], rtol=1e-13, atol=1e-15)
