@@ -174,3 +174,27 @@ def test_fit_from_gl_images(tmp_path, shading, clamp):
         for field in ("ambient", "diffuse", "specular", "shininess"):
             np.testing.assert_allclose(getattr(fitted, field), getattr(true, field),
                                        rtol=2e-3, atol=2e-3, err_msg=f"{name}.{field}")
+
+
+@pytest.mark.slow
+def test_fit_through_clamped_vertices_from_gl():
+    """A bright light saturates a few hundred pixels' vertices in GL's Gouraud image (clamped,
+    GL's default): the fit, with the same clamp, still recovers every material parameter and
+    says how many pixels were saturated."""
+    bright = {"type": "point", "position": [2, 2, 3], "diffuse": [1.6, 1.6, 1.6],
+              "specular": [1.2, 1.2, 1.2], "ambient": [0.1, 0.1, 0.1]}
+    data = {"camera": CAMERA, "objects": OBJECTS, "materials": MATERIALS,
+            "lights": [bright, LIGHTS["spot"]], "shading": "gouraud"}
+    gl, _ = gl_reference.render(dl.parse_scene(data))
+    neutral = {name: {"ambient": [0.1] * 3, "diffuse": [0.5] * 3, "specular": [0.5] * 3,
+                      "shininess": 10, "emission": MATERIALS[name].get("emission", [0] * 3)}
+               for name in ("clay", "glaze")}
+    result = fitting.fit(dl.parse_scene(dict(data, materials={**MATERIALS, **neutral})),
+                         [gl.astype(np.float32)])
+    assert result.converged and result.solver == "lm", result.reason
+    assert result.saturated_pixels > 100
+    for name in ("clay", "glaze"):
+        fitted, true = result.materials[name], dl.parse_materials(MATERIALS)[name]
+        for field in ("ambient", "diffuse", "specular", "shininess"):
+            np.testing.assert_allclose(getattr(fitted, field), getattr(true, field),
+                                       rtol=2e-3, atol=2e-3, err_msg=f"{name}.{field}")
