@@ -44,6 +44,8 @@ class FitResult:
     - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
       solver's unconstrained `y` at each of those steps.
     - `identifiability`: the full analysis (parameter names, singular values, ...).
+    - `notes`: what to know about the data, one line each: target values left out as
+      clipped, materials no pixel shows (left at their starting values).
     - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
       `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
       (those vertices pass no gradient); 0 otherwise.
@@ -68,6 +70,7 @@ class FitResult:
     iterates: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     saturated_pixels: int = 0
+    notes: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def message(self) -> str:
@@ -93,6 +96,7 @@ class FitResult:
             "dtype": self.dtype,
             "timings": self.timings,
             "saturated_pixels": self.saturated_pixels,
+            "notes": self.notes,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -229,7 +233,7 @@ def _quantization_rms(targets) -> float:
 def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
             iterations: int, solver_name: str, seconds: float, compile_seconds: float,
             dtype: str, noise_sigma: float | None, targets, history=None,
-            linearization: Linearization | None = None) -> FitResult:
+            linearization: Linearization | None = None, notes=()) -> FitResult:
     """The `FitResult` of a solution `theta` (physical values of `problem.free`'s slots):
     loss, identifiability, standard errors and the verdict.
 
@@ -304,4 +308,5 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
         iterates=list(history.iterates) if history is not None else [],
         identifiability=ident,
         saturated_pixels=saturated_pixels(theta, problem),
+        notes=list(notes),
     )

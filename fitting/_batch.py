@@ -146,8 +146,9 @@ def fit_many(
         start = time.perf_counter()
         loaded = [read_targets(s, t, max_memory) for s, t in zip(scenes, targets)]
         budget = dl.Budget(max_memory)
-        problems = [build_problem(s, t, free=free, budget=budget)
-                    for s, t in zip(scenes, loaded)]
+        notes: list[list[str]] = [[] for _ in scenes]
+        problems = [build_problem(s, t, free=free, budget=budget, notes=n)
+                    for s, t, n in zip(scenes, loaded, notes)]
         staging_total = time.perf_counter() - start
         groups: dict = {}
         for i, p in enumerate(problems):
@@ -203,7 +204,7 @@ def fit_many(
                     result=jax.tree.map(lambda x: np.asarray(x[row]), result),  # 0-d, as optx reads
                     iterations=int(steps[row]), solver_name=f"{label} (batched)",
                     seconds=seconds / count, compile_seconds=0.0, dtype=dtype,
-                    noise_sigma=None, targets=loaded[i],
+                    noise_sigma=None, targets=loaded[i], notes=notes[i],
                     linearization=Linearization(
                         jax.tree.map(lambda x: x[row][:count_materials], lin.materials),
                         np.asarray(lin.rss[row]), lin.factor[row][:len(own), :len(own)],

@@ -105,7 +105,8 @@ def _fit(args) -> int:
         history = _progress() if args.verbose else True
     result = fit(
         scene, targets, solver=solver, method=method, max_steps=args.max_steps,
-        dtype=args.dtype, noise_sigma=args.noise_sigma, history=history, **kwargs,
+        dtype=args.dtype, noise_sigma=args.noise_sigma, history=history,
+        clip_level=args.clip_level, **kwargs,
     )
     since_start = _process_seconds()
     if since_start is not None:
@@ -117,6 +118,8 @@ def _fit(args) -> int:
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
         f"(+{result.compile_seconds:.2f} s compile)"
     )
+    for note in result.notes:
+        print(f"note: {note}")
     if result.saturated_pixels:
         print(f"{result.saturated_pixels} pixels have a vertex colour clamped at 1 or 0 "
               "(clamp_vertex_color): those vertices pass no gradient")
@@ -236,6 +239,7 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="difflight", description="Differentiable GL Phong lighting: render and fit materials."
     )
+    parser.add_argument("--version", action="version", version=f"difflight {dl.__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("render", help="render a scene file's views to images")
@@ -261,6 +265,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--rtol", type=float, default=None)
     p.add_argument("--atol", type=float, default=None)
+    p.add_argument("--clip-level", type=float, default=None,
+                   help="leave out target values at or above it (clipped highlights); default: "
+                   "1 for 8/16-bit files, and for float files with many values at exactly 1; "
+                   "inf keeps every value")
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
     p.add_argument("--verbose", action="store_true",

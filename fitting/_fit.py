@@ -145,11 +145,13 @@ def fit(
     recorder = None
     if history:
         recorder = History(on_step=history if callable(history) else None)
+    notes: list[str] = []
     with jax.enable_x64(dtype == "float64"):
         gbuffers = clock.time("geometry", scene.gbuffers)
         problem = clock.time("staging", lambda: build_problem(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
             clip_level=clip_level, gbuffers=gbuffers, budget=dl.Budget(max_memory),
+            notes=notes,
         ))
         if method == "auto":  # variable projection is faster wherever it applies (BENCHMARKS)
             # In float32 its normal equations, formed in float32, lose ~1e-3 (the joint LM
@@ -190,6 +192,7 @@ def fit(
             scene, problem, solved.theta, result=solved.result, iterations=solved.steps,
             solver_name=label, seconds=solved.seconds, compile_seconds=solved.compile_seconds,
             dtype=dtype, noise_sigma=noise_sigma, targets=targets, history=recorder,
+            notes=notes,
         ))
     return dataclasses.replace(result, timings=clock.seconds)
 

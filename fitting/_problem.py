@@ -29,6 +29,8 @@ _COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
 SKIPS = ("specular_lights", "zero_specular", "fixed_lobe", "fixed_fields")
 # Below this, 1 - x is not representable in float32: LDR values this close to 1 are clipped.
 _CLIP_MARGIN = 1e-6
+# A float target with this many covered values at exactly its maximum is taken as clipped.
+_PLATEAU_MIN, _PLATEAU_SHARE = 16, 0.002
 # Measured: a fit of the default preset (three lights) holds ~2.2 kB per covered pixel
 # beyond its G-buffer (staged terms, targets, the solver's and the analysis's passes).
 _FIT_BYTES_PER_PIXEL = 1024
@@ -198,7 +200,8 @@ def residuals(y: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
 
 
 def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
-    """Linear target pixels and the per-channel mask of usable entries."""
+    """Linear target pixels, the per-channel mask of usable entries, the target's name and
+    the clip level applied (`None`: none given or implied by the file)."""
     where = f"views[{view_index}] target"
     if isinstance(target, dl.Image):
         pixels, alpha, name = target.pixels, target.alpha, target.path
@@ -207,7 +210,16 @@ def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
         if clip_level is None and "clip_level" in target.metadata:
             clip_level = float(target.metadata["clip_level"])
     else:
-        pixels, alpha, name = np.asarray(target, np.float64), None, where
+        array, alpha, name = np.asarray(target), None, where
+        if not np.issubdtype(array.dtype, np.floating):
+            # A photo loaded with PIL or imageio is 8-bit sRGB codes, not linear radiance:
+            # fitting them as such converges to colours 255 times too large.
+            raise dl.InputError(
+                f"{where}: a {array.dtype} array is not linear radiance: read the image "
+                "with difflight.read_image (it decodes 8- and 16-bit sRGB and marks clipped "
+                "pixels), or pass linear floats (difflight.srgb_decode(codes / 255) for 8-bit "
+                "sRGB)")
+        pixels = array.astype(np.float64)
     if pixels.ndim != 3 or pixels.shape[2] != 3:
         raise dl.InputError(f"{name}: target must be (H, W, 3), got shape {pixels.shape}")
     if pixels.shape[:2] != (camera.height, camera.width):
@@ -223,7 +235,17 @@ def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
         usable &= pixels < clip_level - _CLIP_MARGIN
     if alpha is not None:
         usable &= (alpha > 0)[:, :, None]
-    return np.asarray(pixels, np.float64), usable, name
+    return np.asarray(pixels, np.float64), usable, name, clip_level
+
+
+def _plateau(values: np.ndarray) -> tuple[float, int] | None:
+    """`(1.0, count)` when many covered target values sit at exactly 1, their maximum, as a
+    camera's clipped highlights do in a float file (smooth radiance almost never repeats its
+    maximum): at least `_PLATEAU_MIN` values and `_PLATEAU_SHARE` of them."""
+    count = int(np.count_nonzero(values == 1.0))
+    if values.max() == 1.0 and count >= max(_PLATEAU_MIN, _PLATEAU_SHARE * values.size):
+        return 1.0, count
+    return None
 
 
 def bucket(n: int, *, minimum: int = 256) -> int:
@@ -337,6 +359,7 @@ def build_problem(
     gbuffers: Sequence[dl.GBuffer] | None = None,
     skips: Collection[str] = SKIPS,
     budget: dl.Budget | None = None,
+    notes: list[str] | None = None,
 ) -> Problem:
     """Stage a scene's views against their targets (in the current default float dtype).
 
@@ -350,18 +373,26 @@ def build_problem(
       as well, per view and light.
     - `init`: keyword only; the starting materials (a stack like `scene.materials`).
     - `weights`: keyword only; per view `(H, W)` or `(H, W, 3)` non-negative residual weights.
-    - `clip_level`: keyword only; leave out target values at or above it (for clipped float
-      targets; LDR files use 1 automatically).
+    - `clip_level`: keyword only; leave out target values at or above it. Default: 1 for LDR
+      files, a float file's `clip_level` header, else 1 for a float target many of whose
+      covered values sit at exactly 1, its maximum (clipped highlights; not in flat shading
+      or under vertex clamping, which repeat such values themselves); `inf` keeps every
+      value.
     - `gbuffers`: keyword only; precomputed `scene.gbuffers()` to reuse.
     - `skips`: keyword only; the static skips to apply (all by default; see `Plan` and
       `SKIPS`). Fewer skips give the same residual with more work: for checks and the benchmark.
     - `budget`: keyword only; the `difflight.Budget` the staged problem's memory is counted
       against before it is built (default: one at the default limit; `fit_many` shares one
       over its batch).
+    - `notes`: keyword only; a list to which what the user should know about the data is
+      appended, one line each: target values left out as clipped (a float target with many
+      values at exactly its maximum), materials no pixel shows (`FitResult.notes`).
     """
     unknown = set(skips) - set(SKIPS)
     if unknown:
         raise ValueError(f"build_problem(skips=...): unknown {sorted(unknown)} (see SKIPS)")
+    if clip_level is not None and not clip_level > 0:
+        raise dl.InputError(f"clip_level: must be > 0, got {clip_level}")
     if len(targets) != len(scene.views):
         raise dl.InputError(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
@@ -402,11 +433,27 @@ def build_problem(
     fixed = scene.materials if init is None else init
     fixed = jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(1.0).dtype), fixed)
     views = []
+    notes = [] if notes is None else notes
+    unseen = [n for m, n in enumerate(scene.material_names) if m not in used]
+    if unseen:
+        notes.append(f"material(s) {', '.join(unseen)}: no pixel of any view shows them; "
+                     "left at their starting values, not fitted")
     for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
-        pixels, usable, name = _target_array(target, i, view.camera, clip_level)
+        pixels, usable, name, applied = _target_array(target, i, view.camera, clip_level)
         index = g.pixel_index
         target_flat = pixels.reshape(-1, 3)[index]
         usable_flat = usable.reshape(-1, 3)[index]
+        # Flat shading repeats a vertex's colour over its triangle, and clamped vertex
+        # colours reach exactly 1 themselves: no plateau is suspect there.
+        suspect = (applied is None and view.model.shading != "flat"
+                   and not view.model.clamps_vertices)
+        plateau = _plateau(target_flat) if suspect else None
+        if plateau is not None:
+            top, count = plateau
+            usable_flat = usable_flat & (target_flat < top)
+            notes.append(f"{name}: {count} covered values sit at exactly its maximum {top:g}, "
+                         "as clipped highlights do: left out (set clip_level, --clip-level, "
+                         "to choose; inf keeps every value)")
         if not np.any(target_flat[usable_flat] > 0):
             raise dl.InputError(f"{name}: target is black (or clipped) on every covered pixel")
         weight = np.ones_like(target_flat)

@@ -1,0 +1,89 @@
+"""Fitting a user's own photo: no silent wrong answers. Integer arrays are refused (they are
+sRGB codes, not radiance), a float target clipped at its maximum is recognised and its
+clipped values left out, a material no pixel shows is said to be left unfitted."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from helpers import dataset, problem
+
+import data_synth
+import difflight as dl
+import fitting
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int64, bool])
+def test_integer_arrays_are_refused(dtype):
+    scene, targets, _, _ = problem("default", (24, 24))
+    codes = np.clip(np.asarray(targets[0]) * 255, 0, 255).astype(dtype)
+    with pytest.raises(dl.InputError, match=f"views\\[0\\] target: a {np.dtype(dtype)} array "
+                       "is not linear radiance: read the image with difflight.read_image"):
+        fitting.fit(scene, [codes])
+
+
+def _clipped_target():
+    """The saturated preset's truth rendered in float64, clipped at 1 as a camera would,
+    and the neutral scene."""
+    folder = dataset("saturated", (48, 48))
+    truth_scene = dl.load_scene(folder / "scene.json")
+    with jax.enable_x64(True):
+        radiance = np.asarray(truth_scene.render()[0])
+    clipped = np.minimum(radiance, 1.0)
+    return data_synth.neutral_scene(folder / "scene.json"), clipped, folder, radiance
+
+
+def test_a_clipped_float_target_is_recognised():
+    scene, clipped, folder, radiance = _clipped_target()
+    covered = scene.gbuffers()[0].mask
+    assert np.count_nonzero(radiance[covered] >= 1.0) > 50  # really clipped
+    result = fitting.fit(scene, [clipped])
+    truth = data_synth.load_truth([folder / "view0.exr"])
+    worst = max(fitting.relative_errors(result, truth).values())
+    assert result.converged and worst < 1e-5, (result.reason, worst)
+    assert any("sit at exactly its maximum 1" in note for note in result.notes), result.notes
+    # Asked to keep every value, the fit reads the plateau as radiance: no note.
+    kept = fitting.fit(scene, [clipped], clip_level=np.inf)
+    assert not kept.notes
+    assert max(fitting.relative_errors(kept, truth).values()) > 1e-3
+
+
+def test_an_unclipped_render_has_no_plateau():
+    scene, targets, _, _ = problem("default", (24, 24))
+    assert not fitting.fit(scene, targets, max_steps=3).notes
+
+
+def test_a_material_no_pixel_shows_is_reported(tmp_path):
+    folder = dataset("default", (24, 24))
+    data = json.loads((folder / "scene.json").read_text())
+    data["materials"]["spare"] = dict(data_synth.NEUTRAL)
+    for view in data["views"]:
+        view["target"] = str(folder / view["target"])
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    result = fitting.fit(dl.load_scene(tmp_path / "scene.json"), max_steps=3)
+    assert any("spare: no pixel of any view shows them" in n for n in result.notes)
+    assert "spare" not in result.std_errors
+    assert result.to_dict()["notes"] == result.notes
+
+
+@pytest.mark.slow
+def test_the_cli_takes_clip_level_and_prints_notes(tmp_path):
+    scene, clipped, folder, _ = _clipped_target()
+    dl.write_image(tmp_path / "clipped.exr", clipped.astype(np.float32))
+    neutral = json.loads((folder / "scene.json").read_text())
+    neutral["materials"] = {k: dict(data_synth.NEUTRAL) for k in neutral["materials"]}
+    (tmp_path / "neutral.json").write_text(json.dumps(neutral))
+    run = lambda *extra: subprocess.run(
+        [sys.executable, "-m", "fitting._cli", "fit", "neutral.json", "--target", "clipped.exr",
+         "-o", "r.json", *extra], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    done = run()
+    assert done.returncode == 0, done.stderr[-1000:]
+    assert "note: clipped.exr:" in done.stdout and "exactly its maximum 1" in done.stdout
+    assert json.loads((tmp_path / "r.json").read_text())["notes"]
+    done = run("--clip-level", "inf")
+    assert "note:" not in done.stdout
+    done = run("--clip-level", "0")
+    assert done.returncode == 2 and "clip_level: must be > 0" in done.stderr
