@@ -19,7 +19,7 @@ import difflight as dl
 from ._cache import Program
 from ._identify import Identifiability, identify
 from ._params import MATERIAL_FIELDS, FreeSet
-from ._problem import Problem, residuals_natural, saturated_pixels
+from ._problem import Problem, Report, residuals_natural, saturated_pixels
 from ._shard import on_host
 
 
@@ -44,8 +44,9 @@ class FitResult:
     - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
       solver's unconstrained `y` at each of those steps.
     - `identifiability`: the full analysis (parameter names, singular values, ...).
-    - `notes`: what to know about the data, one line each: target values left out as
-      clipped, materials no pixel shows (left at their starting values).
+    - `notes`, `pixels`: what staging found in the data (`fitting._problem.Report`): notes
+      (target values left out as clipped, materials no pixel shows, mostly back faces), and
+      per view the pixels covered, used, clipped, masked and back-facing.
     - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
       `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
       (those vertices pass no gradient); 0 otherwise.
@@ -71,6 +72,7 @@ class FitResult:
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     saturated_pixels: int = 0
     notes: list[str] = dataclasses.field(default_factory=list)
+    pixels: list[dict] = dataclasses.field(default_factory=list)
 
     @property
     def message(self) -> str:
@@ -97,6 +99,7 @@ class FitResult:
             "timings": self.timings,
             "saturated_pixels": self.saturated_pixels,
             "notes": self.notes,
+            "pixels": self.pixels,
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -233,7 +236,8 @@ def _quantization_rms(targets) -> float:
 def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
             iterations: int, solver_name: str, seconds: float, compile_seconds: float,
             dtype: str, noise_sigma: float | None, targets, history=None,
-            linearization: Linearization | None = None, notes=()) -> FitResult:
+            linearization: Linearization | None = None,
+            report: Report | None = None) -> FitResult:
     """The `FitResult` of a solution `theta` (physical values of `problem.free`'s slots):
     loss, identifiability, standard errors and the verdict.
 
@@ -252,7 +256,9 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     rmse = float(np.sqrt(rss / max(usable, 1)))
     slots = problem.free.slots()
     names = problem.free.names(scene.material_names)
-    scale = np.array([t if block == "shininess" else 1.0
+    # Shininess in relative units (log s), below 1 in absolute ones: at 0 (GL's 0^0 = 1, a
+    # lobe-less specular) relative units would call any shininess undetermined.
+    scale = np.array([max(t, 1.0) if block == "shininess" else 1.0
                       for (block, _, _), t in zip(slots, theta)])
     if finite:
         ident = identify(
@@ -308,5 +314,6 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
         iterates=list(history.iterates) if history is not None else [],
         identifiability=ident,
         saturated_pixels=saturated_pixels(theta, problem),
-        notes=list(notes),
+        notes=list(report.notes) if report else [],
+        pixels=list(report.pixels) if report else [],
     )

@@ -27,7 +27,7 @@ from ._analysis import FitResult, Linearization, analyse, linearize
 from ._cache import Program, use_compilation_cache
 from ._fit import read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
-from ._problem import Plan, Problem, bucket, build_problem
+from ._problem import Plan, Problem, Report, bucket, build_problem
 from ._shard import device_mesh, on_host, pad_view, place
 from ._solve import Joint, compile_and_run, solve_problem
 from ._solvers import Solver, check_options
@@ -146,9 +146,9 @@ def fit_many(
         start = time.perf_counter()
         loaded = [read_targets(s, t, max_memory) for s, t in zip(scenes, targets)]
         budget = dl.Budget(max_memory)
-        notes: list[list[str]] = [[] for _ in scenes]
-        problems = [build_problem(s, t, free=free, budget=budget, notes=n)
-                    for s, t, n in zip(scenes, loaded, notes)]
+        reports = [Report() for _ in scenes]
+        problems = [build_problem(s, t, free=free, budget=budget, report=r)
+                    for s, t, r in zip(scenes, loaded, reports)]
         staging_total = time.perf_counter() - start
         groups: dict = {}
         for i, p in enumerate(problems):
@@ -204,7 +204,7 @@ def fit_many(
                     result=jax.tree.map(lambda x: np.asarray(x[row]), result),  # 0-d, as optx reads
                     iterations=int(steps[row]), solver_name=f"{label} (batched)",
                     seconds=seconds / count, compile_seconds=0.0, dtype=dtype,
-                    noise_sigma=None, targets=loaded[i], notes=notes[i],
+                    noise_sigma=None, targets=loaded[i], report=reports[i],
                     linearization=Linearization(
                         jax.tree.map(lambda x: x[row][:count_materials], lin.materials),
                         np.asarray(lin.rss[row]), lin.factor[row][:len(own), :len(own)],

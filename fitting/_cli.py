@@ -118,6 +118,10 @@ def _fit(args) -> int:
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
         f"(+{result.compile_seconds:.2f} s compile)"
     )
+    for counts in result.pixels:
+        print(f"views[{counts['view']}]: {counts['used']} of {counts['covered']} covered pixels "
+              f"used ({counts['clipped']} clipped, {counts['masked']} masked, "
+              f"{counts['back_facing']} back-facing; {counts['frame']} in the frame)")
     for note in result.notes:
         print(f"note: {note}")
     if result.saturated_pixels:

@@ -15,7 +15,7 @@ import difflight as dl
 from ._analysis import FitResult, analyse
 from ._cache import use_compilation_cache
 from ._params import DEFAULT_FREE
-from ._problem import Problem, build_problem
+from ._problem import Problem, Report, build_problem
 from ._shard import device_mesh, place, shard_problem
 from ._solve import Joint, Solved, solve
 from ._solvers import (
@@ -145,13 +145,13 @@ def fit(
     recorder = None
     if history:
         recorder = History(on_step=history if callable(history) else None)
-    notes: list[str] = []
+    report = Report()
     with jax.enable_x64(dtype == "float64"):
         gbuffers = clock.time("geometry", scene.gbuffers)
         problem = clock.time("staging", lambda: build_problem(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
             clip_level=clip_level, gbuffers=gbuffers, budget=dl.Budget(max_memory),
-            notes=notes,
+            report=report,
         ))
         if method == "auto":  # variable projection is faster wherever it applies (BENCHMARKS)
             # In float32 its normal equations, formed in float32, lose ~1e-3 (the joint LM
@@ -192,7 +192,7 @@ def fit(
             scene, problem, solved.theta, result=solved.result, iterations=solved.steps,
             solver_name=label, seconds=solved.seconds, compile_seconds=solved.compile_seconds,
             dtype=dtype, noise_sigma=noise_sigma, targets=targets, history=recorder,
-            notes=notes,
+            report=report,
         ))
     return dataclasses.replace(result, timings=clock.seconds)
 

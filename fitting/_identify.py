@@ -1,15 +1,16 @@
 """What the data determine: undetermined combinations and standard errors from the Jacobian.
 
 At the solution `theta`, with `J = d residual / d theta` (`R x P`), columns are scaled so
-colours are in their own units and shininess in relative units (`s * d/ds`, i.e. log s). From the
-SVD `J = U S V^T`, a direction `v_i` is undetermined when its standard error
-`sigma / S_i` exceeds `threshold` (0.5: a colour uncertain by half its range, or a shininess
-uncertain by half itself). `sigma` is the residual's noise level `sqrt(RSS / (R - P))`, floored
-at `1e-6` of the target's RMS so noise-free data still tell an exact null space (emission against
-ambient in one image) and a near one (a specular colour with no highlight in view) from a
-determined parameter. The undetermined directions are rotated to reduced row echelon form so
-each names a few parameters (`red.emission[r] + 0.42 red.ambient[r]`). Determined parameters get
-standard errors from `sigma^2 (J^T J)^-1` restricted to the determined subspace.
+colours are in their own units and shininess in relative units (`s * d/ds`, i.e. log s; below
+s = 1 in absolute ones). From the SVD `J = U S V^T`, a direction `v_i` is undetermined when
+its standard error `sigma / S_i` exceeds `threshold` (0.5: a colour uncertain by half its
+range, or a shininess uncertain by half itself, or by half a unit below 1). `sigma` is the
+residual's noise level `sqrt(RSS / (R - P))`, floored at `1e-6` of the target's RMS so
+noise-free data still tell an exact null space (emission against ambient in one image) and
+a near one (a specular colour with no highlight in view) from a determined parameter. The
+undetermined directions are rotated to reduced row echelon form so each names a few
+parameters (`red.emission[r] + 0.42 red.ambient[r]`). Determined parameters get standard
+errors from `sigma^2 (J^T J)^-1` restricted to the determined subspace.
 """
 
 import dataclasses

@@ -25,7 +25,7 @@ BLOCKS = ("ambient", "diffuse", "emission", "lights", "shininess", "specular")
 _START_FLOOR = 1e-3
 # Only trial steps reach it: exp of a huge log-shininess overflows to inf, and inf * log(1) is
 # NaN at a mirror-aligned pixel. e^25 = 7e10 is far past any real lobe.
-_LOG_SHININESS_LIMIT = 25.0
+LOG_SHININESS_LIMIT = 25.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +140,7 @@ class FreeSet:
 
 def shininess_of(log_shininess: Float[Array, " S"]) -> Float[Array, " S"]:
     """Shininess from its unconstrained log (the shininess block of `FreeSet.physical`)."""
-    return jnp.exp(jnp.clip(log_shininess, -_LOG_SHININESS_LIMIT, _LOG_SHININESS_LIMIT))
+    return jnp.exp(jnp.clip(log_shininess, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT))
 
 
 def resolve_free(

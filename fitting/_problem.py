@@ -200,8 +200,9 @@ def residuals(y: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
 
 
 def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
-    """Linear target pixels, the per-channel mask of usable entries, the target's name and
-    the clip level applied (`None`: none given or implied by the file)."""
+    """Linear target pixels, the per-channel mask of clipped entries, the per-pixel mask of
+    those its alpha shows, the target's name and the clip level applied (`None`: none given
+    or implied by the file)."""
     where = f"views[{view_index}] target"
     if isinstance(target, dl.Image):
         pixels, alpha, name = target.pixels, target.alpha, target.path
@@ -230,12 +231,25 @@ def _target_array(target, view_index: int, camera: dl.Camera, clip_level):
     bad = int(np.sum(~np.isfinite(pixels)))
     if bad:
         raise dl.InputError(f"{name}: {bad} pixel values are NaN or inf")
-    usable = np.ones(pixels.shape, bool)
-    if clip_level is not None:
-        usable &= pixels < clip_level - _CLIP_MARGIN
-    if alpha is not None:
-        usable &= (alpha > 0)[:, :, None]
-    return np.asarray(pixels, np.float64), usable, name, clip_level
+    clipped = (pixels >= clip_level - _CLIP_MARGIN if clip_level is not None
+               else np.zeros(pixels.shape, bool))
+    shown = np.ones(pixels.shape[:2], bool) if alpha is None else alpha > 0
+    return np.asarray(pixels, np.float64), clipped, shown, name, clip_level
+
+
+@dataclasses.dataclass
+class Report:
+    """What staging tells the user about the data (`FitResult.notes` and `.pixels`).
+
+    - `notes`: one line each: target values left out as clipped, materials no pixel shows,
+      a view of mostly back faces without `two_sided`.
+    - `pixels`: per view, pixel counts: `frame`, `covered` (by an object), `used` (a channel
+      in the fit), `clipped` (a channel at the clip level), `masked` (left out by the
+      target's alpha or zero weights), `back_facing`.
+    """
+
+    notes: list[str] = dataclasses.field(default_factory=list)
+    pixels: list[dict] = dataclasses.field(default_factory=list)
 
 
 def _plateau(values: np.ndarray) -> tuple[float, int] | None:
@@ -359,7 +373,7 @@ def build_problem(
     gbuffers: Sequence[dl.GBuffer] | None = None,
     skips: Collection[str] = SKIPS,
     budget: dl.Budget | None = None,
-    notes: list[str] | None = None,
+    report: "Report | None" = None,
 ) -> Problem:
     """Stage a scene's views against their targets (in the current default float dtype).
 
@@ -384,9 +398,9 @@ def build_problem(
     - `budget`: keyword only; the `difflight.Budget` the staged problem's memory is counted
       against before it is built (default: one at the default limit; `fit_many` shares one
       over its batch).
-    - `notes`: keyword only; a list to which what the user should know about the data is
-      appended, one line each: target values left out as clipped (a float target with many
-      values at exactly its maximum), materials no pixel shows (`FitResult.notes`).
+    - `report`: keyword only; a `Report` to which what the user should know about the data
+      is added: per view the pixels used and left out, and notes (target values left out as
+      clipped, materials no pixel shows, mostly back faces without `two_sided`).
     """
     unknown = set(skips) - set(SKIPS)
     if unknown:
@@ -433,16 +447,17 @@ def build_problem(
     fixed = scene.materials if init is None else init
     fixed = jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(1.0).dtype), fixed)
     views = []
-    notes = [] if notes is None else notes
+    report = Report() if report is None else report
     unseen = [n for m, n in enumerate(scene.material_names) if m not in used]
     if unseen:
-        notes.append(f"material(s) {', '.join(unseen)}: no pixel of any view shows them; "
-                     "left at their starting values, not fitted")
+        report.notes.append(f"material(s) {', '.join(unseen)}: no pixel of any view shows "
+                            "them; left at their starting values, not fitted")
     for i, (view, g, target) in enumerate(zip(scene.views, gbuffers, targets)):
-        pixels, usable, name, applied = _target_array(target, i, view.camera, clip_level)
+        pixels, clipped, shown, name, applied = _target_array(target, i, view.camera,
+                                                              clip_level)
         index = g.pixel_index
         target_flat = pixels.reshape(-1, 3)[index]
-        usable_flat = usable.reshape(-1, 3)[index]
+        clipped_flat = clipped.reshape(-1, 3)[index]
         # Flat shading repeats a vertex's colour over its triangle, and clamped vertex
         # colours reach exactly 1 themselves: no plateau is suspect there.
         suspect = (applied is None and view.model.shading != "flat"
@@ -450,12 +465,11 @@ def build_problem(
         plateau = _plateau(target_flat) if suspect else None
         if plateau is not None:
             top, count = plateau
-            usable_flat = usable_flat & (target_flat < top)
-            notes.append(f"{name}: {count} covered values sit at exactly its maximum {top:g}, "
-                         "as clipped highlights do: left out (set clip_level, --clip-level, "
-                         "to choose; inf keeps every value)")
-        if not np.any(target_flat[usable_flat] > 0):
-            raise dl.InputError(f"{name}: target is black (or clipped) on every covered pixel")
+            clipped_flat = clipped_flat | (target_flat >= top)
+            report.notes.append(
+                f"{name}: {count} covered values sit at exactly its maximum {top:g}, as "
+                "clipped highlights do: left out (set clip_level, --clip-level, to choose; "
+                "inf keeps every value)")
         weight = np.ones_like(target_flat)
         if weights is not None and weights[i] is not None:
             w = np.asarray(weights[i], np.float64)
@@ -463,6 +477,23 @@ def build_problem(
             if not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise dl.InputError(f"weights[{i}]: must be finite and >= 0")
             weight = w.reshape(-1, 3)[index]
+        masked_flat = ~shown.reshape(-1)[index][:, None] | (weight == 0)
+        usable_flat = ~clipped_flat & ~masked_flat
+        if not np.any(target_flat[usable_flat] > 0):
+            raise dl.InputError(f"{name}: target is black (or clipped) on every covered pixel")
+        back = ~g.front_facing[g.mask]
+        report.pixels.append({
+            "view": i, "frame": int(g.mask.size), "covered": int(index.size),
+            "used": int(np.count_nonzero(usable_flat.any(axis=1))),
+            "clipped": int(np.count_nonzero(clipped_flat.any(axis=1))),
+            "masked": int(np.count_nonzero(masked_flat.all(axis=1))),
+            "back_facing": int(np.count_nonzero(back)),
+        })
+        if not view.model.two_sided and back.mean() > 0.5:
+            report.notes.append(
+                f"views[{i}]: {back.mean():.0%} of the covered pixels show back faces, lit "
+                "as front ones without two_sided (a mesh wound clockwise? counter-clockwise "
+                "faces are front: flip its faces, or set two_sided: true)")
         sqrt_weight = np.sqrt(weight) * usable_flat
         frags = dl.fragments(g, view.camera, view.model)
         dtype = frags.samples.position.dtype

@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float, Int
 import difflight as dl
 
 from ._cache import Program
-from ._params import shininess_of
+from ._params import LOG_SHININESS_LIMIT, shininess_of
 from ._problem import Problem
 from ._solve import AbstractStrategy
 from ._solvers import use_block_normal
@@ -220,8 +220,10 @@ class VariableProjection(AbstractStrategy):
             "shininess", ()))))
 
 
-# The multi-start grid of shininess values, beside the given start: from broad to mirror-like.
-START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0)
+# The multi-start grid of shininess values, beside the given start: from none (GL's 0^0 = 1:
+# a specular colour without a lobe; as its log, the lower end of `shininess_of`) through
+# broad to mirror-like.
+START_GRID = (0.0, 1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0, 16384.0)
 
 
 @Program
@@ -230,7 +232,7 @@ def _best_start(problem: Problem) -> Float[Array, " P"]:
     static = _static(problem, count)
     free = problem.free
     start = free.split(problem.start())["shininess"]
-    grid = jnp.log(jnp.asarray(START_GRID, start.dtype))
+    grid = jnp.maximum(jnp.log(jnp.asarray(START_GRID, start.dtype)), -LOG_SHININESS_LIMIT)
     candidates = jnp.concatenate([start[None], jnp.broadcast_to(grid[:, None],
                                                                 (grid.size, start.size))])
     colors, _, losses = jax.vmap(lambda c: project(c, problem, static))(candidates)
@@ -240,11 +242,14 @@ def _best_start(problem: Problem) -> Float[Array, " P"]:
     # Materials without a free shininess see the same value in every row: take row 0.
     rows = jnp.zeros((count,), best.dtype).at[jnp.asarray(indices)].set(best)
     picked = {f: c[rows, jnp.arange(count)] for f, c in colors.items()}
-    return free.unconstrained(free.join({
+    y = free.split(free.unconstrained(free.join({
         field: shininess_of(chosen) if field == "shininess"
         else jnp.maximum(picked[field][jnp.asarray(ix)], 0.0)
         for field, ix in free.materials
-    }))
+    })))
+    # The chosen log-shininess as it is: `unconstrained` floors a start at 1e-3, where a
+    # shininess of 0 would crawl toward its boundary for hundreds of steps.
+    return free.join(y | {"shininess": chosen})
 
 
 def multistart_applies(problem: Problem) -> bool:

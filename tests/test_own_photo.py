@@ -9,11 +9,13 @@ import sys
 import jax
 import numpy as np
 import pytest
+import trimesh
 from helpers import dataset, problem
 
 import data_synth
 import difflight as dl
 import fitting
+from data_synth._meshes import obj_text
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int64, bool])
@@ -87,3 +89,53 @@ def test_the_cli_takes_clip_level_and_prints_notes(tmp_path):
     assert "note:" not in done.stdout
     done = run("--clip-level", "0")
     assert done.returncode == 2 and "clip_level: must be > 0" in done.stderr
+
+
+@pytest.mark.parametrize("method", ["varpro", "joint"])
+def test_shininess_zero_converges_like_any_other(tmp_path, method):
+    """GL's 0^0 = 1: a specular colour without a lobe. The multi-start tries it (as the
+    lower end of the log-shininess), so the fit converges at once instead of crawling toward
+    log 0 for hundreds of steps, and the shininess gets a standard error (absolute units
+    below 1)."""
+    data = data_synth.preset_scene("default", size=(32, 32))
+    data["materials"]["clay"]["shininess"] = 0.0
+    folder = data_synth.write_dataset(data, tmp_path / "s0")
+    result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), method=method)
+    errors = fitting.relative_errors(result, data_synth.load_truth([folder / "view0.exr"]))
+    assert result.converged and result.iterations < 30, (result.reason, result.iterations)
+    assert max(errors.values()) < 1e-5
+    assert result.materials["clay"].shininess < 1e-6
+    assert np.isfinite(result.std_errors["clay"]["shininess"]) and not result.undetermined
+
+
+def test_pixels_used_and_left_out_are_counted_per_view():
+    scene, targets, _, _ = problem("default", (24, 24))
+    mask = scene.gbuffers()[0].mask
+    weights = np.ones(mask.shape)
+    weights[:, :12] = 0.0  # the left half left out
+    result = fitting.fit(scene, targets, weights=[weights], max_steps=2)
+    (counts,) = result.pixels
+    assert counts["frame"] == 24 * 24 and counts["covered"] == int(mask.sum())
+    assert counts["masked"] == int(mask[:, :12].sum()) > 0
+    assert counts["used"] == counts["covered"] - counts["masked"]
+    assert counts["clipped"] == 0 and counts["back_facing"] == 0
+    assert result.to_dict()["pixels"] == result.pixels
+
+
+def test_a_mesh_wound_backwards_is_noticed(tmp_path):
+    """A mesh exported with clockwise faces shows its back faces everywhere: lit as front
+    ones without two_sided, so the fit is told, in the user's terms, what to change."""
+    ball = trimesh.creation.icosphere(subdivisions=2)
+    (tmp_path / "inside_out.obj").write_text(obj_text(ball.vertices, ball.faces[:, ::-1]))
+    data = {"camera": {"eye": [0, 0, 4], "look_at": [0, 0, 0], "width": 24, "height": 24},
+            "objects": [{"mesh": {"file": "inside_out.obj"}, "material": "clay"}],
+            "materials": {"clay": {"diffuse": [0.6, 0.4, 0.3]}},
+            "lights": [{"type": "directional", "direction": [0, 0, -1]}]}
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    scene = dl.load_scene(tmp_path / "scene.json")
+    with jax.enable_x64(True):
+        target = np.asarray(scene.render()[0]) + 0.05
+    result = fitting.fit(scene, [target], free=("diffuse",), max_steps=3)
+    assert result.pixels[0]["back_facing"] == result.pixels[0]["covered"]
+    assert any("100% of the covered pixels show back faces" in n and "two_sided" in n
+               for n in result.notes), result.notes
