@@ -29,7 +29,9 @@ class FitResult:
 
     - `materials`: fitted materials by name (free values fitted, the rest as given).
     - `std_errors`: per material and free field, standard errors (NaN: undetermined).
-    - `undetermined`: parameter combinations the targets do not determine.
+    - `undetermined`: parameter combinations the targets do not determine: each with its
+      `parameters`, `combination` (the direction's weights; `None` for a set undetermined
+      together, such as a specular lobe with no highlight in view) and `description`.
     - `converged`: False on any solver failure, a non-finite loss, or (with `noise_sigma`)
       a residual far above the noise level; `reason` says which.
     - `loss`: `0.5 * sum(r^2)`; `rmse`: RMS of the usable residuals.
@@ -233,6 +235,38 @@ def _quantization_rms(targets) -> float:
     return max((12.92 / (2**b - 1)) / math.sqrt(12) for b in bits) if bits else 0.0
 
 
+# A fitted specular colour below this in every channel shows no highlight.
+_NO_SPECULAR = 1e-5
+
+
+def _lobeless(slots, theta) -> dict[int, list[int]]:
+    """Materials whose fitted specular colour is ~0 in every channel, with the slots of their
+    specular channels and shininess. Such a material shows no highlight, so its shininess
+    moves nothing (its column is zero) and a positive specular with a lobe narrow enough to
+    miss every pixel renders the same: its specular and shininess are undetermined together,
+    for every channel. (The local analysis would call some channels determined, at whatever
+    shininess the solver stopped, and mix the zero columns into other combinations.)"""
+    by_material: dict[int, dict[str, list[int]]] = {}
+    for j, (block, owner, _) in enumerate(slots):
+        if block in ("specular", "shininess"):
+            by_material.setdefault(owner, {}).setdefault(block, []).append(j)
+    return {owner: blocks["specular"] + blocks["shininess"]
+            for owner, blocks in sorted(by_material.items())
+            if "shininess" in blocks and "specular" in blocks
+            and np.max(np.abs(theta[blocks["specular"]])) <= _NO_SPECULAR}
+
+
+def _without(blocks, dropped: set[int]):
+    """The Jacobian's column blocks without the `dropped` columns (a triangular factor's
+    columns drop as the Jacobian's do: `J[:, keep] = Q R[:, keep]`)."""
+    out = []
+    for columns, factor in blocks:
+        keep = ~np.isin(columns, list(dropped))
+        if keep.any():
+            out.append((columns[keep], factor[:, keep]))
+    return out
+
+
 def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
             iterations: int, solver_name: str, seconds: float, compile_seconds: float,
             dtype: str, noise_sigma: float | None, targets, history=None,
@@ -261,11 +295,19 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     scale = np.array([max(t, 1.0) if block == "shininess" else 1.0
                       for (block, _, _), t in zip(slots, theta)])
     if finite:
+        lobeless = _lobeless(slots, theta)
         ident = identify(
-            factor_blocks(linearization, problem.free), float(rss),
+            _without(factor_blocks(linearization, problem.free),
+                     {j for lobe in lobeless.values() for j in lobe}), float(rss),
             float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
             np.maximum(scale, 1e-12), usable=usable,
         )
+        ident = dataclasses.replace(ident, undetermined=ident.undetermined + tuple(
+            {"parameters": [names[j] for j in lobe], "combination": None,
+             "description": f"{scene.material_names[owner]}'s specular lobe: no highlight "
+                            "in view (specular 0, or any specular whose lobe misses every "
+                            "pixel)"}
+            for owner, lobe in lobeless.items()))
     else:  # A diverged solve: nothing is determined, and the verdict below says why.
         ident = Identifiability(tuple(names), np.full(len(names), np.nan), (), math.nan,
                                 np.full(len(names), np.nan))

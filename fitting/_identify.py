@@ -77,7 +77,8 @@ def identify(
 
     **Arguments:**
 
-    - `blocks`: `(columns, factor)` pairs that partition the `P` parameters: `factor` is the
+    - `blocks`: `(columns, factor)` pairs that partition the `P` parameters (a parameter in
+      none is left undetermined, its standard error NaN): `factor` is the
       Jacobian's block of those columns (float64, in physical units, its rows those the
       columns touch), or its triangular factor (the same singular values and right
       vectors). One block is the whole Jacobian; with the light colours fixed each material
@@ -92,7 +93,7 @@ def identify(
     p = len(names)
     dof = max(usable - p, 1)
     sigma = max(float(np.sqrt(rss / dof)), noise_floor * target_rms)
-    std_errors = np.empty(p)
+    std_errors = np.full(p, np.nan)  # NaN for any parameter in no block
     singular_values, null = [], []  # null: (pivot column, row over all P) per combination
     for columns, factor in blocks:
         k = len(columns)

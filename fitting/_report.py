@@ -55,7 +55,11 @@ def parameter_table(result: FitResult, truth: dict | None = None) -> str:
                 t = f"  {true[k]:.6f}" if true is not None else ""
                 lines.append(f"{name + '.' + label:28s} {v:9.6f} ± {_fmt(e)}{t}{flag}")
     for u in result.undetermined:
-        lines.append(f"undetermined: the images do not change along {u['description']}")
+        if u["combination"] is None:  # a set of parameters undetermined together
+            lines.append(f"undetermined together: {', '.join(u['parameters'])}: "
+                         f"{u['description']}")
+        else:
+            lines.append(f"undetermined: the images do not change along {u['description']}")
     return "\n".join(lines)
 
 

@@ -139,3 +139,23 @@ def test_a_mesh_wound_backwards_is_noticed(tmp_path):
     assert result.pixels[0]["back_facing"] == result.pixels[0]["covered"]
     assert any("100% of the covered pixels show back faces" in n and "two_sided" in n
                for n in result.notes), result.notes
+
+
+def test_a_lobe_without_highlight_gets_one_verdict(tmp_path):
+    """A fitted specular of 0 shows no highlight: its shininess moves nothing, and a
+    positive specular with a lobe narrow enough to miss every pixel renders the same. The
+    lobe's specular and shininess are undetermined together, for every channel, in one
+    plain combination (not some channels determined, nor zero columns mixed into others)."""
+    data = data_synth.preset_scene("default", size=(32, 32))
+    data["materials"]["clay"]["specular"] = [0.0, 0.0, 0.0]
+    folder = data_synth.write_dataset(data, tmp_path / "no-lobe")
+    result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"))
+    clay = result.std_errors["clay"]
+    assert np.all(np.isnan(clay["specular"])) and np.isnan(clay["shininess"])
+    assert np.all(np.isfinite(clay["diffuse"])) and np.all(np.isfinite(clay["ambient"]))
+    (lobe,) = [u for u in result.undetermined if "clay.shininess" in u["parameters"]]
+    assert sorted(lobe["parameters"]) == ["clay.shininess", "clay.specular[b]",
+                                          "clay.specular[g]", "clay.specular[r]"]
+    assert "no highlight in view" in lobe["description"]
+    assert all(set(u["parameters"]) == set(lobe["parameters"]) or
+               not set(u["parameters"]) & set(lobe["parameters"]) for u in result.undetermined)
