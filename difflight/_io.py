@@ -34,6 +34,8 @@ from ._limits import Budget
 
 
 SUPPORTED_EXTENSIONS = (".exr", ".hdr", ".tif", ".tiff", ".png")
+# Read too (a photo): 8-bit sRGB; not written (lossy).
+READ_EXTENSIONS = (*SUPPORTED_EXTENSIONS, ".jpg", ".jpeg")
 
 _PREFIX = "difflight:"
 _ENCODINGS = ("linear", "srgb")
@@ -98,7 +100,7 @@ def read_image(
 
     **Arguments:**
 
-    - `path`: an `.exr`, `.hdr`, `.tif`/`.tiff` or `.png` file.
+    - `path`: an `.exr`, `.hdr`, `.tif`/`.tiff`, `.png` or `.jpg`/`.jpeg` file.
     - `size`: the expected `(width, height)`, or `None` to accept any. Keyword only argument.
     - `encoding`: how the stored values are encoded: `"linear"`, `"srgb"`, or `None` to follow the
         file. `None` takes the file's own colour-space tag when it names linear Rec.709 or sRGB
@@ -127,7 +129,7 @@ def read_image(
         )
     if size is not None:
         size = _check_size(size)
-    _check_extension(path)
+    _check_extension(path, READ_EXTENSIONS)
     _check_readable_file(path)
 
     # Ask for the stored colour as is: by default OpenImageIO multiplies PNG/TIFF colour by an
@@ -379,13 +381,13 @@ def _output_format(ext: str, bits: int | None, half: bool) -> tuple[object, int]
     return oiio.TypeDesc(base), bits
 
 
-def _check_extension(path: str) -> str:
+def _check_extension(path: str, allowed=SUPPORTED_EXTENSIONS) -> str:
     ext = os.path.splitext(path)[1].lower()
-    if ext not in SUPPORTED_EXTENSIONS:
+    if ext not in allowed:
         shown = repr(ext) if ext else "none"
         raise InputError(
             f"{path}: unsupported image extension {shown}; expected one of "
-            + ", ".join(SUPPORTED_EXTENSIONS)
+            + ", ".join(allowed)
         )
     return ext
 

@@ -6,10 +6,13 @@ not converge exits with status 1 and its reason.
 
 import argparse
 import dataclasses
+import json
 import os
 import runpy
 import sys
 from pathlib import Path
+
+import numpy as np
 
 import difflight as dl
 
@@ -61,6 +64,47 @@ def _progress():
     return on_step
 
 
+def _free_option(values: list[str]):
+    """`--free`: `FIELDS` for every material, or one `NAME:FIELDS` per material (repeated);
+    FIELDS comma-separated."""
+    split = lambda text: [f.strip() for f in text.split(",") if f.strip()]
+    named = [v for v in values if ":" in v]
+    if not named:
+        return [f for v in values for f in split(v)]
+    if len(named) != len(values):
+        raise dl.InputError("--free: give FIELDS for every material, or NAME:FIELDS per "
+                            "material, not both")
+    return {name.strip(): split(fields) for name, _, fields in
+            (v.partition(":") for v in values)}
+
+
+def _init_option(value: str, scene: dl.Scene) -> dl.Material:
+    """`--init`: `neutral` (every material at data_synth's neutral guess), or a JSON file
+    with a `materials` block (a result or a scene file) for the materials it names."""
+    from data_synth import NEUTRAL
+
+    if value == "neutral":
+        table = {name: dict(NEUTRAL) for name in scene.material_names}
+    else:
+        try:
+            table = json.loads(Path(value).read_text())["materials"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise dl.InputError(f"--init {value}: not 'neutral' nor a JSON file with a "
+                                f"'materials' block ({type(e).__name__})") from None
+    given = dl.parse_materials(table, file=value)
+    current = dict(zip(scene.material_names, dl.unstack_materials(scene.materials)))
+    return dl.stack_materials([given.get(name, current[name]) for name in scene.material_names])
+
+
+def _mask_option(paths: list[str], scene: dl.Scene) -> list:
+    """`--mask`: one image per view; the pixels where it is 0 are left out."""
+    if len(paths) != len(scene.views):
+        raise dl.InputError(f"--mask: {len(paths)} mask(s) given but the scene has "
+                            f"{len(scene.views)} view(s)")
+    return [(dl.read_image(p, size=(v.camera.width, v.camera.height), encoding="linear")
+             .pixels.max(axis=-1) > 0).astype(np.float64) for p, v in zip(paths, scene.views)]
+
+
 def _fit(args) -> int:
     from data_synth import load_truth
 
@@ -86,8 +130,15 @@ def _fit(args) -> int:
                     f"{args.scene}: views[{i}] has no 'target' and no --target was given"
                 )
     targets = read_targets(scene, paths)  # read once: the --plot picture shows them too
-    free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else None
-    kwargs = {} if free is None else {"free": free}
+    kwargs = {}
+    if args.free:
+        kwargs["free"] = _free_option(args.free)
+    if args.free_lights:
+        kwargs["free_lights"] = [f.strip() for f in args.free_lights.split(",") if f.strip()]
+    if args.init:
+        kwargs["init"] = _init_option(args.init, scene)
+    if args.mask:
+        kwargs["weights"] = _mask_option(args.mask, scene)
     # No --solver: fit's default (variable projection where it applies, else LM); `--solver
     # varpro` is the command line's name for `fit(..., method="varpro")` with LM.
     method = {None: "auto", "varpro": "varpro"}.get(args.solver, "joint")
@@ -261,8 +312,19 @@ def _parser() -> argparse.ArgumentParser:
                    "(Levenberg-Marquardt on every parameter), varpro (variable projection: "
                    "colours in closed form, LM over shininess), gauss_newton, dogleg, bfgs, "
                    "lbfgs, ncg, adam")
-    p.add_argument("--free", help="comma-separated material fields to fit "
-                   "(default: ambient,diffuse,specular,shininess)")
+    p.add_argument("--free", action="append", metavar="[NAME:]FIELDS",
+                   help="comma-separated material fields to fit, for every material, or "
+                   "NAME:FIELDS per material (repeat the option; the others stay fixed; "
+                   "default: ambient,diffuse,specular,shininess)")
+    p.add_argument("--free-lights", metavar="FIELDS",
+                   help="comma-separated light colour fields to fit too (ambient, diffuse, "
+                   "specular; default: none)")
+    p.add_argument("--init", metavar="neutral|FILE",
+                   help="the starting materials: 'neutral' (data_synth's neutral guess) or a "
+                   "JSON file with a 'materials' block, e.g. a result (default: the scene's)")
+    p.add_argument("--mask", nargs="+", metavar="IMAGE",
+                   help="one image per view: its zero pixels are left out (a target's alpha "
+                   "channel already masks; default: none)")
     p.add_argument("--plot", help="write a target | fit | residual picture (PNG or any format)")
     p.add_argument("--convergence", help="write a plot of loss against step and time (PNG)")
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"))

@@ -278,8 +278,8 @@ def _target(kind: str, folder: Path) -> Path:
         path.chmod(0)
         return path
     if kind == "unsupported extension":
-        (folder / "target.jpg").write_bytes(b"\xff\xd8\xff")
-        return folder / "target.jpg"
+        (folder / "target.bmp").write_bytes(b"\xff\xd8\xff")
+        return folder / "target.bmp"
     if kind == "wrong size":
         dl.write_image(folder / "small.exr", np.full((8, 8, 3), 0.5, np.float32))
         return folder / "small.exr"
@@ -306,7 +306,7 @@ TARGET_CASES = {
     "not an image": ["garbage.exr", "not a readable image"],
     "a folder": ["dir.exr", "directory"],
     "unreadable": ["locked.exr", "cannot open"],
-    "unsupported extension": ["target.jpg", "unsupported image extension"],
+    "unsupported extension": ["target.bmp", "unsupported image extension"],
     "wrong size": ["small.exr", "8x8", f"{WIDTH}x{HEIGHT}"],
     "2 channels": ["channels.exr", "2 channels"],
     "5 channels": ["channels.exr", "5 channels"],

@@ -241,8 +241,8 @@ def test_truncated(tmp_path, name):
 
 
 def test_unknown_extension_on_read(tmp_path):
-    (tmp_path / "x.jpg").write_bytes(b"\xff\xd8")
-    assert "extension '.jpg'" in _raises_naming(tmp_path / "x.jpg")
+    (tmp_path / "x.bmp").write_bytes(b"\xff\xd8")
+    assert "extension '.bmp'" in _raises_naming(tmp_path / "x.bmp")
 
 
 def test_wrong_size(tmp_path):

@@ -159,3 +159,43 @@ def test_a_lobe_without_highlight_gets_one_verdict(tmp_path):
     assert "no highlight in view" in lobe["description"]
     assert all(set(u["parameters"]) == set(lobe["parameters"]) or
                not set(u["parameters"]) & set(lobe["parameters"]) for u in result.undetermined)
+
+
+def test_cli_options_match_the_api(tmp_path, capsys):
+    """--init neutral starts from the neutral guess (a synth folder's scene holds the truth),
+    --free NAME:FIELDS frees per material, --free-lights frees light colours, --mask leaves
+    pixels out, and a JPEG photo is a target (8-bit sRGB, its top code clipped)."""
+    from fitting._cli import main
+
+    folder = dataset("default", (24, 24))
+    scene = folder / "scene.json"
+    out = tmp_path / "r.json"
+    assert main(["fit", str(scene), "-o", str(out), "--init", "neutral", "--max-steps",
+                 "1", "--solver", "lm", "--free", "clay:diffuse",
+                 "--free", "glaze:diffuse,specular"]) == 1  # one step does not converge
+    report = json.loads(out.read_text())
+    assert set(report["std_errors"]["clay"]) == {"diffuse"}
+    assert set(report["std_errors"]["glaze"]) == {"diffuse", "specular"}
+    assert report["iterations"] == 1  # from the neutral guess, not the truth
+    assert report["materials"]["clay"]["diffuse"] != json.loads(scene.read_text())[
+        "materials"]["clay"]["diffuse"]
+    assert main(["fit", str(scene), "-o", str(out), "--free", "diffuse", "--free-lights",
+                 "diffuse", "--max-steps", "2"]) in (0, 1)
+    assert json.loads(out.read_text())["light_colors"]
+    mask = np.ones((24, 24, 3), np.float32)
+    mask[:12] = 0.0
+    dl.write_image(tmp_path / "mask.png", mask, bits=8)
+    assert main(["fit", str(scene), "-o", str(out), "--mask", str(tmp_path / "mask.png"),
+                 "--max-steps", "2"]) in (0, 1)
+    (counts,) = json.loads(out.read_text())["pixels"]
+    assert counts["masked"] == int(dl.load_scene(scene).gbuffers()[0].mask[:12].sum()) > 0
+    # A JPEG photo (written by OpenImageIO from the 8-bit preview) is read as a target.
+    import OpenImageIO as oiio
+    preview = oiio.ImageBuf(str(folder / "view0.png"))
+    assert preview.write(str(tmp_path / "photo.jpg"))
+    assert main(["fit", str(scene), "--target", str(tmp_path / "photo.jpg"), "-o", str(out),
+                 "--max-steps", "2"]) in (0, 1)
+    capsys.readouterr()
+    assert main(["fit", str(scene), "-o", str(out), "--free", "clay:diffuse",
+                 "--free", "specular"]) == 2
+    assert "--free: give FIELDS for every material, or NAME:FIELDS" in capsys.readouterr().err
