@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._custom_types import float_array
+from ._custom_types import float_array, values_repr
 from ._errors import InputError
 from ._safe import safe_norm, safe_normalize, safe_pow, safe_reciprocal
 
@@ -59,6 +59,9 @@ class AbstractLight(eqx.Module):
     ambient: eqx.AbstractVar[Float[Array, "3"]]
     diffuse: eqx.AbstractVar[Float[Array, "3"]]
     specular: eqx.AbstractVar[Float[Array, "3"]]
+
+    def __repr__(self) -> str:
+        return values_repr(self)
 
     @abc.abstractmethod
     def incidence(

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._custom_types import float_array
+from ._custom_types import float_array, values_repr
 from ._errors import InputError
 
 
@@ -37,6 +37,9 @@ class Material(eqx.Module):
     specular: Float[Array, "*M 3"] = eqx.field(converter=float_array, default=(0.0, 0.0, 0.0))
     emission: Float[Array, "*M 3"] = eqx.field(converter=float_array, default=(0.0, 0.0, 0.0))
     shininess: Float[Array, "*M"] = eqx.field(converter=float_array, default=0.0)
+
+    def __repr__(self) -> str:
+        return values_repr(self)
 
     def __check_init__(self):
         batch = jnp.shape(self.shininess)

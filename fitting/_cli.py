@@ -178,8 +178,8 @@ def _fit(args) -> int:
     if result.saturated_pixels:
         print(f"{result.saturated_pixels} pixels have a vertex colour clamped at 1 or 0 "
               "(clamp_vertex_color): those vertices pass no gradient")
-    if args.verbose:
-        print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
+    # The stages add up to the whole process (`total`), so a user sees where time went.
+    print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     result.save(out)
     print(f"wrote {out}")
     if args.plot:
@@ -338,8 +338,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
     p.add_argument("--verbose", action="store_true",
-                   help="print the loss of long fits as they run and the seconds of each stage "
-                   "(also in the result's 'timings'); the solve is then not cached")
+                   help="print the loss of long fits as they run (the solve is then not "
+                   "cached); the seconds of each stage are printed (and in the result's "
+                   "'timings') either way")
     _add_max_memory(p)
     p.set_defaults(run=_fit)
 

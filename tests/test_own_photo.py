@@ -199,3 +199,14 @@ def test_cli_options_match_the_api(tmp_path, capsys):
     assert main(["fit", str(scene), "-o", str(out), "--free", "clay:diffuse",
                  "--free", "specular"]) == 2
     assert "--free: give FIELDS for every material, or NAME:FIELDS" in capsys.readouterr().err
+
+
+def test_materials_and_lights_print_their_values():
+    assert repr(dl.Material(diffuse=(0.5, 0.25, 0.125), shininess=40.0)) == (
+        "Material(ambient=[0.2, 0.2, 0.2], diffuse=[0.5  , 0.25 , 0.125], specular=[0., 0., 0.], "
+        "emission=[0., 0., 0.], shininess=40)")
+    assert "position=[1., 2., 3.]" in repr(dl.PointLight(position=(1.0, 2.0, 3.0)))
+    assert "cutoff_deg=30" in repr(dl.SpotLight(position=(0.0, 0.0, 1.0),
+                                                direction=(0.0, 0.0, -1.0), cutoff_deg=30.0))
+    stack = dl.stack_materials([dl.Material(), dl.Material()])
+    assert "\n" not in repr(stack) and "shininess=[0., 0.]" in repr(stack)
