@@ -313,7 +313,11 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
                                 np.full(len(names), np.nan))
     message = optx.RESULTS[result]
     reason = ""
-    if message:
+    step_limits = (optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.max_steps_reached)
+    if message and message in [optx.RESULTS[r] for r in step_limits]:  # in the user's terms
+        reason = (f"the step limit ({iterations} steps) was reached before the fit settled: "
+                  "raise max_steps (--max-steps), or start closer (init, --init)")
+    elif message:
         reason = f"solver: {message}"
     elif not math.isfinite(loss) or not np.all(np.isfinite(theta)):
         reason = "the loss or the parameters are not finite"

@@ -194,7 +194,43 @@ def fit(
             dtype=dtype, noise_sigma=noise_sigma, targets=targets, history=recorder,
             report=report,
         ))
+    if not result.converged:
+        result = dataclasses.replace(result, notes=result.notes + _diagnose(
+            scene, result, gbuffers, targets))
     return dataclasses.replace(result, timings=clock.seconds)
+
+
+def _diagnose(scene: dl.Scene, result: FitResult, gbuffers, targets) -> list[str]:
+    """After a failed fit, what its residual and parameters say in the user's terms: a
+    residual concentrated on silhouette pixels (the camera or the mesh misregistered with the
+    target), colours stuck at the boundary 0."""
+    notes = []
+    with jax.enable_x64(True):
+        fitted = scene.render(dl.stack_materials(result.materials.values()))
+    for i, (image, g, target) in enumerate(zip(fitted, gbuffers, targets)):
+        pixels = target.pixels if isinstance(target, dl.Image) else np.asarray(target)
+        mask = g.mask
+        inner = mask.copy()
+        inner[1:] &= mask[:-1]
+        inner[:-1] &= mask[1:]
+        inner[:, 1:] &= mask[:, :-1]
+        inner[:, :-1] &= mask[:, 1:]
+        edge = mask & ~inner
+        if edge.sum() < 20 or inner.sum() < 20:
+            continue
+        rms = lambda where: float(np.sqrt(np.mean((image[where] - pixels[where]) ** 2)))
+        ratio = rms(edge) / max(rms(inner), 1e-12)
+        if ratio > 2.5 and rms(edge) > 1e-3:
+            notes.append(f"views[{i}]: the residual is {ratio:.3g}x larger on silhouette "
+                         "pixels than inside: the camera or the mesh is likely misregistered "
+                         "with the target (or its edges mix in the background: --mask them)")
+    at_zero = [f"{name}.{field}" for name, fields in result.std_errors.items()
+               for field in fields if field != "shininess"
+               and np.any(np.asarray(getattr(result.materials[name], field)) == 0.0)]
+    if at_zero:
+        notes.append(f"{', '.join(at_zero)}: at 0, the boundary of their range (a colour "
+                     "cannot go below it): a model the target does not fit can push it there")
+    return notes
 
 
 def _polish_negative_colours(solved: Solved, solver, problem: Problem,

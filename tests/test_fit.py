@@ -161,7 +161,7 @@ def test_step_limit_is_not_success():
     scene, exact, files, truth = problem("default")
     result = fitting.fit(scene, exact, max_steps=2)
     assert not result.converged
-    assert "maximum number of steps" in result.reason
+    assert "step limit" in result.reason
 
 
 def test_nan_target_is_an_input_error():

@@ -62,10 +62,10 @@ def test_step_limit_exits_1_with_reason(tmp_path, capfd):
     out = tmp_path / "out.json"
     rc, _, err = _fit_cli(capfd, _scene_json(tmp_path), _target(), out, "--max-steps", "2")
     assert rc == 1, err
-    assert "fit did not converge" in err and "maximum number of steps" in err, err
+    assert "fit did not converge" in err and "step limit" in err, err
     saved = _saved(out)
     assert saved["converged"] is False
-    assert "maximum number of steps" in saved["reason"]
+    assert "step limit" in saved["reason"]
     assert saved["iterations"] == 2
 
 
@@ -75,7 +75,7 @@ def test_step_limit_api():
     scene, exact, _, _ = problem("default", SIZE)
     result = fitting.fit(scene, exact, max_steps=2)
     assert not result.converged
-    assert "maximum number of steps" in result.reason and result.message
+    assert "step limit" in result.reason and result.message
     assert result.iterations == 2
 
 

@@ -210,3 +210,26 @@ def test_materials_and_lights_print_their_values():
                                                 direction=(0.0, 0.0, -1.0), cutoff_deg=30.0))
     stack = dl.stack_materials([dl.Material(), dl.Material()])
     assert "\n" not in repr(stack) and "shininess=[0., 0.]" in repr(stack)
+
+
+def test_a_failed_fit_says_what_is_wrong_in_the_users_terms(tmp_path):
+    """A target taken from a camera a little off the scene's: the residual sits on the
+    silhouettes, and the report says the camera or mesh is misregistered. A step limit is
+    said as such, with what to change."""
+    folder = dataset("default", (48, 48))
+    data = json.loads((folder / "scene.json").read_text())
+    shifted = json.loads(json.dumps(data))
+    for view in shifted["views"]:
+        view.pop("target", None)
+    shifted["camera"]["eye"][0] += 0.06
+    shifted["camera"]["look_at"][0] += 0.06
+    with jax.enable_x64(True):
+        target = np.asarray(dl.parse_scene(shifted, folder=folder).render()[0])
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    result = fitting.fit(scene, [target], noise_sigma=1e-3)
+    assert not result.converged
+    assert any("larger on silhouette pixels than inside: the camera or the mesh is likely "
+               "misregistered" in n for n in result.notes), result.notes
+    short = fitting.fit(scene, max_steps=1, method="joint")
+    assert short.reason.startswith("the step limit (1 steps) was reached before the fit "
+                                   "settled: raise max_steps (--max-steps)")
