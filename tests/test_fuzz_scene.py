@@ -120,7 +120,8 @@ def _too_slow(value) -> bool:
             cap = MAX_SUBDIVISIONS if key == "subdivisions" else MAX_COUNT
             for x in numbers:
                 if isinstance(x, int | float) and not isinstance(x, bool):
-                    if not math.isfinite(x) or abs(x) > cap:
+                    # (math.isfinite of an int past float's range raises OverflowError)
+                    if (isinstance(x, float) and not math.isfinite(x)) or abs(x) > cap:
                         if key not in ("radius", "height", "extents", "major_radius",
                                        "minor_radius", "transform"):
                             return True
