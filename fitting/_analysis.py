@@ -141,7 +141,7 @@ class SeparableLinearization(eqx.Module):
     """`Linearization` of a residual whose materials are independent (the light colours
     fixed): each residual moves with its own material's parameters only, so the Jacobian is
     block diagonal once its rows are grouped by material, and `K` products with it (one per
-    kind of parameter, `_kinds`: `diffuse[r]` of every material at once, ...) give all of
+    kind of parameter, `FreeSet.kinds`: `diffuse[r]` of every material at once, ...) give all of
     it. `jacobian[r, k]` is the derivative of residual `r` by the parameter of kind `k` of
     its own material, `row_material[r]` that material."""
 
@@ -176,19 +176,12 @@ def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Line
     return Linearization(materials, jnp.sum(r**2), factor, finite)
 
 
-def _kinds(free: FreeSet) -> tuple[list[tuple[str, int]], list[int]]:
-    """The kinds of parameter `(block, channel)` in order of first appearance, and each
-    slot's kind (a material has at most one slot of each kind)."""
-    kinds = list(dict.fromkeys((block, channel) for block, _, channel in free.slots()))
-    return kinds, [kinds.index((block, channel)) for block, _, channel in free.slots()]
-
-
 def linearize_separable(theta: Float[Array, " P"], problem: Problem) -> SeparableLinearization:
     """`SeparableLinearization` at physical values `theta` (in float64): one JVP per kind
     of parameter, whatever the number of materials (the dense Jacobian is `R x P`). Needs
     the light colours fixed."""
     materials, theta, problem = _float64_problem(theta, problem)
-    kinds, kind_of_slot = _kinds(problem.free)
+    kinds, kind_of_slot = problem.free.kinds()
     tangents = np.zeros((len(kinds), theta.size))
     tangents[kind_of_slot, np.arange(theta.size)] = 1.0
     fn = lambda t: residuals_natural(t, problem)
@@ -211,7 +204,7 @@ def factor_blocks(linearization: Linearization | SeparableLinearization,
         return [(np.arange(free.size), np.asarray(linearization.factor))]
     jac = on_host(linearization.jacobian)
     row_material = on_host(linearization.row_material)
-    _, kind_of_slot = _kinds(free)
+    _, kind_of_slot = free.kinds()
     columns: dict[int, list[int]] = {}
     for slot, (_, owner, _) in enumerate(free.slots()):
         columns.setdefault(owner, []).append(slot)

@@ -57,6 +57,15 @@ class FreeSet:
             for channel in ((-1,) if block == "shininess" else (0, 1, 2))
         ]
 
+    def kinds(self) -> tuple[list[tuple[str, int]], list[int]]:
+        """The kinds of parameter `(block, channel)` in order of first appearance
+        (`diffuse[r]` of every material is one kind), and each slot's kind: a material holds
+        at most one slot of each kind, which makes the per-material Jacobian blocks one
+        product per kind (`BlockNormal`, the separable linearization)."""
+        slots = self.slots()
+        kinds = list(dict.fromkeys((block, channel) for block, _, channel in slots))
+        return kinds, [kinds.index((block, channel)) for block, _, channel in slots]
+
     @property
     def size(self) -> int:
         return len(self.slots())

@@ -73,10 +73,9 @@ class Joint(AbstractStrategy):
         and float32 has none to spare)."""
         if problem.free.lights or problem.fixed.shininess.dtype != jnp.float64:
             return solver
-        slots = problem.free.slots()
-        kinds = list(dict.fromkeys((block, channel) for block, _, channel in slots))
-        return use_block_normal(solver, [owner for _, owner, _ in slots],
-                                [kinds.index((block, channel)) for block, _, channel in slots])
+        _, kind_of_slot = problem.free.kinds()
+        return use_block_normal(solver, [owner for _, owner, _ in problem.free.slots()],
+                                kind_of_slot)
 
 
 def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Problem,
