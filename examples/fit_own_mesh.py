@@ -33,7 +33,7 @@ import trimesh
 
 import difflight as dl
 import fitting
-from fitting import comparison_image, parameter_table
+from fitting import comparison_plot, parameter_table
 
 
 TRUE_PAINT = {"ambient": [0.08, 0.05, 0.03], "diffuse": [0.55, 0.3, 0.12],
@@ -124,7 +124,7 @@ def main(*, size=64, out=None, mesh=None, target=None, scene=None) -> dict:
     result.save(out / "result.json")
     fitted = loaded.render(dl.stack_materials(result.materials.values()))
     shown = targets[0] if targets else dl.read_image(loaded.views[0].target)
-    dl.write_image(out / "fit.png", comparison_image(shown.pixels, fitted[0]))
+    comparison_plot(shown.pixels, fitted[0], out / "fit.png", pixel_use=result.pixel_use[0])
     print(f"wrote {out / 'result.json'} and {out / 'fit.png'} (target | fit | residual)")
     return {"result": result, "errors": errors, "scene": scene_path, "target": target,
             "out": out}

@@ -14,7 +14,7 @@ from ._problem import (
     residuals as residuals,
 )
 from ._report import (
-    comparison_image as comparison_image,
+    comparison_plot as comparison_plot,
     convergence_plot as convergence_plot,
     parameter_table as parameter_table,
     relative_errors as relative_errors,

@@ -40,15 +40,18 @@ class FitResult:
       `compile_seconds`; `dtype`.
     - `timings`: seconds per stage of the call, in order: `staging` (reading the targets and
       staging the problem), `geometry` (rasterizing; part of staging's wall time in `fit_many`),
-      `multistart`, `compile` (the solver's), `solve`, `analysis`; the command line adds
+      `multistart`, `compile` (the solver's), `solve`, `history` (with `history`: the
+      parameters at each step), `analysis`; the command line adds
       `import` (process start to its first line) and `total` (the whole process).
     - `light_colors`: fitted light colours, when any were free: `{"views[v].lights[l].field": rgb}`.
     - `history`: `(step, seconds, loss)` per solver step, when asked for; `iterates` holds the
-      solver's unconstrained `y` at each of those steps.
+      free parameters' values at each of those steps (`identifiability.names` labels them;
+      with variable projection, the colours projected at that step's shininess).
     - `identifiability`: the full analysis (parameter names, singular values, ...).
     - `notes`, `pixels`: what staging found in the data (`fitting._problem.Report`): notes
       (target values left out as clipped, materials no pixel shows, mostly back faces), and
-      per view the pixels covered, used, clipped, masked and back-facing.
+      per view the pixels covered, used, clipped, masked and back-facing; `pixel_use` per
+      view an `(H, W)` map: 0 no object, 1 in the fit, 2 left out (not in `to_dict`).
     - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
       `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
       (those vertices pass no gradient); 0 otherwise.
@@ -75,6 +78,7 @@ class FitResult:
     saturated_pixels: int = 0
     notes: list[str] = dataclasses.field(default_factory=list)
     pixels: list[dict] = dataclasses.field(default_factory=list)
+    pixel_use: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
 
     @property
     def message(self) -> str:
@@ -128,12 +132,13 @@ class Linearization(eqx.Module):
     """What the analysis needs of the residual at a solution: the fitted `materials` (a
     stack, in the fit's dtype), and in float64 the residual's sum of squares, the triangular
     factor `R` of the Jacobian `J = Q R` (same singular values and right vectors as `J`,
-    `P x P` instead of `R x P`) and whether both were finite. On the device as computed, or
-    in numpy (`fit_many` hands out rows of a batch's)."""
+    `P x P` instead of `R x P`), the gradient `J^T r` and whether they were finite. On the
+    device as computed, or in numpy (`fit_many` hands out rows of a batch's)."""
 
     materials: dl.Material
     rss: Float[Array | np.ndarray, ""]
     factor: Float[Array | np.ndarray, "P P"]
+    gradient: Float[Array | np.ndarray, " P"]
     finite: Bool[Array | np.ndarray, ""]
 
 
@@ -143,11 +148,12 @@ class SeparableLinearization(eqx.Module):
     block diagonal once its rows are grouped by material, and `K` products with it (one per
     kind of parameter, `FreeSet.kinds`: `diffuse[r]` of every material at once, ...) give all of
     it. `jacobian[r, k]` is the derivative of residual `r` by the parameter of kind `k` of
-    its own material, `row_material[r]` that material."""
+    its own material, `row_material[r]` that material; `gradient` is `J^T r` per free slot."""
 
     materials: dl.Material
     rss: Float[Array, ""]
     jacobian: Float[Array, "R K"]
+    gradient: Float[Array, " P"]
     row_material: Int[Array, " R"]
     finite: Bool[Array, ""]
 
@@ -172,8 +178,10 @@ def linearize(theta: Float[Array, " P"], problem: Problem, columns=None) -> Line
     if columns is not None:
         jac = jac[:, columns]
     finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
-    factor = jnp.linalg.qr(jnp.where(finite, jac, 0.0), mode="r")
-    return Linearization(materials, jnp.sum(r**2), factor, finite)
+    jac = jnp.where(finite, jac, 0.0)
+    factor = jnp.linalg.qr(jac, mode="r")
+    return Linearization(materials, jnp.sum(r**2), factor, jac.T @ jnp.where(finite, r, 0.0),
+                         finite)
 
 
 def linearize_separable(theta: Float[Array, " P"], problem: Problem) -> SeparableLinearization:
@@ -189,7 +197,13 @@ def linearize_separable(theta: Float[Array, " P"], problem: Problem) -> Separabl
     jac = jax.vmap(lambda t: jax.jvp(fn, (theta,), (t,))[1], out_axes=1)(jnp.asarray(tangents))
     finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
     row_material = jnp.concatenate([jnp.repeat(v.pixel_material, 3) for v in problem.views])
-    return SeparableLinearization(materials, jnp.sum(r**2), jac, row_material, finite)
+    # J^T r by material and kind, then per slot (each slot is one material's one kind).
+    by_material = jax.ops.segment_sum(jac * r[:, None], row_material,
+                                      num_segments=problem.fixed.shininess.shape[0])
+    owners = np.array([owner for _, owner, _ in problem.free.slots()], np.int32)
+    gradient = by_material[owners, np.asarray(kind_of_slot, np.int32)]
+    return SeparableLinearization(materials, jnp.sum(r**2), jac, gradient, row_material,
+                                  finite)
 
 
 _linearize_jit = Program(linearize)
@@ -217,6 +231,40 @@ def factor_blocks(linearization: Linearization | SeparableLinearization,
         block = jac[np.ix_(rows, [kind_of_slot[j] for j in own])]
         blocks.append((np.asarray(own), np.linalg.qr(block, mode="r")))
     return blocks
+
+
+# A Gauss-Newton step that moves no parameter by more than this (relative) has settled.
+_SETTLED = 1e-6
+
+
+def _step_limit_reason(iterations: int, names, theta, blocks, gradient) -> str:
+    """Why a fit that hit its step limit failed, in the user's terms: whether its parameters
+    were still moving, measured by the Gauss-Newton step from where it stopped (per block,
+    `-(R^T R)^+ J^T r` over the singular values above 1e-8 of the largest: undetermined
+    directions do not move), relative to each value (colours below 0.01 and shininess below 1
+    in absolute terms)."""
+    step = np.zeros_like(theta)
+    for columns, factor in blocks:
+        _, s, vt = np.linalg.svd(factor, full_matrices=False)
+        keep = s > 1e-8 * s.max() if s.size and s.max() > 0 else np.zeros(s.shape, bool)
+        v = vt[keep].T
+        step[columns] = -v @ ((v.T @ gradient[columns]) / s[keep] ** 2)
+    floor = np.array([1.0 if n.endswith(".shininess") else 0.01 for n in names])
+    moves = np.abs(step) / np.maximum(np.abs(theta), floor)
+    advice = "raise max_steps (--max-steps), or start closer (init, --init)"
+    if not blocks or not np.all(np.isfinite(moves)):
+        return f"the step limit ({iterations} steps) was reached before the fit settled: {advice}"
+    moving = np.flatnonzero(moves > _SETTLED)
+    if moving.size == 0:
+        return (f"the step limit ({iterations} steps) was reached, but a Gauss-Newton step from "
+                f"where it stopped moves no parameter by more than {_SETTLED:g} relative: the "
+                "values have likely settled short of the tolerance (loosen rtol, --rtol, or "
+                "raise max_steps, --max-steps)")
+    order = moving[np.argsort(-moves[moving])]
+    shown = ", ".join(f"{names[j]} by {step[j]:+.3g} (now {theta[j]:.6g})" for j in order[:3])
+    more = f", and {order.size - 3} more" if order.size > 3 else ""
+    return (f"the step limit ({iterations} steps) was reached while the parameters were still "
+            f"moving: a Gauss-Newton step from where it stopped changes {shown}{more}: {advice}")
 
 
 def _quantization_rms(targets) -> float:
@@ -287,11 +335,13 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     # lobe-less specular) relative units would call any shininess undetermined.
     scale = np.array([max(t, 1.0) if block == "shininess" else 1.0
                       for (block, _, _), t in zip(slots, theta)])
+    blocks = []
     if finite:
         lobeless = _lobeless(slots, theta)
+        blocks = _without(factor_blocks(linearization, problem.free),
+                          {j for lobe in lobeless.values() for j in lobe})
         ident = identify(
-            _without(factor_blocks(linearization, problem.free),
-                     {j for lobe in lobeless.values() for j in lobe}), float(rss),
+            blocks, float(rss),
             float(np.sqrt(np.mean(targets_flat[usable_mask] ** 2))), names,
             np.maximum(scale, 1e-12), usable=usable,
         )
@@ -308,8 +358,8 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     reason = ""
     step_limits = (optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.max_steps_reached)
     if message and message in [optx.RESULTS[r] for r in step_limits]:  # in the user's terms
-        reason = (f"the step limit ({iterations} steps) was reached before the fit settled: "
-                  "raise max_steps (--max-steps), or start closer (init, --init)")
+        reason = _step_limit_reason(iterations, names, theta, blocks,
+                                    on_host(linearization.gradient))
     elif message:
         reason = f"solver: {message}"
     elif not math.isfinite(loss) or not np.all(np.isfinite(theta)):
@@ -355,4 +405,5 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
         saturated_pixels=saturated_pixels(theta, problem),
         notes=list(report.notes) if report else [],
         pixels=list(report.pixels) if report else [],
+        pixel_use=list(report.pixel_use) if report else [],
     )

@@ -208,7 +208,7 @@ def fit_many(
                     linearization=Linearization(
                         jax.tree.map(lambda x: x[row][:count_materials], lin.materials),
                         np.asarray(lin.rss[row]), lin.factor[row][:len(own), :len(own)],
-                        np.asarray(lin.finite[row])),
+                        lin.gradient[row][:len(own)], np.asarray(lin.finite[row])),
                 )
             analysis_total += time.perf_counter() - start
     return results, BatchTiming(compile_total, run_total, len(groups), staging_total,

@@ -18,7 +18,13 @@ import difflight as dl
 
 from ._cache import use_compilation_cache
 from ._fit import fit, read_targets
-from ._report import comparison_image, convergence_plot, parameter_table, relative_errors
+from ._report import (
+    PLOT_EXTENSIONS,
+    comparison_plot,
+    convergence_plot,
+    parameter_table,
+    relative_errors,
+)
 from ._solvers import make_solver
 
 
@@ -28,11 +34,11 @@ def _output_paths(out: Path, count: int) -> list[Path]:
     return [out.with_name(f"{out.stem}_{i}{out.suffix}") for i in range(count)]
 
 
-def _check_output(path: Path) -> None:
-    if path.suffix.lower() not in dl.SUPPORTED_EXTENSIONS:
+def _check_output(path: Path, extensions=dl.SUPPORTED_EXTENSIONS) -> None:
+    if path.suffix.lower() not in extensions:
         raise dl.InputError(
             f"{path}: unsupported output format '{path.suffix}' "
-            f"(use one of {', '.join(dl.SUPPORTED_EXTENSIONS)})"
+            f"(use one of {', '.join(extensions)})"
         )
     if not path.parent.is_dir():
         raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
@@ -113,7 +119,7 @@ def _fit(args) -> int:
         raise dl.InputError(f"{out}: output folder {out.parent} does not exist")
     for extra in (args.plot, args.convergence):
         if extra is not None:
-            _check_output(Path(extra))
+            _check_output(Path(extra), PLOT_EXTENSIONS)
     scene = dl.load_scene(args.scene)
     if args.target:
         if len(args.target) != len(scene.views):
@@ -139,10 +145,12 @@ def _fit(args) -> int:
         kwargs["init"] = _init_option(args.init, scene)
     if args.mask:
         kwargs["weights"] = _mask_option(args.mask, scene)
-    # No --solver: fit's default (variable projection where it applies, else LM); `--solver
-    # varpro` is the command line's name for `fit(..., method="varpro")` with LM.
-    method = {None: "auto", "varpro": "varpro"}.get(args.solver, "joint")
-    name = args.solver if args.solver not in (None, "varpro") else "lm"
+    # `--solver varpro` (older spelling) is `--method varpro` with its default solver, lm.
+    if args.solver == "varpro" and args.method == "joint":
+        raise dl.InputError("--solver varpro is --method varpro: it cannot go with --method "
+                            "joint")
+    method = "varpro" if args.solver == "varpro" else args.method
+    name = "lm" if args.solver in (None, "varpro") else args.solver
     solver = name
     if args.rtol is not None or args.atol is not None:
         solver = make_solver(name, dtype=args.dtype, rtol=args.rtol, atol=args.atol,
@@ -163,7 +171,8 @@ def _fit(args) -> int:
     if since_start is not None:
         result = dataclasses.replace(result, timings={
             "import": args.import_seconds, **result.timings, "total": since_start})
-    print(parameter_table(result, load_truth(paths)))
+    truth = load_truth(paths)
+    print(parameter_table(result, truth))
     print(
         f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
@@ -184,13 +193,14 @@ def _fit(args) -> int:
     print(f"wrote {out}")
     if args.plot:
         fitted = scene.render(dl.stack_materials(result.materials.values()))
-        for path, target, image in zip(
-            _output_paths(Path(args.plot), len(fitted)), targets, fitted
-        ):
-            dl.write_image(path, comparison_image(target.pixels, image))
+        for i, (path, target, image, use) in enumerate(zip(
+            _output_paths(Path(args.plot), len(fitted)), targets, fitted, result.pixel_use
+        )):
+            comparison_plot(target.pixels, image, path, pixel_use=use,
+                            title=f"views[{i}]: {paths[i].name}")
             print(f"wrote {path}")
     if args.convergence:
-        convergence_plot(result, Path(args.convergence))
+        convergence_plot(result, Path(args.convergence), truth=truth)
         print(f"wrote {args.convergence}")
     if not result.converged:
         print(f"difflight: fit did not converge: {result.reason}", file=sys.stderr)
@@ -268,15 +278,16 @@ def _demo(args) -> int:
     )
     result.save(out / "result.json")
     fitted = scene.render(dl.stack_materials(result.materials.values()))
-    dl.write_image(out / "fit.png", comparison_image(targets[0].pixels, fitted[0]))
     dl.write_image(out / "fit.exr", fitted[0])
-    written = [out / "result.json", out / "fit.png", out / "fit.exr"]
+    written = [out / "result.json", out / "fit.exr"]
     try:
-        convergence_plot(result, out / "convergence.png")
-        written.append(out / "convergence.png")
+        comparison_plot(targets[0].pixels, fitted[0], out / "fit.png",
+                        pixel_use=result.pixel_use[0], title="views[0] of the default preset")
+        convergence_plot(result, out / "convergence.png", truth=truth)
+        written += [out / "fit.png", out / "convergence.png"]
     except dl.InputError as e:  # matplotlib is optional
-        print(f"skipped the convergence plot: {e}")
-    print(f"wrote {', '.join(map(str, written))} (fit.png: target | fit | residual)")
+        print(f"skipped the pictures: {e}")
+    print(f"wrote {', '.join(map(str, written))} (fit.png: target | fit | signed residual)")
     if not result.converged:
         print(f"difflight: fit did not converge: {result.reason}")
         return 1
@@ -307,11 +318,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene JSON file (its materials are the starting guess)")
     p.add_argument("--target", nargs="+", help="target images, paired with the views in order")
     p.add_argument("-o", "--output", required=True, help="result JSON file")
-    p.add_argument("--solver", default=None,
-                   help="default: varpro where it applies (light colours fixed), else lm; lm "
-                   "(Levenberg-Marquardt on every parameter), varpro (variable projection: "
-                   "colours in closed form, LM over shininess), gauss_newton, dogleg, bfgs, "
-                   "lbfgs, ncg, adam")
+    p.add_argument("--solver", default=None, metavar="NAME",
+                   help="the optimistix solver: lm (Levenberg-Marquardt, default), "
+                   "gauss_newton, dogleg, bfgs, lbfgs, ncg, adam (varpro: --method varpro)")
+    p.add_argument("--method", default="auto", choices=("auto", "joint", "varpro"),
+                   help="joint: the solver moves every free parameter; varpro: variable "
+                   "projection, colours in closed form and the solver over shininess; auto "
+                   "(default): varpro where it applies (lm, light colours fixed, float64, "
+                   "no vertex clamping), else joint")
     p.add_argument("--free", action="append", metavar="[NAME:]FIELDS",
                    help="comma-separated material fields to fit, for every material, or "
                    "NAME:FIELDS per material (repeat the option; the others stay fixed; "
@@ -325,12 +339,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mask", nargs="+", metavar="IMAGE",
                    help="one image per view: its zero pixels are left out (a target's alpha "
                    "channel already masks; default: none)")
-    p.add_argument("--plot", help="write a target | fit | residual picture (PNG or any format)")
-    p.add_argument("--convergence", help="write a plot of loss against step and time (PNG)")
-    p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--rtol", type=float, default=None)
-    p.add_argument("--atol", type=float, default=None)
+    p.add_argument("--plot", metavar="PICTURE",
+                   help="write target | fit | signed residual per view, left-out pixels "
+                   "marked (.png .pdf .svg .jpg; NAME_i per view when several; needs the "
+                   "plot extra)")
+    p.add_argument("--convergence", metavar="PICTURE",
+                   help="write the loss by step and by time, and with a truth.json beside "
+                   "the targets the parameter error by step (.png .pdf .svg .jpg)")
+    p.add_argument("--dtype", default="float64", choices=("float64", "float32"),
+                   help="precision of the fit (default: float64; the analysis is float64)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="the solver's step limit (default: 256 for lm, gauss_newton, dogleg "
+                   "and varpro; 2000 bfgs, lbfgs; 20000 ncg; 3000 adam)")
+    p.add_argument("--rtol", type=float, default=None,
+                   help="the solver's relative tolerance (default: 1e-10 in float64, 1e-6 "
+                   "in float32)")
+    p.add_argument("--atol", type=float, default=None,
+                   help="the solver's absolute tolerance, > 0 (default: as --rtol)")
     p.add_argument("--clip-level", type=float, default=None,
                    help="leave out target values at or above it (clipped highlights); default: "
                    "1 for 8/16-bit files, and for float files with many values at exactly 1; "

@@ -4,6 +4,7 @@ import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +27,7 @@ from ._solvers import (
     Stopwatch,
     check_options,
     make_solver,
+    solver_name,
 )
 from ._varpro import VariableProjection, multistart as best_start, use_multistart
 
@@ -48,7 +50,7 @@ def resolve_solver(solver: str | Solver, *, dtype: str,
     if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise dl.InputError(f"solver: must be a name ({', '.join(DEFAULT_MAX_STEPS)}) or an "
                             f"optimistix least-squares solver or minimiser, got {solver!r}")
-    return solver, type(solver).__name__, max_steps or INSTANCE_MAX_STEPS
+    return solver, solver_name(solver), max_steps or INSTANCE_MAX_STEPS
 
 
 def read_targets(scene: dl.Scene, targets: Sequence | None, max_memory=None) -> list:
@@ -188,6 +190,8 @@ def fit(
             label = ("varpro" if label == "lm" else f"varpro({label})") + (
                 f"+{label}" if polished else "")
         clock.add(compile=solved.compile_seconds, solve=solved.seconds)
+        if recorder is not None and recorder.iterates:
+            clock.time("history", lambda: _physical_iterates(recorder, strategy, problem))
         result = clock.time("analysis", lambda: analyse(
             scene, problem, solved.theta, result=solved.result, iterations=solved.steps,
             solver_name=label, seconds=solved.seconds, compile_seconds=solved.compile_seconds,
@@ -198,6 +202,14 @@ def fit(
         result = dataclasses.replace(result, notes=result.notes + _diagnose(
             scene, result, gbuffers, targets))
     return dataclasses.replace(result, timings=clock.seconds)
+
+
+def _physical_iterates(history: History, strategy, problem: Problem) -> None:
+    """`history.iterates` from the solver's `y` to the free parameters' values (one program
+    over all steps: variable projection's colours are projected at each step's shininess)."""
+    args = strategy.prepare(problem)
+    theta_of = eqx.filter_jit(lambda ys, args: jax.lax.map(lambda y: strategy.theta(y, args), ys))
+    history.iterates = list(np.asarray(theta_of(jnp.stack(history.iterates), args)))
 
 
 def _diagnose(scene: dl.Scene, result: FitResult, gbuffers, targets) -> list[str]:

@@ -246,10 +246,13 @@ class Report:
     - `pixels`: per view, pixel counts: `frame`, `covered` (by an object), `used` (a channel
       in the fit), `clipped` (a channel at the clip level), `masked` (left out by the
       target's alpha or zero weights), `back_facing`.
+    - `pixel_use`: per view, an `(H, W)` map: 0 no object, 1 in the fit (a channel of it), 2
+      covered but left out (clipped or masked in every channel).
     """
 
     notes: list[str] = dataclasses.field(default_factory=list)
     pixels: list[dict] = dataclasses.field(default_factory=list)
+    pixel_use: list[np.ndarray] = dataclasses.field(default_factory=list)
 
 
 def _plateau(values: np.ndarray) -> tuple[float, int] | None:
@@ -482,6 +485,9 @@ def build_problem(
         if not np.any(target_flat[usable_flat] > 0):
             raise dl.InputError(f"{name}: target is black (or clipped) on every covered pixel")
         back = ~g.front_facing[g.mask]
+        use = np.zeros(g.mask.shape, np.uint8)
+        use.reshape(-1)[index] = np.where(usable_flat.any(axis=1), 1, 2)
+        report.pixel_use.append(use)
         report.pixels.append({
             "view": i, "frame": int(g.mask.size), "covered": int(index.size),
             "used": int(np.count_nonzero(usable_flat.any(axis=1))),

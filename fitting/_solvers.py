@@ -79,6 +79,16 @@ def make_solver(name: str, *, dtype: str = "float64", rtol: float | None = None,
     return optx.OptaxMinimiser(optax.adam(schedule), rtol=rtol, atol=atol)
 
 
+def solver_name(solver: Solver) -> str:
+    """The one name every message gives a solver: its `SOLVERS` name for an instance of the
+    class `make_solver` builds for that name (Adam's `OptaxMinimiser` excepted: it may wrap
+    any optax optimiser), else its class's name."""
+    names = {optx.LevenbergMarquardt: "lm", optx.GaussNewton: "gauss_newton",
+             optx.Dogleg: "dogleg", optx.BFGS: "bfgs", optx.LBFGS: "lbfgs",
+             optx.NonlinearCG: "ncg"}
+    return names.get(type(solver), type(solver).__name__)
+
+
 def check_options(**options) -> None:
     """One-line errors for the options `fit` and `fit_many` share (`dtype`, `max_steps`, and
     any number >= 0 such as `rtol`, `atol`, `noise_sigma`); `None` means the default."""
@@ -141,7 +151,7 @@ def with_history(solver: Solver, history: History) -> Solver:
     error for a solver that has none (optimistix's `NonlinearCG`, or one of the user's)."""
     if not hasattr(solver, "verbose"):
         raise dl.InputError(
-            f"history: {type(solver).__name__} reports no steps (it has no `verbose` field)")
+            f"history: {solver_name(solver)} reports no steps (it has no `verbose` field)")
     return eqx.tree_at(lambda s: s.verbose, solver, history)
 
 

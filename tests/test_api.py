@@ -179,8 +179,8 @@ SMOKE = {
     "fitting.bucket": lambda w: fitting.bucket(300) == 512,
     "fitting.build_problem": lambda w: fitting.build_problem(w["scene"], w["targets"],
                                                              free=["diffuse"]),
-    "fitting.comparison_image": lambda w: fitting.comparison_image(np.zeros((2, 2, 3)),
-                                                                   np.ones((2, 2, 3))),
+    "fitting.comparison_plot": lambda w: fitting.comparison_plot(
+        np.zeros((2, 2, 3)), np.ones((2, 2, 3)), _tmp(w, "f.png")) or _tmp(w, "f.png").is_file(),
     "fitting.convergence_plot": lambda w: fitting.convergence_plot(
         fitting.fit(w["scene"], w["targets"], max_steps=3, history=True),
         _tmp(w, "c.png")) or _tmp(w, "c.png").is_file(),

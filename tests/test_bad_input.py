@@ -382,7 +382,9 @@ OPTION_CASES = {
     "unknown solver": (["--solver", "newton"], ["solver", "'newton'"]),
     "zero atol": (["--atol", "0"], ["atol"]),
     "negative rtol": (["--rtol", "-1"], ["rtol"]),
-    "bad plot extension": (["--plot", "{folder}/plot.jpg"], ["plot.jpg", "unsupported"]),
+    "bad plot extension": (["--plot", "{folder}/plot.exr"], ["plot.exr", "unsupported"]),
+    "varpro solver with joint method": (["--solver", "varpro", "--method", "joint"],
+                                        ["--solver varpro", "--method joint"]),
 }
 
 

@@ -94,7 +94,8 @@ def test_every_solver_recovers_default(solver):
 def test_solver_instance_accepted():
     scene, exact, files, truth = problem("default")
     result = fitting.fit(scene, exact, solver=optx.Dogleg(rtol=1e-10, atol=1e-10))
-    assert result.converged and result.solver == "Dogleg"
+    # One name per solver in every message: an instance of a known class has its name.
+    assert result.converged and result.solver == "dogleg"
     assert _max_error(result, truth) <= 1e-8
 
 

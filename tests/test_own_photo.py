@@ -16,6 +16,7 @@ import data_synth
 import difflight as dl
 import fitting
 from data_synth._meshes import obj_text
+from fitting._cli import main
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int64, bool])
@@ -231,5 +232,67 @@ def test_a_failed_fit_says_what_is_wrong_in_the_users_terms(tmp_path):
     assert any("larger on silhouette pixels than inside: the camera or the mesh is likely "
                "misregistered" in n for n in result.notes), result.notes
     short = fitting.fit(scene, max_steps=1, method="joint")
-    assert short.reason.startswith("the step limit (1 steps) was reached before the fit "
-                                   "settled: raise max_steps (--max-steps)")
+    assert short.reason.startswith("the step limit (1 steps) was reached while the "
+                                   "parameters were still moving: a Gauss-Newton step from "
+                                   "where it stopped changes "), short.reason
+    assert short.reason.endswith("raise max_steps (--max-steps), or start closer (init, "
+                                 "--init)")
+
+
+def test_step_limit_measures_how_far_the_parameters_would_still_move():
+    """On a linear residual `r = theta - truth` (R = I, gradient = r) the Gauss-Newton step is
+    exactly the way to the truth: the reason names the parameter that would move and by how
+    much; a point at the truth has settled; an undetermined direction does not move."""
+    from fitting._analysis import _step_limit_reason
+
+    names = ["a.shininess", "a.diffuse[r]", "a.diffuse[g]"]
+    theta = np.array([10.0, 0.5, 0.25])
+    truth = np.array([12.0, 0.5, 0.25])
+    blocks = [(np.arange(3), np.eye(3))]
+    moving = _step_limit_reason(7, names, theta, blocks, theta - truth)
+    assert "still moving" in moving and "changes a.shininess by +2 (now 10):" in moving, moving
+    assert "diffuse" not in moving
+    settled = _step_limit_reason(7, names, truth, blocks, np.zeros(3))
+    assert "moves no parameter by more than 1e-06 relative" in settled, settled
+    # diffuse[g]'s column is zero (undetermined): a gradient along it moves nothing.
+    rank_deficient = [(np.arange(3), np.diag([1.0, 1.0, 0.0]))]
+    assert "moves no parameter" in _step_limit_reason(
+        7, names, truth, rank_deficient, np.array([0.0, 0.0, 5.0]))
+
+
+def _magenta(image: np.ndarray) -> int:
+    return int(np.count_nonzero((image[..., 0] > 0.9) & (image[..., 1] < 0.1)
+                                & (image[..., 2] > 0.9)))
+
+
+def test_fit_picture_marks_the_pixels_left_out(tmp_path):
+    """`--plot`: the left-out (clipped) pixels of the target are magenta in the picture, and
+    a picture of a fit that leaves none out has none; `--convergence` with a truth beside
+    the target plots the parameter error by step, from parameter values per step that end
+    at the fitted ones."""
+    folder = dataset("default", (48, 48))
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    result = fitting.fit(scene, history=True)
+    assert result.converged
+    final = np.concatenate([np.atleast_1d(np.asarray(getattr(result.materials[n.split(".")[0]],
+                                                             n.split(".")[1].split("[")[0])))
+                            [["rgb".index(n[-2])] if n.endswith("]") else [0]]
+                            for n in result.identifiability.names])
+    np.testing.assert_allclose(result.iterates[-1], final, rtol=1e-9, atol=1e-12)
+    clean = tmp_path / "clean.png"
+    target = dl.read_image(folder / "view0.exr")
+    fitting.comparison_plot(target.pixels, target.pixels, clean,
+                            pixel_use=result.pixel_use[0])
+    assert _magenta(dl.read_image(clean, encoding="linear").pixels) == 0
+    assert set(np.unique(result.pixel_use[0])) == {0, 1}
+    clipped = np.minimum(target.pixels, 0.3)  # a plateau: every value at 0.3 is left out
+    out = tmp_path / "clipped.json"
+    dl.write_image(tmp_path / "t.exr", clipped)
+    rc = main(["fit", str(folder / "scene.json"), "--target", str(tmp_path / "t.exr"),
+               "-o", str(out), "--clip-level", "0.3", "--plot", str(tmp_path / "fit.png"),
+               "--convergence", str(tmp_path / "c.png")])
+    assert rc in (0, 1)
+    saved = json.loads(out.read_text())
+    assert saved["pixels"][0]["clipped"] > 50
+    assert _magenta(dl.read_image(tmp_path / "fit.png", encoding="linear").pixels) > 50
+    assert (tmp_path / "c.png").stat().st_size > 10_000
