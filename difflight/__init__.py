@@ -55,9 +55,11 @@ from ._phong import (
 from ._raster import (
     RasterObject as RasterObject,
     load_mesh as load_mesh,
+    mesh_uv as mesh_uv,
     primitive_mesh as primitive_mesh,
     rasterize as rasterize,
     transform_mesh as transform_mesh,
+    welded_vertex_normals as welded_vertex_normals,
 )
 from ._safe import safe_normalize as safe_normalize
 from ._scene import (
@@ -77,6 +79,15 @@ from ._shade import (
     shade_gbuffer as shade_gbuffer,
     to_image as to_image,
     vertex_colors as vertex_colors,
+)
+from ._texture import (
+    FILTERS as FILTERS,
+    TEXTURE_FIELDS as TEXTURE_FIELDS,
+    WRAP_MODES as WRAP_MODES,
+    MaterialTextures as MaterialTextures,
+    Texture as Texture,
+    sample_texture as sample_texture,
+    texture_taps as texture_taps,
 )
 
 

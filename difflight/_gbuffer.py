@@ -23,6 +23,9 @@ class GBuffer(eqx.Module):
     - `front_facing`: the face normal points toward the viewer.
     - `mask`: the pixel is covered.
     - `view`: unit vector from the hit point toward the viewer (local viewer).
+    - `uv`: texture coordinates at the hit (the corners' UVs blended by `barycentric`, which
+      are the hit point's own, so the interpolation is perspective-correct as GL's), or `None`
+      when no object has UVs; zeros on objects without them.
     """
 
     position: Float[np.ndarray, "H W 3"]
@@ -38,6 +41,7 @@ class GBuffer(eqx.Module):
     front_facing: Bool[np.ndarray, "H W"]
     mask: Bool[np.ndarray, "H W"]
     view: Float[np.ndarray, "H W 3"]
+    uv: Float[np.ndarray, "H W 2"] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:

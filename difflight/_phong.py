@@ -191,7 +191,8 @@ def combine(
     return primary, secondary
 
 
-def _as_stack(materials: Material) -> Material:
+def as_stack(materials: Material) -> Material:
+    """A single material as a stack of one; a stack as it is."""
     return materials if materials.shininess.ndim == 1 else Material(
         materials.ambient[None],
         materials.diffuse[None],
@@ -211,7 +212,7 @@ def shade_components(
     lights = tuple(lights)
     terms = stage(samples, lights, model)
     colors = light_colors(lights, terms.factor.dtype)
-    return combine(terms, _as_stack(materials), colors, model.global_ambient)
+    return combine(terms, as_stack(materials), colors, model.global_ambient)
 
 
 def shade_samples(

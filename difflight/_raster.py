@@ -41,6 +41,9 @@ class RasterObject:
     - `flat`: shade with the face normal instead of interpolated vertex normals.
     - `vertex_normals`: `(V, 3)` vertex normals overriding trimesh's angle-weighted ones; they
         are normalised before use. Ignored when `flat`.
+    - `uv`: `(V, 2)` texture coordinates per vertex, or `None`. A mesh with UVs has its
+        vertices split where UVs differ (a seam): its default normals are computed on the
+        surface welded at equal positions (`welded_vertex_normals`), smooth across seams.
     """
 
     mesh: trimesh.Trimesh
@@ -48,11 +51,31 @@ class RasterObject:
     back_material: int | None = None
     flat: bool = False
     vertex_normals: np.ndarray | None = None
+    uv: np.ndarray | None = None
 
 
 def _one_line(error: BaseException) -> str:
     text = " ".join(str(error).split())
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def mesh_uv(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """The mesh's per-vertex texture coordinates `(V, 2)` as trimesh read them (OBJ `vt`,
+    GLB `TEXCOORD_0`, PLY `s t` / `u v`), or `None`."""
+    uv = getattr(mesh.visual, "uv", None)
+    if uv is None or len(uv) != len(mesh.vertices):
+        return None
+    uv = np.asarray(uv, np.float64)
+    return uv if uv.ndim == 2 and uv.shape[1] == 2 and np.isfinite(uv).all() else None
+
+
+def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Angle-weighted vertex normals of the surface with vertices at equal positions merged
+    (as trimesh computes them), given back per original vertex: a UV seam, where a loader
+    splits vertices, stays smooth."""
+    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    welded = trimesh.Trimesh(vertices=unique, faces=inverse.reshape(-1)[faces], process=False)
+    return np.asarray(welded.vertex_normals, np.float64)[inverse.reshape(-1)]
 
 
 def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
@@ -233,7 +256,8 @@ def transform_mesh(
 
     **Returns:**
 
-    A new `trimesh.Trimesh` (`process=False`) with the same faces, in the same order.
+    A new `trimesh.Trimesh` (`process=False`) with the same faces, in the same order, and
+    the same texture coordinates (`mesh_uv`).
     """
     if np.ndim(scale) == 0:
         scale = [scale] * 3
@@ -246,7 +270,9 @@ def transform_mesh(
     faces = np.asarray(mesh.faces)
     if np.prod(scale) < 0.0:
         faces = faces[:, [0, 2, 1]]
-    return trimesh.Trimesh(vertices=vertices, faces=faces.copy(), process=False)
+    uv = mesh_uv(mesh)
+    visual = None if uv is None else trimesh.visual.TextureVisuals(uv=uv)
+    return trimesh.Trimesh(vertices=vertices, faces=faces.copy(), process=False, visual=visual)
 
 
 def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -297,6 +323,8 @@ def rasterize(objects: Sequence[RasterObject], camera: Camera) -> GBuffer:
         face normal at every corner for flat objects, and for a corner whose normal is zero).
     - `front_facing`: `face_normal . view > 0`, where `view = -ray_direction` points from the
         hit toward the viewer (for a perspective camera this is `normalize(eye - position)`).
+    - `uv`: `sum_k barycentric_k * uv_k` of the corners' texture coordinates, when an object
+        has them (`RasterObject.uv`; zeros on the others), else `None`.
 
     **Arguments:**
 
@@ -317,6 +345,8 @@ def rasterize(objects: Sequence[RasterObject], camera: Camera) -> GBuffer:
     scene = _concatenate(tuple(objects))
     height, width = camera.height, camera.width
     out = _empty_gbuffer(height, width)
+    if scene.uv is not None:
+        out["uv"] = np.zeros((height * width, 2))
     origins, directions = camera.rays()
     if len(scene.faces):
         # Embree traces in float32 but trimesh re-intersects each hit with the face's plane in
@@ -335,6 +365,7 @@ class _Scene(NamedTuple):
     vertices: np.ndarray  # (V, 3)
     faces: np.ndarray  # (F, 3), into `vertices`
     normals: np.ndarray  # (V, 3) unit vertex normals; zero rows for flat objects, zero normals
+    uv: np.ndarray | None  # (V, 2) texture coordinates (zeros for objects without), or None
     no_normal: np.ndarray  # (V,) the vertex's `normals` row is zero: use the face normal
     face_offsets: np.ndarray  # (objects + 1,): object k owns faces [offsets[k], offsets[k+1])
     material: np.ndarray  # (objects,)
@@ -345,7 +376,7 @@ class _Scene(NamedTuple):
 def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
     if not objects:
         raise ValueError("`rasterize(objects=...)` must hold at least one object, got none.")
-    vertices, faces, normals = [], [], []
+    vertices, faces, normals, uvs = [], [], [], []
     face_offsets, vertex_offset = [0], 0
     for k, obj in enumerate(objects):
         if not isinstance(obj, RasterObject):
@@ -359,6 +390,8 @@ def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
         if obj.flat:
             # Flat objects never read vertex normals; skip computing them.
             n = np.zeros_like(v)
+        elif obj.vertex_normals is None and obj.uv is not None:
+            n = welded_vertex_normals(v, f)
         elif obj.vertex_normals is None:
             n = np.asarray(obj.mesh.vertex_normals, dtype=np.float64)
         else:
@@ -368,6 +401,10 @@ def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
                     f"`RasterObject(vertex_normals=...)` of object {k} must be finite with "
                     f"shape {v.shape}, got shape {n.shape}."
                 )
+        if obj.uv is not None and np.shape(obj.uv) != (len(v), 2):
+            raise ValueError(f"`RasterObject(uv=...)` of object {k} must have shape "
+                             f"{(len(v), 2)}, got {np.shape(obj.uv)}.")
+        uvs.append(np.zeros((len(v), 2)) if obj.uv is None else np.asarray(obj.uv, np.float64))
         vertices.append(v)
         faces.append(f + vertex_offset)
         normals.append(n)
@@ -388,6 +425,7 @@ def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
         vertices=vertices,
         faces=faces,
         normals=normals,
+        uv=np.concatenate(uvs) if any(o.uv is not None for o in objects) else None,
         no_normal=~normals.any(axis=1),
         face_offsets=np.asarray(face_offsets),
         material=np.array([o.material for o in objects], np.int64),
@@ -438,3 +476,5 @@ def _fill_hits(out, scene: _Scene, face, ray, location, direction):
     out["front_facing"][ray] = np.einsum("nd,nd->n", face_normal, view) > 0.0
     out["mask"][ray] = True
     out["view"][ray] = view
+    if scene.uv is not None:
+        out["uv"][ray] = np.einsum("nc,ncd->nd", barycentric, scene.uv[corners])

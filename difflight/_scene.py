@@ -24,6 +24,7 @@ from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._limits import RENDER_BYTES_PER_PIXEL, Budget, json_depth_error
 from ._material import Material, stack_materials
 from ._model import SHADING_MODES, SPECULAR_MODELS, LightingModel
+from ._texture import FILTERS, WRAP_MODES, MaterialTextures, Texture
 
 
 # Rendering and float32 fits compute in float32: a larger number would become inf there.
@@ -40,6 +41,7 @@ _OBJECT_FIELDS = {
     "name", "mesh", "translate", "rotate_deg", "scale", "material", "back_material", "normals",
 }
 _MATERIAL_FIELDS = {"ambient", "diffuse", "specular", "emission", "shininess"}
+_TEXTURE_FIELDS = {"texture", "wrap", "filter"}
 _LIGHT_FIELDS = {
     "directional": {"type", "direction", "ambient", "diffuse", "specular"},
     "point": {"type", "position", "attenuation", "ambient", "diffuse", "specular"},
@@ -58,9 +60,10 @@ _MATERIAL_DEFAULTS = {
 class _Reader:
     """Typed access to a JSON value with its path, so every error names the field."""
 
-    def __init__(self, file: str, budget: Budget | None = None):
+    def __init__(self, file: str, budget: Budget | None = None, folder: Path | None = None):
         self.file = file
         self.budget = budget  # what the scene's meshes and frames will take
+        self.folder = Path(".") if folder is None else folder  # relative paths start here
 
     def fail(self, where: str, message: str):
         # Names come from the file and may hold newlines: keep the error on one line.
@@ -157,7 +160,9 @@ class View:
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """A loaded scene file. `materials` is a stack in the order of `material_names`."""
+    """A loaded scene file. `materials` is a stack in the order of `material_names`;
+    `textures` its textured colour fields (a textured field's colour in `materials` is the
+    texture's mean, for reports: the texture replaces it in renders and fits)."""
 
     path: Path | None
     objects: tuple[SceneObject, ...]
@@ -165,13 +170,14 @@ class Scene:
     materials: Material
     views: tuple[View, ...]
     background: tuple[float, float, float]
+    textures: MaterialTextures = MaterialTextures()
 
     def material_index(self, name: str) -> int:
         return self.material_names.index(name)
 
     def raster_objects(self) -> list:
         """The objects as `RasterObject`s for `rasterize`."""
-        from ._raster import RasterObject
+        from ._raster import RasterObject, mesh_uv
 
         out = []
         for obj in self.objects:
@@ -182,6 +188,7 @@ class Scene:
                     material=self.material_index(obj.material),
                     back_material=None if back is None else self.material_index(back),
                     flat=obj.normals == "flat",
+                    uv=mesh_uv(obj.mesh),
                 )
             )
         return out
@@ -202,16 +209,20 @@ class Scene:
             for view in self.views
         )
 
-    def render(self, materials: Material | None = None) -> list[np.ndarray]:
-        """Render every view with `materials` (default: the scene's): `(H, W, 3)` linear HDR."""
+    def render(self, materials: Material | None = None,
+               textures: MaterialTextures | None = None) -> list[np.ndarray]:
+        """Render every view with `materials` and `textures` (default: the scene's):
+        `(H, W, 3)` linear HDR."""
         from ._shade import shade_gbuffer
 
         materials = as_default_float(self.materials if materials is None else materials)
+        textures = as_default_float(self.textures if textures is None else textures)
         return [
             np.asarray(
                 shade_gbuffer(
                     g, view.camera, materials, as_default_float(view.lights),
                     as_default_float(view.model), background=self.background,
+                    textures=textures,
                 )
             )
             for g, view in zip(self.gbuffers(), self.views)
@@ -245,28 +256,62 @@ def _camera(r: _Reader, value, where: str) -> Camera:
         r.fail(where, str(e))
 
 
-def _material(r: _Reader, value, where: str) -> Material:
+def _texture(r: _Reader, value: dict, where: str) -> Texture:
+    from ._io import read_image
+
+    r.fields(value, where, _TEXTURE_FIELDS, required=("texture",))
+    path = Path(r.string(value["texture"], f"{where}.texture"))
+    path = path if path.is_absolute() else r.folder / path
+    wrap = r.choice(value.get("wrap", "repeat"), f"{where}.wrap", WRAP_MODES)
+    filter = r.choice(value.get("filter", "linear"), f"{where}.filter", FILTERS)
+    try:
+        # 8/16-bit files are sRGB-decoded, float ones (EXR, HDR, float TIFF) linear, as
+        # targets are.
+        image = read_image(path, max_memory=None if r.budget is None else r.budget.limit)
+        if r.budget is not None:
+            h, w = image.pixels.shape[:2]
+            r.budget.add(f"a {w}x{h} texture", w * h * 3 * 8 * 4)
+    except InputError as e:
+        r.fail(f"{where}.texture", str(e))
+    return Texture(np.asarray(image.pixels, np.float64), wrap=wrap, filter=filter)
+
+
+def _material(r: _Reader, value, where: str) -> tuple[Material, dict[str, Texture]]:
     r.fields(value, where, _MATERIAL_FIELDS)
-    fields = {}
+    fields, textures = {}, {}
     for name, default in _MATERIAL_DEFAULTS.items():
         if name == "shininess":
             fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
+        elif isinstance(value.get(name), dict):
+            textures[name] = _texture(r, value[name], f"{where}.{name}")
+            # The colour a report shows for the field: the texture's mean.
+            fields[name] = tuple(np.asarray(textures[name].texels).mean(axis=(0, 1)))
         else:
             given = value[name] if name in value else list(default)
             fields[name] = r.color(given, f"{where}.{name}")
-    return Material(**{k: jnp.asarray(v) for k, v in fields.items()})
+    return Material(**{k: jnp.asarray(v) for k, v in fields.items()}), textures
 
 
-def _materials(r: _Reader, value, where: str) -> dict[str, Material]:
+def _materials(r: _Reader, value, where: str
+               ) -> tuple[dict[str, Material], MaterialTextures]:
     if not isinstance(value, dict) or not value:
         r.fail(where, "must be an object naming at least one material")
-    return {name: _material(r, v, f"{where}.{name}") for name, v in value.items()}
+    materials, textures, slots = {}, [], []
+    for index, (name, v) in enumerate(value.items()):
+        materials[name], own = _material(r, v, f"{where}.{name}")
+        for field, texture in own.items():
+            textures.append(texture)
+            slots.append((index, field))
+    return materials, MaterialTextures(tuple(textures), tuple(m for m, _ in slots),
+                                       tuple(f for _, f in slots))
 
 
-def parse_materials(block: Any, *, file: str = "<materials>") -> dict[str, Material]:
-    """A scene file's `materials` block (name -> fields) as `Material`s, GL defaults filled in."""
+def parse_materials(block: Any, *, file: str = "<materials>",
+                    folder: Path | None = None) -> dict[str, Material]:
+    """A scene file's `materials` block (name -> fields) as `Material`s, GL defaults filled in
+    (a textured field, read relative to `folder`, as its texture's mean colour)."""
     with jax.enable_x64(True):
-        return _materials(_Reader(file), block, "materials")
+        return _materials(_Reader(file, folder=folder), block, "materials")[0]
 
 
 def as_default_float(tree):
@@ -400,17 +445,31 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
 
 
 def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -> Scene:
-    r = _Reader(file, budget)
-    folder = Path(".") if folder is None else folder
+    r = _Reader(file, budget, folder)
+    folder = r.folder
     r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
-    materials = _materials(r, data["materials"], "materials")
+    materials, textures = _materials(r, data["materials"], "materials")
     if not isinstance(data["objects"], list) or not data["objects"]:
         r.fail("objects", "must be a non-empty list")
     objects = tuple(
         _object(r, v, f"objects[{i}]", folder, materials) for i, v in enumerate(data["objects"])
     )
+    from ._raster import mesh_uv
+
+    names = list(materials)
+    textured = {names[m] for m in textures.materials}
+    for i, obj in enumerate(objects):
+        for key in ("material", "back_material"):
+            name = getattr(obj, key)
+            if name in textured and mesh_uv(obj.mesh) is None:
+                fields = [f for m, f in zip(textures.materials, textures.fields)
+                          if names[m] == name]
+                r.fail(f"objects[{i}].{key}",
+                       f"material '{name}' has a texture ({', '.join(fields)}) but the mesh of "
+                       f"'{obj.name}' has no texture coordinates (UVs: OBJ vt, GLB TEXCOORD_0, "
+                       "PLY s t)")
     model = dict(
         local_viewer=r.boolean(data.get("local_viewer", False), "local_viewer"),
         two_sided=r.boolean(data.get("two_sided", False), "two_sided"),
@@ -465,6 +524,7 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
         materials=stack_materials(materials.values()),
         views=views,
         background=background,
+        textures=textures,
     )
 
 

@@ -12,7 +12,17 @@ from ._gbuffer import GBuffer
 from ._light import AbstractLight
 from ._material import Material
 from ._model import LightingModel
-from ._phong import Samples, shade_components
+from ._phong import (
+    Samples,
+    as_stack,
+    combine,
+    incoming_light,
+    incoming_specular,
+    light_colors,
+    shade_components,
+    stage,
+)
+from ._texture import MaterialTextures, sample_texture
 
 
 class Fragments(eqx.Module):
@@ -26,12 +36,14 @@ class Fragments(eqx.Module):
     - `weights`: `(N, K)` blend weights.
     - `pixel_index`: `(N,)` flat row-major pixel indices.
     - `shape`: `(H, W)` of the image.
+    - `uv`: `(N, 2)` texture coordinates per pixel (`GBuffer.uv`), or `None`.
     """
 
     samples: Samples
     weights: Float[Array, "N K"]
     pixel_index: Int[Array, " N"]
     shape: tuple[int, int] = eqx.field(static=True)
+    uv: Float[Array, "N 2"] | None = None
 
     @property
     def corners(self) -> int:
@@ -80,7 +92,9 @@ def fragments(gbuffer: GBuffer, camera: Camera, model: LightingModel) -> Fragmen
         material=jnp.asarray(repeat(gbuffer.material), jnp.int32),
         back_material=jnp.asarray(repeat(gbuffer.back_material), jnp.int32),
     )
-    return Fragments(samples, jnp.asarray(weights), jnp.asarray(index, jnp.int32), gbuffer.shape)
+    uv = None if gbuffer.uv is None else jnp.asarray(flat(gbuffer.uv))
+    return Fragments(samples, jnp.asarray(weights), jnp.asarray(index, jnp.int32), gbuffer.shape,
+                     uv)
 
 
 def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N C"]:
@@ -124,17 +138,62 @@ def to_image(
     return frame.at[fragments.pixel_index].set(colors).reshape(h, w, 3)
 
 
+def incoming_by_field(fragments: Fragments, terms, colors, model: LightingModel,
+                      shininess: Float[Array, " NK"]) -> dict[str, Float[Array, "N 3"]]:
+    """The light each colour field multiplies, per pixel (blended over the fragments'
+    samples): 1 for `emission`, the incoming ambient, diffuse and specular light (the last
+    through the lobe of `shininess`, per sample). A textured field multiplies it per pixel."""
+    ambient_in, diffuse_in = incoming_light(terms, colors, model.global_ambient)
+    specular_in = incoming_specular(terms, shininess, colors[2])
+    return {
+        "emission": jnp.ones_like(blend(fragments, ambient_in)),
+        "ambient": blend(fragments, ambient_in),
+        "diffuse": blend(fragments, diffuse_in),
+        "specular": blend(fragments, specular_in),
+    }
+
+
 def shade_fragments(
     fragments: Fragments,
     materials: Material,
     lights: tuple[AbstractLight, ...],
     model: LightingModel,
+    *,
+    textures: MaterialTextures = MaterialTextures(),
 ) -> Float[Array, "N 3"]:
     """The lighting equation on compacted fragments: `(N, 3)` linear RGB per covered pixel
-    (vertex colours clamped where `model.clamps_vertices`)."""
-    primary, secondary = shade_components(fragments.samples, materials, lights, model)
-    return vertex_colors(fragments.weights, primary, secondary, clamp=model.clamps_vertices,
-                         separate=model.separate_specular)
+    (vertex colours clamped where `model.clamps_vertices`).
+
+    A textured field (`textures`) replaces its material's colour by the texture looked up
+    at each pixel's UV, multiplying the light that field receives, interpolated per pixel
+    (`incoming_by_field`): with Gouraud shading the light is computed at the vertices and
+    the texture applied per pixel. Vertex clamping applies to the untextured fields' vertex
+    colours only (a textured field has no colour at the vertices)."""
+    if not len(textures):
+        primary, secondary = shade_components(fragments.samples, materials, lights, model)
+        return vertex_colors(fragments.weights, primary, secondary,
+                             clamp=model.clamps_vertices, separate=model.separate_specular)
+    if fragments.uv is None:
+        raise ValueError("`shade_fragments(textures=...)` needs fragments with UVs")
+    lights = tuple(lights)
+    terms = stage(fragments.samples, lights, model)
+    colors = light_colors(lights, terms.factor.dtype)
+    stack = as_stack(materials)
+    plain = stack
+    for material, field in zip(textures.materials, textures.fields):
+        plain = eqx.tree_at(lambda m, f=field: getattr(m, f), plain,
+                            getattr(plain, field).at[material].set(0.0))
+    primary, secondary = combine(terms, plain, colors, model.global_ambient)
+    out = vertex_colors(fragments.weights, primary, secondary, clamp=model.clamps_vertices,
+                        separate=model.separate_specular)
+    incoming = incoming_by_field(fragments, terms, colors, model,
+                                 stack.shininess[terms.material])
+    pixel_material = terms.material.reshape(-1, fragments.corners)[:, 0]
+    for texture, material, field in zip(textures.textures, textures.materials, textures.fields):
+        value = sample_texture(texture, fragments.uv.astype(out.dtype)).astype(out.dtype)
+        out = out + jnp.where((pixel_material == material)[:, None],
+                              value * incoming[field], 0.0)
+    return out
 
 
 def shade_gbuffer(
@@ -146,6 +205,7 @@ def shade_gbuffer(
     *,
     background: ColorLike = (0.0, 0.0, 0.0),
     chunk_pixels: int | None = None,
+    textures: MaterialTextures = MaterialTextures(),
 ) -> Float[Array, "H W 3"]:
     """Render a G-buffer: linear HDR RGB `(H, W, 3)`, `background` where nothing was hit.
 
@@ -159,13 +219,15 @@ def shade_gbuffer(
     - `background`: keyword only; linear RGB of uncovered pixels.
     - `chunk_pixels`: keyword only; shade at most this many covered pixels at a time (bounded
       memory for large frames; the result is the same).
+    - `textures`: keyword only; textured colour fields of the materials (`MaterialTextures`;
+      the G-buffer must have UVs).
     """
     frags = fragments(gbuffer, camera, model)
     lights = tuple(lights)
     n = frags.pixel_index.shape[0]
     if chunk_pixels is None or n <= chunk_pixels:
-        return to_image(frags, _shade_fragments_jit(frags, materials, lights, model),
-                        background=background)
+        colors = _shade_fragments_jit(frags, materials, lights, model, textures=textures)
+        return to_image(frags, colors, background=background)
     # Bounded memory: shade fixed-size chunks of pixels (the last one padded by repeating its
     # final pixel), so one compiled kernel serves every chunk and peak memory is one chunk's.
     k = frags.corners
@@ -180,8 +242,9 @@ def shade_gbuffer(
             frags.weights[rows],
             frags.pixel_index[rows],
             frags.shape,
+            None if frags.uv is None else frags.uv[rows],
         )
-        colors.append(_shade_fragments_jit(chunk, materials, lights, model))
+        colors.append(_shade_fragments_jit(chunk, materials, lights, model, textures=textures))
     return to_image(frags, jnp.concatenate(colors)[:n], background=background)
 
 

@@ -113,6 +113,9 @@ SMOKE = {
     "dl.Scene": lambda w: isinstance(w["scene"], dl.Scene),
     "dl.SceneObject": lambda w: isinstance(w["scene"].objects[0], dl.SceneObject),
     "dl.View": lambda w: isinstance(w["scene"].views[0], dl.View),
+    "dl.Texture": lambda w: dl.Texture(np.ones((2, 3, 3))).shape == (2, 3),
+    "dl.MaterialTextures": lambda w: len(dl.MaterialTextures(
+        (dl.Texture(np.ones((2, 2, 3))),), (0,), ("diffuse",))) == 1,
     # difflight: functions
     "dl.apply_exposure": lambda w: dl.apply_exposure(jnp.ones(3), 1.0),
     "dl.blend": lambda w: dl.blend(w["frags"], jnp.ones((w["frags"].weights.size, 3))),
@@ -128,6 +131,13 @@ SMOKE = {
         w["terms"], jnp.full(w["terms"].material.shape, 10.0), w["colors"][2]),
     "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
+    "dl.mesh_uv": lambda w: dl.mesh_uv(trimesh.creation.box()) is None,
+    "dl.welded_vertex_normals": lambda w: dl.welded_vertex_normals(
+        np.eye(3), np.array([[0, 1, 2]])).shape == (3, 3),
+    "dl.sample_texture": lambda w: dl.sample_texture(
+        dl.Texture(np.ones((2, 2, 3))), np.full((4, 2), 0.3)).shape == (4, 3),
+    "dl.texture_taps": lambda w: dl.texture_taps((2, 2), np.full((4, 2), 0.3))[0].shape
+    == (4, 4),
     "dl.Budget": lambda w: dl.Budget("1M").limit == 2**20,
     "dl.vertex_colors": lambda w: abs(float(dl.vertex_colors(
         jnp.ones((1, 1)), jnp.full((1, 3), 1.8), jnp.full((1, 3), 0.5), clamp=True,

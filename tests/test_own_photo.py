@@ -172,7 +172,7 @@ def test_cli_options_match_the_api(tmp_path, capsys):
     scene = folder / "scene.json"
     out = tmp_path / "r.json"
     assert main(["fit", str(scene), "-o", str(out), "--init", "neutral", "--max-steps",
-                 "1", "--solver", "lm", "--free", "clay:diffuse",
+                 "1", "--method", "joint", "--free", "clay:diffuse",
                  "--free", "glaze:diffuse,specular"]) == 1  # one step does not converge
     report = json.loads(out.read_text())
     assert set(report["std_errors"]["clay"]) == {"diffuse"}
