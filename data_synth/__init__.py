@@ -4,6 +4,7 @@ from ._capture import Capture as Capture, quantize_srgb as quantize_srgb
 from ._dataset import (
     NEUTRAL as NEUTRAL,
     load_truth as load_truth,
+    load_truth_textures as load_truth_textures,
     neutral_scene as neutral_scene,
     write_dataset as write_dataset,
     write_preset as write_preset,

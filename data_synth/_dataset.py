@@ -1,6 +1,7 @@
 """Writing a dataset folder: scene.json, the targets rendered from it, and the ground truth."""
 
 import copy
+import dataclasses
 import json
 import os
 import re
@@ -8,6 +9,7 @@ import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 
+import jax.numpy as jnp
 import numpy as np
 
 import difflight as dl
@@ -79,7 +81,7 @@ def write_dataset(
     capture: Capture = Capture(),
     seed: int = 0,
     preset: str | None = None,
-    extra_files: Mapping[str, str | bytes] | None = None,
+    extra_files: Mapping[str, str | bytes | np.ndarray] | None = None,
     info: Mapping | None = None,
 ) -> Path:
     """Write one synthetic fitting problem: scene, targets and ground truth, into `out_dir`.
@@ -108,8 +110,9 @@ def write_dataset(
     - `seed`: integer `>= 0` seeding the noise; view `i` uses `(seed, i)`. Keyword only
         argument.
     - `preset`: the preset name recorded in the truth, or `None`. Keyword only argument.
-    - `extra_files`: relative file name -> contents (text or bytes), written before the scene.
-        Keyword only argument.
+    - `extra_files`: relative file name -> contents (text or bytes, or a linear `(H, W, 3)`
+        array written as an image: a texture), written before the scene. Keyword only
+        argument.
     - `info`: extra JSON-serialisable entries for `truth.json`. Keyword only argument.
 
     **Returns:**
@@ -141,7 +144,10 @@ def _write_dataset(scene, out: Path, capture, seed, preset, extra_files, info) -
     for name, contents in (extra_files or {}).items():
         path = out / _check_relative(name)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _write_text(path, contents)
+        if isinstance(contents, np.ndarray):  # a texture: linear RGB
+            dl.write_image(path, contents)
+        else:
+            _write_text(path, contents)
 
     scene = copy.deepcopy(scene)
     views = scene.setdefault("views", [{}])
@@ -227,7 +233,7 @@ def write_preset(
         capture=preset_capture(name, capture=capture),
         seed=seed,
         preset=name,
-        extra_files=preset_files(name),
+        extra_files=preset_files(name, size=size),
     )
 
 
@@ -281,11 +287,50 @@ NEUTRAL = {"ambient": [0.1, 0.1, 0.1], "diffuse": [0.5, 0.5, 0.5],
 
 
 def neutral_scene(scene_file: str | os.PathLike) -> dl.Scene:
-    """The scene of a dataset's `scene.json` with every material replaced by `NEUTRAL`."""
+    """The scene of a dataset's `scene.json` with every material replaced by `NEUTRAL`; a
+    textured field keeps its texture's size, wrap and filter, every texel at `NEUTRAL`'s
+    colour for the field (ambient, diffuse or specular; 0 for emission)."""
     scene_file = Path(scene_file)
     data = json.loads(scene_file.read_text())
-    data["materials"] = {name: dict(NEUTRAL) for name in data["materials"]}
-    return dl.parse_scene(data, file=str(scene_file), folder=scene_file.parent)
+    data["materials"] = {
+        name: {**NEUTRAL, **{f: v for f, v in fields.items() if isinstance(v, dict)}}
+        for name, fields in data["materials"].items()
+    }
+    scene = dl.parse_scene(data, file=str(scene_file), folder=scene_file.parent)
+    if not len(scene.textures):
+        return scene
+    neutral = lambda field: np.asarray(NEUTRAL.get(field, [0.0, 0.0, 0.0]), np.float64)
+    textures = scene.textures.replace(
+        t.with_texels(np.broadcast_to(neutral(f), np.shape(t.texels)).copy())
+        for t, f in zip(scene.textures.textures, scene.textures.fields))
+    materials = scene.materials
+    for m, f in zip(textures.materials, textures.fields):
+        materials = dataclasses.replace(materials, **{
+            f: jnp.asarray(getattr(materials, f)).at[m].set(neutral(f))})
+    return dataclasses.replace(scene, materials=materials, textures=textures)
+
+
+def load_truth_textures(target_paths) -> dict[str, dict[str, np.ndarray]] | None:
+    """The true textures of the scene beside the first of `target_paths` with a
+    `truth.json` (a dataset written by `write_dataset`): per material and textured field,
+    its linear texels `(H, W, 3)`; `None` without textures (or a truth)."""
+    for path in target_paths:
+        if path is None:
+            continue
+        scene_file = Path(path).parent / "scene.json"
+        if (Path(path).parent / "truth.json").is_file() and scene_file.is_file():
+            try:
+                scene = dl.load_scene(scene_file)
+            except dl.InputError:
+                return None
+            if not len(scene.textures):
+                return None
+            out: dict[str, dict[str, np.ndarray]] = {}
+            for t, m, f in zip(scene.textures.textures, scene.textures.materials,
+                               scene.textures.fields):
+                out.setdefault(scene.material_names[m], {})[f] = np.asarray(t.texels)
+            return out
+    return None
 
 
 def load_truth(target_paths) -> dict[str, dl.Material] | None:

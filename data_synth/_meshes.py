@@ -103,9 +103,56 @@ def blob(
     return _outward(vertices, np.concatenate(faces))
 
 
-def obj_text(vertices: np.ndarray, faces: np.ndarray, *, comment: str = "") -> str:
-    """A Wavefront OBJ file's text: `v` and `f` lines only (normals are computed on load)."""
+def curved_sheet(*, width: float = 2.0, height: float = 2.0, radius: float = 2.5,
+                 segments: int = 96) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sheet bent about the vertical axis (a cylindrical patch of `radius`), facing +z,
+    centred at the origin, with a uniform UV map: `u` across (0 left, 1 right), `v` up.
+
+    **Returns:** `(vertices, faces, uv)`, the front facing +z.
+    """
+    u = np.linspace(0.0, 1.0, segments + 1)
+    v = np.linspace(0.0, 1.0, segments + 1)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    angle = (uu - 0.5) * width / radius
+    vertices = np.stack([radius * np.sin(angle), (vv - 0.5) * height,
+                         radius * (np.cos(angle) - 1.0)], -1).reshape(-1, 3)
+    faces = _grid_faces(segments + 1, segments + 1, wrap_u=False, wrap_v=False)
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    if np.cross(b - a, c - a)[:, 2].mean() < 0:
+        faces = faces[:, ::-1]
+    return vertices, np.ascontiguousarray(faces), np.stack([uu, vv], -1).reshape(-1, 2)
+
+
+def obj_text(vertices: np.ndarray, faces: np.ndarray, *, comment: str = "",
+             uv: np.ndarray | None = None) -> str:
+    """A Wavefront OBJ file's text: `v` and `f` lines (normals are computed on load), with
+    `vt` lines and `f a/a b/b c/c` when `uv` gives one per vertex."""
     lines = [f"# {line}" for line in comment.splitlines()]
     lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(vertices, np.float64)]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces, np.int64)]
+    if uv is None:
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces, np.int64)]
+    else:
+        lines += [f"vt {s:.9g} {t:.9g}" for s, t in np.asarray(uv, np.float64)]
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}"
+                  for a, b, c in np.asarray(faces, np.int64)]
     return "\n".join(lines) + "\n"
+
+
+def albedo_texture(size: tuple[int, int]) -> np.ndarray:
+    """A procedural colour texture `(H, W, 3)`, linear: checks of three hues over a smooth
+    gradient, so neighbouring texels differ (a fit must resolve them one by one)."""
+    h, w = size
+    y, x = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    checks = (np.floor(x * 16) + np.floor(y * 8)) % 3
+    hues = np.array([[0.75, 0.25, 0.15], [0.2, 0.55, 0.3], [0.25, 0.3, 0.7]])
+    ripple = 0.1 * np.sin(2 * np.pi * (5 * x + 3 * y))[..., None]
+    return np.clip(hues[checks.astype(int)] * (0.7 + 0.3 * y[..., None]) + ripple, 0.05, 1.0)
+
+
+def specular_texture(size: tuple[int, int]) -> np.ndarray:
+    """A procedural specular texture `(H, W, 3)`: glossy and dull bands across the texture,
+    gray with a warm tint (a different pattern from `albedo_texture`'s)."""
+    h, w = size
+    y, x = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    band = 0.35 + 0.3 * np.sin(2 * np.pi * (2 * x - y)) ** 2
+    return np.stack([band, 0.9 * band, 0.8 * band], -1)

@@ -7,13 +7,22 @@ Every preset is a scene file (a JSON dict, with its true materials), the mesh fi
 import copy
 import dataclasses
 import difflib
+import math
 from collections.abc import Callable, Sequence
 from types import MappingProxyType
 
 import difflight as dl
 
 from ._capture import Capture
-from ._meshes import blob, obj_text, open_cylinder, torus_knot
+from ._meshes import (
+    albedo_texture,
+    blob,
+    curved_sheet,
+    obj_text,
+    open_cylinder,
+    specular_texture,
+    torus_knot,
+)
 
 
 DEFAULT_SIZE = (256, 256)
@@ -226,7 +235,7 @@ def _two_sided() -> dict:
     return scene
 
 
-def _two_sided_files() -> dict[str, str]:
+def _two_sided_files(size: Sequence[int]) -> dict[str, str]:
     v, f = open_cylinder(radius=0.8, height=1.8)
     return {"tube.obj": obj_text(v, f, comment="open cylinder (no caps), radius 0.8, height 1.8")}
 
@@ -350,7 +359,7 @@ def _mesh_file() -> dict:
     )
 
 
-def _mesh_file_files() -> dict[str, str]:
+def _mesh_file_files(size: Sequence[int]) -> dict[str, str]:
     knot_v, knot_f = torus_knot()
     blob_v, blob_f = blob()
     return {
@@ -359,11 +368,61 @@ def _mesh_file_files() -> dict[str, str]:
     }
 
 
+
+
+def _textured() -> dict:
+    # A bent sheet filling each view, so every texel of the 256x256 colour texture is seen
+    # by about one pixel per view: four views from around its front, each under its own
+    # lights (so the ambient colour is told apart from the colour texture).
+    eye = lambda az, el: [3.6 * math.sin(math.radians(az)) * math.cos(math.radians(el)),
+                          3.6 * math.sin(math.radians(el)),
+                          3.6 * math.cos(math.radians(az)) * math.cos(math.radians(el)) - 0.4]
+    look = [0.0, 0.0, -0.4]
+    setups = [
+        [_directional([-0.3, -0.4, -1.0], [0.8, 0.8, 0.8]),
+         _point([1.2, 1.0, 1.6], [0.5, 0.5, 0.5], [1.0, 0.0, 0.05])],
+        [_directional([0.4, -0.2, -1.0], [0.6, 0.6, 0.6]),
+         _point([-1.0, -0.8, 1.8], [0.7, 0.7, 0.7], [1.0, 0.0, 0.05])],
+        [_directional([0.0, 0.5, -1.0], [0.9, 0.9, 0.9])],
+        [_point([0.3, 1.4, 1.4], [0.9, 0.9, 0.9], [1.0, 0.0, 0.03]),
+         _directional([-0.6, 0.3, -1.0], [0.3, 0.3, 0.3])],
+    ]
+    scene = _scene(
+        _camera(eye(0.0, 0.0), look, fov_y_deg=34.0),
+        [{"name": "sheet", "mesh": {"file": "sheet.obj"}, "material": "print"}],
+        {"print": {"ambient": [0.05, 0.05, 0.05], "diffuse": {"texture": "albedo.exr"},
+                   "specular": {"texture": "gloss.exr"}, "emission": [0.0, 0.0, 0.0],
+                   "shininess": 40.0}},
+        [],
+    )
+    del scene["lights"]
+    scene["views"] = [
+        {"camera": _camera(eye(az, el), look, fov_y_deg=34.0), "lights": lights}
+        for (az, el), lights in zip([(-14.0, 8.0), (14.0, 8.0), (-10.0, -9.0), (12.0, -7.0)],
+                                    setups)
+    ]
+    return scene
+
+
+def _textured_files(size: Sequence[int]) -> dict:
+    """The sheet, and textures sized to the views (`size`): the colour texture as large as a
+    view (each texel seen by about one pixel per view: 256x256 at the default size), the
+    specular one 8x coarser."""
+    side = max(min(size), 8)
+    vertices, faces, uv = curved_sheet()
+    return {
+        "sheet.obj": obj_text(vertices, faces, uv=uv, comment="bent sheet, 2 x 2, UV mapped"),
+        "albedo.exr": albedo_texture((side, side)),
+        "gloss.exr": specular_texture((side // 8, side // 8)),
+    }
+
+
 @dataclasses.dataclass(frozen=True)
 class _Preset:
     description: str
     scene: Callable[[], dict]
-    files: Callable[[], dict[str, str]] = dict
+    # The files the scene references, for the views' (width, height).
+    files: Callable[[Sequence[int]], dict] = lambda size: {}
     clipped: bool = False
 
 
@@ -401,6 +460,10 @@ _PRESETS = {
     "mesh_file": _Preset(
         "knot and two bumpy blobs loaded from OBJ files, three materials", _mesh_file,
         _mesh_file_files,
+    ),
+    "textured": _Preset(
+        "UV-mapped bent sheet (OBJ) with a 256x256 colour texture and a 32x32 specular "
+        "texture, four views under their own lights", _textured, _textured_files,
     ),
 }
 
@@ -464,9 +527,11 @@ def preset_scene(name: str, *, size: Sequence[int] | None = None) -> dict:
     return with_size(_get(name).scene(), size)
 
 
-def preset_files(name: str) -> dict[str, str]:
-    """The mesh files a preset's scene references: relative file name -> OBJ text (maybe empty)."""
-    return _get(name).files()
+def preset_files(name: str, *, size: Sequence[int] | None = None) -> dict:
+    """The files a preset's scene references, for views of `size` (default 256x256):
+    relative file name -> OBJ text, or a linear `(H, W, 3)` array for a texture image (maybe
+    none)."""
+    return _get(name).files(DEFAULT_SIZE if size is None else tuple(size))
 
 
 def preset_capture(name: str, *, capture: Capture = Capture()) -> Capture:

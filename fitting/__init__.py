@@ -18,6 +18,7 @@ from ._report import (
     convergence_plot as convergence_plot,
     parameter_table as parameter_table,
     relative_errors as relative_errors,
+    texture_errors as texture_errors,
 )
 from ._shard import device_mesh as device_mesh, shard_problem as shard_problem
 from ._solve import (

@@ -52,6 +52,11 @@ class FitResult:
       (target values left out as clipped, materials no pixel shows, mostly back faces), and
       per view the pixels covered, used, clipped, masked and back-facing; `pixel_use` per
       view an `(H, W)` map: 0 no object, 1 in the fit, 2 left out (not in `to_dict`).
+    - `textures`: per material and textured field, the fitted (or fixed) `difflight.Texture`;
+      the field's colour in `materials` is its mean. `texture_std_errors`: per free textured
+      field, an `(H, W, 3)` image of standard errors (NaN where not observed);
+      `observed_texels`: `(H, W)`, the texels some usable pixel reads (the others keep their
+      start values). `save` writes them as EXR (and PNG) files beside the JSON.
     - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
       `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
       (those vertices pass no gradient); 0 otherwise.
@@ -79,18 +84,45 @@ class FitResult:
     notes: list[str] = dataclasses.field(default_factory=list)
     pixels: list[dict] = dataclasses.field(default_factory=list)
     pixel_use: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
+    textures: dict[str, dict[str, dl.Texture]] = dataclasses.field(default_factory=dict)
+    texture_std_errors: dict[str, dict[str, np.ndarray]] = dataclasses.field(
+        default_factory=dict, repr=False)
+    observed_texels: dict[str, dict[str, np.ndarray]] = dataclasses.field(
+        default_factory=dict, repr=False)
 
     @property
     def message(self) -> str:
         """optimistix's message for `result`: "" for success."""
         return optx.RESULTS[self.result]
 
-    def to_dict(self) -> dict:
-        """The JSON form; its `materials` block can be pasted into a scene file."""
+    def to_dict(self, texture_files: dict[str, dict[str, dict]] | None = None) -> dict:
+        """The JSON form; its `materials` block can be pasted into a scene file (a textured
+        field as `{"texture": FILE, ...}` from `texture_files`, which `save` writes; else as
+        the texture's mean colour)."""
+        texture_files = texture_files or {}
+        materials = {}
+        for name, material in self.materials.items():
+            materials[name] = dl.material_to_dict(material)
+            for field, texture in self.textures.get(name, {}).items():
+                if field in texture_files.get(name, {}):
+                    materials[name][field] = {"texture": texture_files[name][field]["texture"],
+                                              "wrap": texture.wrap, "filter": texture.filter}
+        textures = {}
+        for name, fields in self.textures.items():
+            for field, texture in fields.items():
+                observed = self.observed_texels.get(name, {}).get(field)
+                errors = self.texture_std_errors.get(name, {}).get(field)
+                entry = {"size": [texture.shape[1], texture.shape[0]], "texels": int(
+                    np.prod(texture.shape)), **texture_files.get(name, {}).get(field, {})}
+                if observed is not None:
+                    entry["observed_texels"] = int(observed.sum())
+                if errors is not None and np.isfinite(errors).any():
+                    entry["median_std_error"] = float(np.nanmedian(errors))
+                textures[f"{name}.{field}"] = entry
         return {
             "converged": self.converged,
             "reason": self.reason,
-            "materials": {k: dl.material_to_dict(m) for k, m in self.materials.items()},
+            "materials": materials,
             "std_errors": self.std_errors,
             "undetermined": self.undetermined,
             "light_colors": self.light_colors,
@@ -106,15 +138,37 @@ class FitResult:
             "saturated_pixels": self.saturated_pixels,
             "notes": self.notes,
             "pixels": self.pixels,
+            **({"textures": textures} if textures else {}),
         }
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write `to_dict()` as JSON, atomically (a temporary file renamed at the end)."""
+        """Write `to_dict()` as JSON, atomically (a temporary file renamed at the end); the
+        textures beside it as linear EXR, `STEM.MATERIAL.FIELD.exr`, with their standard
+        errors (`....std_error.exr`) and observed texels (`....observed.png`, white where
+        observed)."""
         path = Path(path)
         if not path.parent.is_dir():
             raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
+        files: dict[str, dict[str, dict]] = {}
+        for name, fields in self.textures.items():
+            for field, texture in fields.items():
+                stem = f"{path.stem}.{name}.{field}"
+                entry = {"texture": f"{stem}.exr"}
+                dl.write_image(path.parent / entry["texture"], np.asarray(texture.texels))
+                errors = self.texture_std_errors.get(name, {}).get(field)
+                if errors is not None:
+                    entry["std_error"] = f"{stem}.std_error.exr"
+                    dl.write_image(path.parent / entry["std_error"],
+                                   np.nan_to_num(errors, nan=0.0))
+                observed = self.observed_texels.get(name, {}).get(field)
+                if observed is not None:
+                    entry["observed"] = f"{stem}.observed.png"
+                    dl.write_image(path.parent / entry["observed"],
+                                   np.repeat(observed[..., None], 3, -1).astype(np.float32),
+                                   bits=8)
+                files.setdefault(name, {})[field] = entry
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(_json_safe(self.to_dict()), indent=2) + "\n")
+        tmp.write_text(json.dumps(_json_safe(self.to_dict(files)), indent=2) + "\n")
         os.replace(tmp, path)
 
 

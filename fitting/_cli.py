@@ -111,8 +111,15 @@ def _mask_option(paths: list[str], scene: dl.Scene) -> list:
              .pixels.max(axis=-1) > 0).astype(np.float64) for p, v in zip(paths, scene.views)]
 
 
+def _fitted_textures(scene: dl.Scene, result) -> dl.MaterialTextures:
+    """The scene's texture slots over the result's fitted textures."""
+    names = scene.material_names
+    return scene.textures.replace(result.textures[names[m]][f] for m, f in zip(
+        scene.textures.materials, scene.textures.fields))
+
+
 def _fit(args) -> int:
-    from data_synth import load_truth
+    from data_synth import load_truth, load_truth_textures
 
     out = Path(args.output)
     if not out.parent.is_dir():
@@ -141,7 +148,12 @@ def _fit(args) -> int:
         kwargs["free"] = _free_option(args.free)
     if args.free_lights:
         kwargs["free_lights"] = [f.strip() for f in args.free_lights.split(",") if f.strip()]
-    if args.init:
+    if args.init == "neutral" and len(scene.textures):
+        # The neutral guess of a textured scene has flat textures too.
+        from data_synth import neutral_scene
+
+        scene = neutral_scene(args.scene)
+    elif args.init:
         kwargs["init"] = _init_option(args.init, scene)
     if args.mask:
         kwargs["weights"] = _mask_option(args.mask, scene)
@@ -165,14 +177,15 @@ def _fit(args) -> int:
     result = fit(
         scene, targets, solver=solver, method=method, max_steps=args.max_steps,
         dtype=args.dtype, noise_sigma=args.noise_sigma, history=history,
-        clip_level=args.clip_level, **kwargs,
+        clip_level=args.clip_level, texture_smoothness=args.texture_smoothness, **kwargs,
     )
     since_start = _process_seconds()
     if since_start is not None:
         result = dataclasses.replace(result, timings={
             "import": args.import_seconds, **result.timings, "total": since_start})
     truth = load_truth(paths)
-    print(parameter_table(result, truth))
+    print(parameter_table(result, truth, load_truth_textures(paths) if result.textures
+                          else None))
     print(
         f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
         f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
@@ -190,9 +203,10 @@ def _fit(args) -> int:
     # The stages add up to the whole process (`total`), so a user sees where time went.
     print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     result.save(out)
-    print(f"wrote {out}")
+    print(f"wrote {out}" + (" and its textures beside it" if result.textures else ""))
     if args.plot:
-        fitted = scene.render(dl.stack_materials(result.materials.values()))
+        fitted = scene.render(dl.stack_materials(result.materials.values()),
+                              _fitted_textures(scene, result))
         for i, (path, target, image, use) in enumerate(zip(
             _output_paths(Path(args.plot), len(fitted)), targets, fitted, result.pixel_use
         )):
@@ -362,6 +376,9 @@ def _parser() -> argparse.ArgumentParser:
                    "inf keeps every value")
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
+    p.add_argument("--texture-smoothness", type=float, default=0.0, metavar="LAMBDA",
+                   help="textured scenes: weight of a Laplacian prior over neighbouring texels "
+                   "(fills unseen texels, shrinks the standard errors; default 0: none)")
     p.add_argument("--verbose", action="store_true",
                    help="print the loss of long fits as they run (the solve is then not "
                    "cached); the seconds of each stage are printed (and in the result's "

@@ -1,6 +1,7 @@
 """`fit`: recover materials from target images with optimistix, and say what is determined."""
 
 import dataclasses
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 
@@ -28,7 +29,9 @@ from ._solvers import (
     check_options,
     make_solver,
     solver_name,
+    with_history,
 )
+from ._texfit import fit_textured
 from ._varpro import VariableProjection, multistart as best_start, use_multistart
 
 
@@ -90,6 +93,7 @@ def fit(
     history: bool | Callable[[int, float, float], None] = False,
     devices: Sequence | None = None,
     max_memory: int | str | None = None,
+    texture_smoothness: float = 0.0,
 ) -> FitResult:
     """Fit materials (and optionally light colours) of `scene` to its targets.
 
@@ -135,6 +139,15 @@ def fit(
       checked against before they are allocated (bytes or a size like `"8G"`; default:
       `DIFFLIGHT_MAX_MEMORY`, else a share of the memory available; `difflight.memory_limit`).
 
+    - `texture_smoothness`: keyword only; for a scene with textures, the weight `lambda` of
+      a Laplacian prior over neighbouring texels (default 0: the data alone). A prior: it
+      fills texels no pixel sees from their neighbours and shrinks the standard errors
+      (then those of the posterior under the prior).
+
+    A scene with textures (`scene.textures`) is fitted per texel: every colour (each texel of
+    a textured field, each constant one) in closed form by conjugate gradients, the solver
+    over the shininess values (`fitting._texfit`); in float64, with the light colours fixed.
+
     **Returns:** a `FitResult`.
     """
     check_options(dtype=dtype, max_steps=max_steps, noise_sigma=noise_sigma)
@@ -148,6 +161,13 @@ def fit(
     if history:
         recorder = History(on_step=history if callable(history) else None)
     report = Report()
+    if len(scene.textures):
+        return _fit_textured(
+            scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
+            clip_level=clip_level, solver=solver, label=label, steps=steps, method=method,
+            dtype=dtype, multistart=multistart, noise_sigma=noise_sigma, recorder=recorder,
+            devices=devices, max_memory=max_memory, smoothness=texture_smoothness,
+            clock=clock)
     with jax.enable_x64(dtype == "float64"):
         gbuffers = clock.time("geometry", scene.gbuffers)
         problem = clock.time("staging", lambda: build_problem(
@@ -202,6 +222,38 @@ def fit(
         result = dataclasses.replace(result, notes=result.notes + _diagnose(
             scene, result, gbuffers, targets))
     return dataclasses.replace(result, timings=clock.seconds)
+
+
+def _fit_textured(scene: dl.Scene, targets, *, free, free_lights, init, weights, clip_level,
+                  solver, label, steps, method, dtype, multistart, noise_sigma, recorder,
+                  devices, max_memory, smoothness, clock) -> FitResult:
+    """`fit` of a scene with textures: the options that cannot apply are errors."""
+    if free_lights:
+        raise dl.InputError("free_lights: a textured fit solves texels in closed form with the "
+                            "light colours fixed")
+    if dtype != "float64":
+        raise dl.InputError("dtype: a textured fit runs in float64 (its conjugate-gradient "
+                            "solves need the digits)")
+    if method == "joint":
+        raise dl.InputError("method: a textured fit projects the texels in closed form "
+                            "(variable projection): use method='auto' or 'varpro'")
+    if devices is not None and len(devices) > 1:
+        raise dl.InputError("devices: a textured fit runs on one device")
+    if not (math.isfinite(smoothness) and smoothness >= 0):
+        raise dl.InputError(f"texture_smoothness: must be a finite number >= 0, got "
+                            f"{smoothness}")
+    if recorder is not None:
+        solver = with_history(solver, recorder)
+    with jax.enable_x64(True):
+        gbuffers = clock.time("geometry", scene.gbuffers)
+        result = fit_textured(
+            scene, targets, free=free, init=init, weights=weights, clip_level=clip_level,
+            solver=solver, solver_name="varpro" if label == "lm" else f"varpro({label})",
+            max_steps=steps, multistart=multistart, noise_sigma=noise_sigma,
+            smoothness=smoothness, gbuffers=gbuffers, budget=dl.Budget(max_memory),
+            report=Report(), clock=clock)
+    history = {} if recorder is None else {"history": list(recorder.rows)}
+    return dataclasses.replace(result, timings=clock.seconds, **history)
 
 
 def _physical_iterates(history: History, strategy, problem: Problem) -> None:

@@ -33,12 +33,34 @@ def relative_errors(result: FitResult, truth: Mapping[str, dl.Material], *,
     return out
 
 
+def texture_errors(result: FitResult, truth_textures: Mapping[str, Mapping[str, np.ndarray]]
+                   ) -> dict[str, dict[str, float]]:
+    """Per fitted texture (`material.field`), the relative error `|fit - truth| / max(|truth|,
+    1e-3)` over its observed texels: `max`, `median`, `p99`, and `observed` (the count)."""
+    out = {}
+    for name, fields in result.observed_texels.items():
+        for field, seen in fields.items():
+            true = truth_textures.get(name, {}).get(field)
+            if true is None or not seen.any():
+                continue
+            fitted = np.asarray(result.textures[name][field].texels, np.float64)
+            error = (np.abs(fitted - true) / np.maximum(np.abs(true), 1e-3))[seen]
+            out[f"{name}.{field}"] = {"max": float(error.max()),
+                                      "median": float(np.median(error)),
+                                      "p99": float(np.quantile(error, 0.99)),
+                                      "observed": int(seen.sum())}
+    return out
+
+
 def _fmt(x) -> str:
     return "   n/a   " if x is None or not np.isfinite(x) else f"{x:9.2e}"
 
 
-def parameter_table(result: FitResult, truth: dict | None = None) -> str:
-    """Fitted free parameters with standard errors (and truth), one line per scalar."""
+def parameter_table(result: FitResult, truth: dict | None = None,
+                    truth_textures: Mapping | None = None) -> str:
+    """Fitted free parameters with standard errors (and truth), one line per scalar; one line
+    per fitted texture (observed texels, median standard error, and with `truth_textures`
+    the relative error over the observed texels)."""
     head = f"{'parameter':28s} {'fit':>9s}   {'std err':>9s}" + ("  truth" if truth else "")
     lines = [head, "-" * len(head)]
     for name, fields in result.std_errors.items():
@@ -54,6 +76,19 @@ def parameter_table(result: FitResult, truth: dict | None = None) -> str:
                 flag = "" if np.isfinite(e) else "  (undetermined)"
                 t = f"  {true[k]:.6f}" if true is not None else ""
                 lines.append(f"{name + '.' + label:28s} {v:9.6f} ± {_fmt(e)}{t}{flag}")
+    errors = texture_errors(result, truth_textures) if truth_textures else {}
+    for name, fields in result.observed_texels.items():
+        for field, seen in fields.items():
+            h, w = seen.shape
+            se = result.texture_std_errors[name][field]
+            line = (f"{name}.{field}: {w}x{h} texture, {int(seen.sum())} of {h * w} texels "
+                    f"observed, median std err "
+                    f"{_fmt(float(np.nanmedian(se)) if np.isfinite(se).any() else None)}")
+            if f"{name}.{field}" in errors:
+                e = errors[f"{name}.{field}"]
+                line += (f"; relative error max {e['max']:.2e}, 99% {e['p99']:.2e}, median "
+                         f"{e['median']:.2e}")
+            lines.append(line)
     for u in result.undetermined:
         if u["combination"] is None:  # a set of parameters undetermined together
             lines.append(f"undetermined together: {', '.join(u['parameters'])}: "

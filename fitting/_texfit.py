@@ -1,0 +1,686 @@
+"""Fitting textured materials: every texel in closed form, Levenberg-Marquardt over shininess.
+
+Given the shininess values every colour enters the image linearly, a textured one through
+its bilinear lookup: a pixel of material `m` shows, per channel,
+
+    fixed + sum_f  L_f(pixel) * sum_t w_t(pixel) x_f[texel_t(pixel)]
+
+over the free (or textured) colour fields `f`, `L_f` the light the field multiplies
+(`difflight.incoming_by_field`) and `(texel_t, w_t)` the lookup's taps (`texture_taps`; an
+untextured field is one "texel" with weight 1). All unknowns `x` (every texel of every
+texture, every constant colour) form one sparse linear least-squares problem: each pixel
+touches at most 4 unknowns per field and channel. It is solved matrix-free, by conjugate
+gradients on the normal equations `A^T A x = A^T b` (lineax's `CG`, Jacobi-preconditioned: one
+gather and one scatter-add per product), and Levenberg-Marquardt (optimistix) moves the
+free log-shininess values on the projected residual, differentiating through the solves
+(variable projection, as `fitting._varpro` does for untextured materials).
+
+Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
+unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over
+neighbouring texels (4-neighbours, the texture's wrap) is added to the normal equations: it
+fills unobserved texels smoothly from their neighbours and shrinks the standard errors, which
+are then those of the posterior under that prior, not of the data alone.
+
+Standard errors: `sigma^2 (A^T A)^-1` on the diagonal, plus the shininess uncertainty carried
+into the texels (`dx/ds cov(s) dx/ds^T`: the marginal of the joint linearization), with
+`sigma^2` from the residual. The diagonal of `(A^T A)^-1` is probed: texels `d` apart in both
+directions (`PROBE_SPACING`) share one solve, whose entries at those texels are the diagonal
+plus the inverse's couplings `d` or more texels away, which decay with the distance: at
+`d = 8` on the `textured` preset the probed diagonal is within 0.3% of the dense inverse's
+(median; 5% at worst; `tests/test_texture_fit.py` checks it).
+"""
+
+import dataclasses
+import functools
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+import difflight as dl
+
+from ._analysis import FitResult
+from ._params import LOG_SHININESS_LIMIT, MATERIAL_FIELDS, resolve_free, shininess_of
+from ._problem import Problem, _light_of_field, build_problem
+
+
+# Texels this far apart in both directions share one probing solve of the standard errors.
+PROBE_SPACING = 8
+# The colour fields in the order of a pixel's taps.
+_FIELDS = ("emission", "ambient", "diffuse", "specular")
+# The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
+_START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Block:
+    """One unknown colour of the linear problem: material `material`'s field `field`, a
+    texture of `shape` texels (`None`: one constant colour), at rows `offset:offset+size` of
+    the unknowns; `free` (fitted) or fixed at its start (a fixed textured field)."""
+
+    material: int
+    field: str
+    shape: tuple[int, int] | None
+    offset: int
+    free: bool
+    wrap: str = "repeat"
+    filter: str = "linear"
+
+    @property
+    def size(self) -> int:
+        return 1 if self.shape is None else self.shape[0] * self.shape[1]
+
+
+class TexturedView(eqx.Module):
+    """One view's staged data, channel-major (`N` pixels in `build_problem`'s order, sorted
+    by material, `F` fields, `K` samples per pixel): the weighted light per field (zero for
+    specular while its lobe moves), the weighted target less the fixed fields' light, and per
+    unknown block the pixels of its material (`ranges`, a stretch of the sorted pixels) and
+    a textured block's taps there (`index` into the block's texels, `weight`; `None` for a
+    constant)."""
+
+    basis: Float[Array, "F 3 N"]
+    target: Float[Array, "3 N"]
+    sqrt_weight: Float[Array, "3 N"]
+    index: tuple[Int[Array, "4 n"] | None, ...]
+    weight: tuple[Float[Array, "4 n"] | None, ...]
+    terms: dl.LightTerms
+    blend: Float[Array, "N K"]
+    specular_colors: Float[Array, "L 3"]
+    ranges: tuple[tuple[int, int], ...] = eqx.field(static=True)
+    lobe: bool = eqx.field(static=True)
+
+
+class TexturedProblem(eqx.Module):
+    """The textured fit's staged problem: views, the unknowns' start `(3, U)` (channel
+    major), which are free, and the shininess values (`shininess_free` the materials whose
+    shininess the solver moves)."""
+
+    views: tuple[TexturedView, ...]
+    start: Float[Array, "3 U"]
+    free_mask: Float[Array, "1 U"]
+    shininess: Float[Array, " M"]
+    blocks: tuple[Block, ...] = eqx.field(static=True)
+    fields: tuple[str, ...] = eqx.field(static=True)
+    shininess_free: tuple[int, ...] = eqx.field(static=True)
+    smoothness: float = eqx.field(static=True, default=0.0)
+
+    @property
+    def size(self) -> int:
+        return int(self.start.shape[1])
+
+
+def textured_free(scene: dl.Scene, free) -> dict[str, tuple[str, ...]]:
+    """The free fields per material name for `build_problem`, with every textured field added
+    (fixed or not, a textured field must stay out of the fixed fields' staged light, which
+    takes one colour per material)."""
+    names = scene.material_names
+    if isinstance(free, str):
+        raise dl.InputError("free: must be a list of fields, e.g. ['diffuse', 'shininess']")
+    per_material = ({name: tuple(free.get(name, ())) for name in names}
+                    if isinstance(free, dict) else {name: tuple(free) for name in names})
+    for m, field in zip(scene.textures.materials, scene.textures.fields):
+        if field not in per_material[names[m]]:
+            per_material[names[m]] += (field,)
+    return per_material
+
+
+def _blocks(scene: dl.Scene, problem: Problem, user_free) -> tuple[Block, ...]:
+    """The unknowns: per material and colour field of `problem.free` (which holds the
+    textured fields too), a texture or a constant; free where the user freed it."""
+    blocks, offset = [], 0
+    user = dict(user_free.materials)
+    for field in _FIELDS:
+        for m in dict(problem.free.materials).get(field, ()):
+            texture = scene.textures.get(m, field)
+            shape = None if texture is None else texture.shape
+            block = Block(m, field, shape, offset, m in user.get(field, ()),
+                          *(() if texture is None else (texture.wrap, texture.filter)))
+            blocks.append(block)
+            offset += block.size
+    return tuple(blocks)
+
+
+def _start_values(scene: dl.Scene, blocks, fixed: dl.Material) -> np.ndarray:
+    rows = []
+    for b in blocks:
+        texture = scene.textures.get(b.material, b.field)
+        rows.append(np.asarray(getattr(fixed, b.field))[b.material][None, :] if texture is None
+                    else np.asarray(texture.texels, np.float64).reshape(-1, 3))
+    return np.concatenate(rows)
+
+
+def _blend(blend: Float[Array, "N K"], per_sample: Float[Array, "NK 3"]) -> Float[Array, "N 3"]:
+    n, k = blend.shape
+    return jnp.sum(per_sample.reshape(n, k, -1) * blend[:, :, None], axis=1)
+
+
+def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
+                   smoothness: float = 0.0) -> TexturedProblem:
+    """Stage a textured fit from `build_problem`'s `problem` (built with `textured_free`'s
+    fields, so no textured field is folded into the fixed light) and the user's free set."""
+    blocks = _blocks(scene, problem, user_free)
+    fields = tuple(f for f in _FIELDS if any(b.field == f for b in blocks))
+    views = []
+    for view, g, model in zip(problem.views, gbuffers, (v.model for v in scene.views)):
+        n, _ = view.blend.shape
+        # Pixels in the staged order: covered pixels sorted (stably) by their material, as
+        # `build_problem` sorts them.
+        front = g.material[g.mask]
+        material = (np.where(g.front_facing[g.mask], front, g.back_material[g.mask])
+                    if model.two_sided else front)
+        order = np.argsort(material, kind="stable")
+        pixel_material = material[order]
+        assert np.array_equal(pixel_material, np.asarray(view.pixel_material))
+        uv = np.zeros((n, 2)) if g.uv is None else g.uv[g.mask][order]
+        dtype = view.target.dtype
+        ranges, index, weight = [], [], []
+        for b in blocks:
+            start = int(np.searchsorted(pixel_material, b.material, side="left"))
+            end = int(np.searchsorted(pixel_material, b.material, side="right"))
+            ranges.append((start, end))
+            if b.shape is None:
+                index.append(None)
+                weight.append(None)
+            else:
+                taps, w = dl.texture_taps(b.shape, uv[start:end], wrap=b.wrap, filter=b.filter)
+                index.append(jnp.asarray(np.asarray(taps).T, jnp.int32))
+                weight.append(jnp.asarray(np.asarray(w).T, dtype))
+        lobe = "specular" in fields and view.plan.lobe
+        basis = []
+        for field in fields:
+            if field == "specular" and lobe:
+                light = jnp.zeros_like(view.light_in[0])
+            else:
+                light = _light_of_field(field, view.light_in, view.specular_in)
+            basis.append((_blend(view.blend, light) * view.sqrt_weight).T)
+        fixed_light = (_blend(view.blend, view.constant) if view.plan.constant
+                       else jnp.zeros_like(view.target))
+        views.append(TexturedView(
+            basis=jnp.stack(basis),
+            target=((view.target - fixed_light) * view.sqrt_weight).T,
+            sqrt_weight=view.sqrt_weight.T,
+            index=tuple(index),
+            weight=tuple(weight),
+            terms=view.terms,
+            blend=view.blend,
+            specular_colors=view.light_colors[2],
+            ranges=tuple(ranges),
+            lobe=lobe,
+        ))
+    start = _start_values(scene, blocks, problem.fixed)
+    free_mask = np.zeros((1, start.shape[0]))
+    for b in blocks:
+        free_mask[0, b.offset:b.offset + b.size] = float(b.free)
+    dtype = problem.fixed.shininess.dtype
+    return TexturedProblem(
+        views=tuple(views),
+        start=jnp.asarray(start.T, dtype),
+        free_mask=jnp.asarray(free_mask, dtype),
+        shininess=problem.fixed.shininess,
+        blocks=blocks,
+        fields=fields,
+        shininess_free=tuple(dict(user_free.materials).get("shininess", ())),
+        smoothness=float(smoothness),
+    )
+
+
+def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
+    """Each view's weighted light per field `(F, 3, N)` at these shininess values."""
+    out = []
+    for view in problem.views:
+        basis = view.basis
+        if view.lobe:
+            terms = view.terms
+            specular = _blend(view.blend, dl.incoming_specular(
+                terms, shininess[terms.material], view.specular_colors)).T * view.sqrt_weight
+            basis = basis.at[problem.fields.index("specular")].set(specular)
+        out.append(basis)
+    return out
+
+
+# The products below gather and scatter one channel at a time: on a CPU a 1-D gather is
+# ~6x faster per element than one of 3-vectors, and the channels never mix.
+def _lookup(x: Float[Array, "3 B"], index: Int[Array, "4 n"], weight: Float[Array, "4 n"]
+            ) -> Float[Array, "3 n"]:
+    return jnp.stack([jnp.sum(x[c][index] * weight, axis=0) for c in range(3)])
+
+
+def _splat(values: Float[Array, "3 n"], index: Int[Array, "4 n"], weight: Float[Array, "4 n"],
+           size: int) -> Float[Array, "3 B"]:
+    return jnp.stack([jax.ops.segment_sum((weight * values[c][None, :]).reshape(-1),
+                                          index.reshape(-1), num_segments=size)
+                      for c in range(3)])
+
+
+def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"]) -> list:
+    """`A x` per view `(3, N)`: each pixel's weighted colour from the unknowns."""
+    out = []
+    for view, basis in zip(problem.views, bases):
+        image = jnp.zeros_like(view.target)
+        for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
+                                                  view.weight):
+            if start == end:
+                continue
+            own = x[:, b.offset:b.offset + b.size]
+            value = own if index is None else _lookup(own, index, weight)
+            light = basis[problem.fields.index(b.field), :, start:end]
+            image = image.at[:, start:end].add(light * value)
+        out.append(image)
+    return out
+
+
+def _apply_transpose(problem: TexturedProblem, bases, residuals, *, square: bool = False
+                     ) -> Float[Array, "3 U"]:
+    """`A^T r`: each pixel's weighted residual onto the unknowns it reads. With `square`,
+    `residuals` are ignored and the squares of `A`'s entries are summed instead: its
+    column norms, the Jacobi preconditioner's inverse (zero for an unknown no pixel sees)."""
+    out = jnp.zeros((3, problem.size), problem.start.dtype)
+    for view, basis, r in zip(problem.views, bases, residuals):
+        for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
+                                                  view.weight):
+            if start == end:
+                continue
+            light = basis[problem.fields.index(b.field), :, start:end]
+            values = light**2 if square else light * r[:, start:end]
+            if index is None:
+                part = jnp.sum(values, axis=1, keepdims=True)
+            else:
+                part = _splat(values, index, weight**2 if square else weight, b.size)
+            out = out.at[:, b.offset:b.offset + b.size].add(part)
+    return out
+
+
+def _column_norms(problem: TexturedProblem, bases) -> Float[Array, "3 U"]:
+    return _apply_transpose(problem, bases, [None] * len(bases), square=True)
+
+
+def _neighbours(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of 4-neighbouring texels of every free texture (the smoothness prior's edges),
+    across the edge where the texture repeats."""
+    first, second = [], []
+    for b in problem.blocks:
+        if b.shape is None or not b.free:
+            continue
+        h, w = b.shape
+        grid = np.arange(h * w).reshape(h, w) + b.offset
+        for axis in (0, 1):
+            keep = np.ones_like(grid, bool)
+            if b.wrap == "clamp":  # no edge across the texture's border
+                keep[(-1, slice(None)) if axis == 0 else (slice(None), -1)] = False
+            first.append(grid[keep])
+            second.append(np.roll(grid, -1, axis=axis)[keep])
+    if not first:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    return np.concatenate(first).astype(np.int32), np.concatenate(second).astype(np.int32)
+
+
+def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array, "3 U"]:
+    """`L v` for the graph Laplacian of the smoothness prior's texel pairs."""
+    i, j = _neighbours(problem)
+    d = v[:, i] - v[:, j]
+    return jnp.zeros_like(v).at[:, i].add(d).at[:, j].add(-d)
+
+
+def _normal_operator(problem: TexturedProblem, bases):
+    """`v -> M (A^T A + lambda L) M v` (`M` the free mask, `L` the prior's graph
+    Laplacian), positive semidefinite."""
+    mask = problem.free_mask
+
+    def mv(v):
+        v = v * mask
+        out = _apply_transpose(problem, bases, _apply(problem, bases, v))
+        if problem.smoothness:
+            out = out + problem.smoothness * _laplacian(problem, v)
+        return out * mask
+
+    return mv
+
+
+@dataclasses.dataclass(frozen=True)
+class CGSettings:
+    """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
+    largest entry) and step limit."""
+
+    tolerance: float = 1e-13
+    max_steps: int = 4000
+
+
+def _solve(problem: TexturedProblem, bases, rhs, settings: CGSettings):
+    """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
+    Jacobi-preconditioned conjugate gradients. **Returns:** `(solution, steps)`."""
+    dtype = problem.start.dtype
+    diagonal = _column_norms(problem, bases)
+    if problem.smoothness:
+        i, j = _neighbours(problem)
+        count = jnp.zeros((1, problem.size), dtype).at[:, i].add(1.0).at[:, j].add(1.0)
+        diagonal = diagonal + problem.smoothness * count
+    seen = (diagonal > 0) & (problem.free_mask > 0)
+    struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
+    operator = lx.FunctionLinearOperator(_normal_operator(problem, bases), struct,
+                                         tags=lx.positive_semidefinite_tag)
+    # The preconditioner and the tolerance only steer the iteration: no derivative flows
+    # through them (lineax refuses a tangent in `options`).
+    inverse = jax.lax.stop_gradient(jnp.where(seen, 1.0 / jnp.where(seen, diagonal, 1.0), 1.0))
+    preconditioner = lx.FunctionLinearOperator(lambda v: v * inverse, struct,
+                                               tags=lx.positive_semidefinite_tag)
+    rhs = jnp.where(seen, rhs, 0.0)
+    scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
+    # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
+    # absolute floor relative to the largest entry, as entries of b near zero would
+    # otherwise never pass.
+    solver = lx.CG(rtol=settings.tolerance, atol=settings.tolerance * scale,
+                   max_steps=settings.max_steps)
+    solution = lx.linear_solve(operator, rhs, solver,
+                               options={"preconditioner": preconditioner}, throw=False)
+    return jnp.where(seen, solution.value, 0.0), solution.stats["num_steps"]
+
+
+def _shininess(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
+    if not problem.shininess_free:
+        return problem.shininess
+    return problem.shininess.at[jnp.asarray(problem.shininess_free)].set(
+        shininess_of(log_shininess))
+
+
+def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array, " E"]:
+    """The smoothness prior's rows of the residual, `sqrt(lambda) (x_i - x_j)`."""
+    i, j = _neighbours(problem)
+    free = x * problem.free_mask
+    return (math.sqrt(problem.smoothness) * (free[:, i] - free[:, j])).reshape(-1)
+
+
+def _solve_unknowns(problem: TexturedProblem, bases, settings: CGSettings):
+    start = problem.start
+    left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, start))]
+    rhs = _apply_transpose(problem, bases, left)
+    if problem.smoothness:
+        rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
+    delta, steps = _solve(problem, bases, rhs * problem.free_mask, settings)
+    return start + delta, steps
+
+
+def _residual_at(problem: TexturedProblem, bases, x) -> Float[Array, " R"]:
+    residual = [(a - v.target).reshape(-1) for v, a in
+                zip(problem.views, _apply(problem, bases, x))]
+    if problem.smoothness:  # the prior's rows, so LM minimises the same objective
+        residual.append(_prior_rows(problem, x))
+    return jnp.concatenate(residual)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _project(log_shininess, problem: TexturedProblem, settings: CGSettings):
+    bases = _bases(problem, _shininess(problem, log_shininess))
+    x, steps = _solve_unknowns(problem, bases, settings)
+    return x, _residual_at(problem, bases, x), steps
+
+
+@_project.defjvp
+def _project_jvp(settings, primals, tangents):
+    """The derivative of the projection (Golub and Pereyra's): with `N = A^T A (+ lambda L)`
+    and `x` optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`. One more
+    CG solve per direction, whose failure to converge is reported in the result rather than
+    raised (lineax's own JVP raises)."""
+    log_shininess, problem = primals
+    direction = tangents[0]
+    bases_of = lambda t: _bases(problem, _shininess(problem, t))
+    bases = bases_of(log_shininess)
+    x, steps = _solve_unknowns(problem, bases, settings)
+    left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
+    _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
+                       (direction,))  # dA x
+    _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
+                        (log_shininess,), (direction,))  # dA^T (b - A x)
+    rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
+    dx, _ = _solve(problem, bases, rhs, settings)
+    image = _apply(problem, bases, dx)
+    dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
+    if problem.smoothness:
+        dr.append(_prior_rows(problem, dx))
+    zero_steps = np.zeros(np.shape(steps), jax.dtypes.float0)
+    return (x, _residual_at(problem, bases, x), steps), (dx, jnp.concatenate(dr), zero_steps)
+
+
+def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
+    """The least-squares unknowns `(3, U)` at these shininess values, the weighted residual
+    they leave (and the prior's rows, with a smoothness prior), and the CG steps taken;
+    differentiable in the shininess (`_project_jvp`)."""
+    return _project(log_shininess, problem, settings)
+
+
+def _material_losses(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
+    """Each material's share of the projected loss (materials own disjoint pixels), from a
+    rougher solve: it only ranks the start candidates."""
+    x, _, _ = project(log_shininess, problem, CGSettings(1e-4, 80))
+    bases = _bases(problem, _shininess(problem, log_shininess))
+    losses = jnp.zeros(problem.shininess.shape, x.dtype)
+    for view, image in zip(problem.views, _apply(problem, bases, x)):
+        material = view.terms.material.reshape(view.blend.shape)[:, 0]
+        losses = losses + jax.ops.segment_sum(jnp.sum((image - view.target) ** 2, axis=0),
+                                              material, num_segments=losses.shape[0])
+    return losses
+
+
+@eqx.filter_jit
+def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
+    """Per material with a free shininess, the start (its given value or one of a log grid)
+    whose projected loss is least: a lobe that starts on no pixel would not move."""
+    given = jnp.log(jnp.maximum(problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3))
+    grid = jnp.log(jnp.asarray(_START_GRID, given.dtype))
+    candidates = jnp.concatenate([given[None], jnp.broadcast_to(
+        grid[:, None], (grid.size, given.size))])
+    losses = jax.lax.map(lambda c: _material_losses(problem, c), candidates)
+    best = jnp.argmin(losses[:, jnp.asarray(problem.shininess_free)], axis=0)
+    return candidates[best, jnp.arange(given.size)]
+
+
+def _residual(y, problem):
+    return project(y, problem)[1]
+
+
+@eqx.filter_jit
+def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
+    solution = optx.least_squares(_residual, solver, y0, args=problem, max_steps=max_steps,
+                                  throw=False)
+    return solution.value, solution.result, solution.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _final(problem: TexturedProblem, y):
+    return project(y, problem)
+
+
+def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
+                   multistart: bool = True):
+    """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
+    on the projected residual), then the closed-form unknowns there. **Returns:** `(x, y,
+    result, steps, cg_steps, residual)`."""
+    if problem.shininess_free:
+        y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
+            problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
+        y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
+        y, result, steps = _lm(problem, y0, solver, max_steps)
+    else:
+        y = jnp.zeros((0,), problem.start.dtype)
+        result, steps = optx.RESULTS.successful, jnp.array(0)
+    x, residual, cg_steps = _final(problem, y)
+    return x, y, result, int(steps), int(cg_steps), residual
+
+
+def _probes(problem: TexturedProblem, spacing: int) -> np.ndarray:
+    """Probe vectors `(P, U)`: one per field for the constants (different materials' are
+    independent), and per field and offset `(a, b)` the texels `(a + i d, b + j d)` of its
+    free textures."""
+    probes = []
+    for field in problem.fields:
+        constants = [b for b in problem.blocks if b.field == field and b.free and b.shape is None]
+        if constants:
+            p = np.zeros(problem.size)
+            p[[b.offset for b in constants]] = 1.0
+            probes.append(p)
+        textures = [b for b in problem.blocks if b.field == field and b.free
+                    and b.shape is not None]
+        if not textures:
+            continue
+        dy = min(spacing, max(b.shape[0] for b in textures))
+        dx = min(spacing, max(b.shape[1] for b in textures))
+        for a in range(dy):
+            for c in range(dx):
+                p = np.zeros(problem.size)
+                for b in textures:
+                    h, w = b.shape
+                    grid = np.zeros((h, w))
+                    grid[a::dy, c::dx] = 1.0
+                    p[b.offset:b.offset + b.size] = grid.reshape(-1)
+                probes.append(p)
+    return np.stack(probes) if probes else np.zeros((0, problem.size))
+
+
+@eqx.filter_jit
+def _inverse_diagonal(problem: TexturedProblem, y, probes: Float[Array, "P U"],
+                      settings: CGSettings):
+    """The probed diagonal of `(A^T A + lambda L)^-1` per channel and unknown `(3, U)`."""
+    bases = _bases(problem, _shininess(problem, y))
+
+    def one(probe):
+        rhs = jnp.broadcast_to(probe[None, :], (3, problem.size)) * problem.free_mask
+        return _solve(problem, bases, rhs, settings)[0] * probe[None, :]
+
+    return jnp.sum(jax.lax.map(one, probes, batch_size=8), axis=0)
+
+
+@eqx.filter_jit
+def _sensitivities(problem: TexturedProblem, y):
+    """The unknowns' Jacobian by log-shininess `(3, U, S)` and the projected residual's `(R,
+    S)` (how the closed form moves with shininess, and the variable-projection Jacobian)."""
+    fn = lambda t: project(t, problem)[:2]
+    return jax.jacfwd(fn)(y)
+
+
+def analyse_textured(problem: TexturedProblem, x, y, residual, *,
+                     spacing: int = PROBE_SPACING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(observed, std_errors, shininess_std_errors)` at a solution: per channel and unknown
+    `(3, U)` whether a usable pixel reads it (free ones only) and its standard error (NaN
+    where not observed), and the free shininess values' (see the module)."""
+    bases = _bases(problem, _shininess(problem, jnp.asarray(y)))
+    norms = np.asarray(_column_norms(problem, bases))
+    observed = (norms > 0) & (np.asarray(problem.free_mask) > 0)
+    residual = np.asarray(residual)
+    data_rows = sum(v.target.size for v in problem.views)
+    used = int(np.count_nonzero(np.concatenate(
+        [np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])))
+    unknowns = int(observed.sum()) + len(problem.shininess_free)
+    sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(used - unknowns, 1)
+    probes = jnp.asarray(_probes(problem, spacing), problem.start.dtype)
+    variance = sigma2 * np.asarray(_inverse_diagonal(problem, jnp.asarray(y), probes,
+                                                     CGSettings(1e-5, 500)))
+    shininess_se = np.zeros(0)
+    if problem.shininess_free:
+        jac_x, jac_r = _sensitivities(problem, jnp.asarray(y))
+        jac_r, jac_x = np.asarray(jac_r)[:data_rows], np.asarray(jac_x)
+        cov_y = sigma2 * np.linalg.pinv(jac_r.T @ jac_r)
+        shininess_se = np.sqrt(np.maximum(np.diag(cov_y), 0.0)) * np.exp(np.asarray(y))
+        # The shininess's uncertainty carried into the unknowns: diag(J_x cov_y J_x^T).
+        variance = variance + np.einsum("cus,st,cut->cu", jac_x, cov_y, jac_x)
+    std_errors = np.where(observed, np.sqrt(np.maximum(variance, 0.0)), np.nan)
+    return observed, std_errors, shininess_se
+
+
+def _step_reason(result, steps: int) -> str:
+    message = optx.RESULTS[result]
+    if not message:
+        return ""
+    if message in (optx.RESULTS[optx.RESULTS.nonlinear_max_steps_reached],
+                   optx.RESULTS[optx.RESULTS.max_steps_reached]):
+        return (f"the step limit ({steps} steps) was reached before the shininess settled: "
+                "raise max_steps (--max-steps), or start closer (init, --init)")
+    return f"solver: {message}"
+
+
+def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, solver,
+                 solver_name: str, max_steps: int, multistart: bool | None,
+                 noise_sigma: float | None, smoothness: float, gbuffers, budget, report,
+                 clock) -> FitResult:
+    """`fitting.fit` for a scene with textures (in float64; see the module): stages, solves
+    and analyses, and returns the `FitResult` with the fitted textures, their standard
+    errors and observed texels."""
+    used = sorted({int(m) for g in gbuffers for m in np.unique(g.material[g.mask])})
+    user = resolve_free(free, scene.material_names, used=used)
+    problem = clock.time("staging", lambda: build_problem(
+        scene, targets, free=textured_free(scene, free), init=init, weights=weights,
+        clip_level=clip_level, gbuffers=gbuffers, budget=budget, report=report))
+    staged = clock.time("staging", lambda: stage_textured(scene, problem, user, gbuffers,
+                                                          smoothness))
+    start = time.perf_counter()
+    x, y, result, steps, cg_steps, residual = solve_textured(
+        staged, solver, max_steps=max_steps, multistart=multistart is not False)
+    seconds = time.perf_counter() - start
+    clock.add(solve=seconds)
+    observed, std_errors, shininess_se = clock.time(
+        "analysis", lambda: analyse_textured(staged, x, y, residual))
+    x = np.asarray(x)
+    residual = np.asarray(residual)
+    data_rows = sum(v.target.size for v in staged.views)
+    rss = float(np.sum(residual[:data_rows] ** 2))
+    usable = int(sum(np.count_nonzero(np.asarray(v.sqrt_weight)) for v in staged.views))
+    rmse = math.sqrt(rss / max(usable, 1))
+    names = scene.material_names
+    fixed = jax.tree.map(np.asarray, problem.fixed)
+    values = {f: np.array(getattr(fixed, f), np.float64) for f in dl.TEXTURE_FIELDS}
+    shininess = np.array(fixed.shininess, np.float64)
+    shininess[list(staged.shininess_free)] = np.exp(np.asarray(y))
+    textures, texture_se, observed_texels, std = {}, {}, {}, {}
+    undetermined = []
+    for b in staged.blocks:
+        rows = slice(b.offset, b.offset + b.size)
+        name = names[b.material]
+        if b.shape is None:
+            values[b.field][b.material] = x[:, rows][:, 0]
+            if b.free:
+                std.setdefault(name, {})[b.field] = std_errors[:, rows][:, 0].tolist()
+            continue
+        h, w = b.shape
+        texels = x[:, rows].T.reshape(h, w, 3)
+        textures.setdefault(name, {})[b.field] = scene.textures.get(
+            b.material, b.field).with_texels(texels)
+        values[b.field][b.material] = texels.reshape(-1, 3).mean(axis=0)
+        if b.free:
+            seen = observed[:, rows].all(axis=0).reshape(h, w)
+            observed_texels.setdefault(name, {})[b.field] = seen
+            texture_se.setdefault(name, {})[b.field] = std_errors[:, rows].T.reshape(h, w, 3)
+            if not seen.all():
+                undetermined.append({
+                    "parameters": [f"{name}.{b.field}"], "combination": None,
+                    "description": f"{int((~seen).sum())} of {h * w} texels of {name}'s "
+                                   f"{b.field} texture are read by no usable pixel: left at "
+                                   "their start values"})
+    for k, m in enumerate(staged.shininess_free):
+        std.setdefault(names[m], {})["shininess"] = float(shininess_se[k])
+    materials = dl.unstack_materials(dl.Material(
+        **{f: jnp.asarray(v) for f, v in values.items()}, shininess=jnp.asarray(shininess)))
+    reason = _step_reason(result, steps)
+    if not reason and not (math.isfinite(rss) and np.all(np.isfinite(x))):
+        reason = "the loss or the parameters are not finite"
+    if not reason and noise_sigma is not None and rmse > 3.0 * noise_sigma + 1e-9:
+        reason = f"residual RMSE {rmse:.3g} is far above the noise level ({noise_sigma:.3g})"
+    if not reason and int(cg_steps) >= CGSettings().max_steps:
+        reason = (f"the texels' conjugate-gradient solve did not converge in {cg_steps} steps "
+                  "(texels seen too little to be determined: add views, or a "
+                  "texture_smoothness prior)")
+    return FitResult(
+        materials=dict(zip(names, materials)),
+        std_errors={n: {f: std[n][f] for f in MATERIAL_FIELDS if f in std[n]}
+                    for n in names if n in std},
+        undetermined=undetermined,
+        converged=not reason, reason=reason, loss=0.5 * rss, rmse=rmse, iterations=steps,
+        result=result, solver=solver_name, seconds=seconds, compile_seconds=0.0,
+        dtype="float64", notes=list(report.notes), pixels=list(report.pixels),
+        pixel_use=list(report.pixel_use), textures=textures, texture_std_errors=texture_se,
+        observed_texels=observed_texels,
+    )

@@ -1,0 +1,179 @@
+"""Fitting textures: a known texture recovered per texel from the `textured` preset, the
+probed standard errors against the dense inverse and against the scatter of noisy fits,
+texels no pixel sees, the result's files and the options that cannot apply."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import dataset
+
+import data_synth
+import difflight as dl
+import fitting
+from fitting import _texfit
+from fitting._cli import main
+from fitting._params import resolve_free
+from fitting._problem import build_problem
+
+
+SIZE = (40, 40)  # a 40x40 colour texture and a 5x5 specular one, four 40x40 views
+
+
+def _exact(folder):
+    with jax.enable_x64(True):
+        truth = dl.load_scene(folder / "scene.json")
+        return truth, [np.asarray(t) for t in truth.render()]
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    folder = dataset("textured", SIZE)
+    truth, exact = _exact(folder)
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    return folder, truth, scene, fitting.fit(scene, exact)
+
+
+def test_fit_recovers_a_known_texture(fitted):
+    """From flat neutral textures, every observed texel of both textures, the ambient colour
+    and the shininess come back to 1e-6 relative on exact targets."""
+    _, truth, _, result = fitted
+    assert result.converged, result.reason
+    truth_textures = {"print": {f: np.asarray(truth.textures.get(0, f).texels)
+                                for f in ("diffuse", "specular")}}
+    errors = fitting.texture_errors(result, truth_textures)
+    assert set(errors) == {"print.diffuse", "print.specular"}
+    for name, e in errors.items():
+        assert e["max"] < 1e-6, (name, e)
+        assert e["observed"] > 0.9 * np.prod(result.textures["print"][name[6:]].shape)
+    np.testing.assert_allclose(result.materials["print"].shininess, 40.0, rtol=1e-6)
+    np.testing.assert_allclose(result.materials["print"].ambient, 0.05, rtol=1e-6)
+    table = fitting.parameter_table(result, None, truth_textures)
+    assert "print.diffuse: 40x40 texture" in table and "relative error max" in table
+
+
+def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
+    """`save` writes the textures as EXR beside the JSON, whose materials block points to
+    them: pasted into the scene file, it renders the fit."""
+    folder, truth, _, result = fitted
+    result.save(tmp_path / "result.json")
+    saved = json.loads((tmp_path / "result.json").read_text())
+    diffuse = saved["materials"]["print"]["diffuse"]
+    assert diffuse["texture"] == "result.print.diffuse.exr"
+    assert (tmp_path / "result.print.diffuse.std_error.exr").is_file()
+    assert (tmp_path / "result.print.specular.observed.png").is_file()
+    assert saved["textures"]["print.diffuse"]["observed_texels"] > 0
+    data = json.loads((folder / "scene.json").read_text())
+    data["materials"] = saved["materials"]
+    for view in data["views"]:
+        view.pop("target")
+    (tmp_path / "sheet.obj").write_text((folder / "sheet.obj").read_text())
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    with jax.enable_x64(True):
+        again = dl.load_scene(tmp_path / "scene.json").render()
+        want = truth.render()
+    for a, b in zip(again, want):
+        np.testing.assert_allclose(a, b, atol=2e-6)  # float32 EXR texels
+
+
+def _small_problem(folder, targets, free=("diffuse", "specular", "shininess")):
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    user = resolve_free(free, scene.material_names)
+    problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free))
+    return _texfit.stage_textured(scene, problem, user, scene.gbuffers())
+
+
+def test_probed_inverse_diagonal_matches_the_dense_inverse():
+    """The probed diagonal of `(A^T A)^-1` against the inverse of the dense normal matrix
+    built column by column from the operator: within 1% (median), 10% at worst."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact)
+        y = jnp.log(jnp.array([40.0]))
+        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+        mv = _texfit._normal_operator(staged, bases)
+        u = staged.size
+        columns = jax.vmap(lambda e: mv(jnp.broadcast_to(e, (3, u))))(jnp.eye(u))
+        probes = jnp.asarray(_texfit._probes(staged, _texfit.PROBE_SPACING))
+        probed = np.asarray(_texfit._inverse_diagonal(staged, y, probes,
+                                                      _texfit.CGSettings(1e-12, 4000)))
+    for c in range(3):
+        normal = np.asarray(columns[:, c, :])
+        seen = np.diag(normal) > 0
+        exact_diag = np.diag(np.linalg.inv(normal[np.ix_(seen, seen)]))
+        error = np.abs(probed[c, seen] - exact_diag) / exact_diag
+        assert np.median(error) < 0.01 and error.max() < 0.1, np.quantile(error, [0.5, 1])
+
+
+@pytest.mark.slow
+def test_texel_standard_errors_are_calibrated():
+    """Gaussian noise on the targets: the errors of the observed texels, divided by their
+    standard errors, cover 95% within 1.96 (within a few percent, over ~1700 texels)."""
+    folder = dataset("textured", (32, 32))
+    truth, exact = _exact(folder)
+    rng = np.random.default_rng(3)
+    sigma = 0.01
+    noisy = [t + rng.normal(0.0, sigma, t.shape) for t in exact]
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    result = fitting.fit(scene, noisy, noise_sigma=sigma)
+    assert result.converged, result.reason
+    fitted = np.asarray(result.textures["print"]["diffuse"].texels)
+    true = np.asarray(truth.textures.get(0, "diffuse").texels)
+    se = result.texture_std_errors["print"]["diffuse"]
+    seen = result.observed_texels["print"]["diffuse"]
+    z = ((fitted - true) / se)[seen]
+    coverage = float(np.mean(np.abs(z) < 1.96))
+    assert 0.92 < coverage < 0.975, coverage
+
+
+def test_unseen_texels_keep_their_start_and_a_prior_fills_them():
+    """Texels read by no usable pixel (the left half of every view masked) stay at their
+    start, are reported, and have no standard error; a smoothness prior fills them from
+    their neighbours."""
+    folder = dataset("textured", SIZE)
+    truth, exact = _exact(folder)
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    weights = []
+    for t in exact:
+        w = np.ones(t.shape[:2])
+        w[:, : t.shape[1] // 2] = 0.0
+        weights.append(w)
+    free = {"print": ["diffuse"]}
+    result = fitting.fit(scene, exact, free=free, weights=weights)
+    seen = result.observed_texels["print"]["diffuse"]
+    assert 0 < seen.sum() < seen.size
+    texels = np.asarray(result.textures["print"]["diffuse"].texels)
+    np.testing.assert_array_equal(texels[~seen], 0.5)  # NEUTRAL's diffuse
+    assert np.all(np.isnan(result.texture_std_errors["print"]["diffuse"][~seen]))
+    assert any("texels of print's diffuse texture are read by no usable pixel" in
+               u["description"] for u in result.undetermined)
+    smooth = fitting.fit(scene, exact, free=free, weights=weights, texture_smoothness=1e-3)
+    filled = np.asarray(smooth.textures["print"]["diffuse"].texels)
+    assert np.all(np.isfinite(filled)) and not np.allclose(filled[~seen], 0.5)
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"free_lights": ["diffuse"]}, "free_lights: a textured fit"),
+    ({"dtype": "float32"}, "dtype: a textured fit runs in float64"),
+    ({"method": "joint"}, "method: a textured fit"),
+    ({"texture_smoothness": -1.0}, "texture_smoothness: must be"),
+])
+def test_options_that_cannot_apply_are_errors(options, match):
+    folder = dataset("textured", (16, 16))
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    with pytest.raises(dl.InputError, match=match):
+        fitting.fit(scene, **options)
+
+
+def test_cli_fits_a_textured_preset(tmp_path, capsys):
+    """`difflight fit` on a textured dataset: the table reports each texture against the
+    truth, and the textures are written beside the result."""
+    folder = dataset("textured", (24, 24))
+    out = tmp_path / "r.json"
+    assert main(["fit", str(folder / "scene.json"), "--init", "neutral", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "print.diffuse: 24x24 texture" in printed and "relative error max" in printed
+    assert (tmp_path / "r.print.diffuse.exr").is_file()
