@@ -686,6 +686,166 @@ def render_many(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _textured_one(size: int, adam: bool) -> dict:
+    """The `textured` preset at `size` (colour texture `size` x `size`, four views of it):
+    a fit from the neutral guess on exact float64 targets, twice in this process (the second
+    is warm), its errors over the observed texels, and Adam on the texels at the fitted
+    shininess (the usual way: a tuned learning rate), timed to 1e-4."""
+    folder = data_synth.write_preset("textured", Path(tempfile.mkdtemp()) / "t", size=(size, size))
+    with jax.enable_x64(True):
+        truth = dl.load_scene(folder / "scene.json")
+        exact = [np.asarray(t) for t in truth.render()]
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    true = {"print": {f: np.asarray(truth.textures.get(0, f).texels) for f in
+                      ("diffuse", "specular")}}
+    start = time.perf_counter()
+    cold = fitting.fit(scene, exact)
+    cold_s = time.perf_counter() - start
+    start = time.perf_counter()
+    warm = fitting.fit(scene, exact)
+    warm_s = time.perf_counter() - start
+    errors = fitting.texture_errors(warm, true)
+    row = {"size": size, "cold_s": cold_s, "warm_s": warm_s, "timings": warm.timings,
+           "cold_timings": cold.timings, "steps": warm.iterations,
+           "errors": errors, "converged": warm.converged,
+           "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if adam:
+        row["adam"] = _textured_adam(scene, exact, warm, true)
+    if size == 128:
+        _texture_picture(warm, true, Path(__file__).parent / "texture_fit.png")
+    return row
+
+
+def _textured_adam(scene, exact, result, true) -> dict:
+    """optax Adam on every free unknown (texels and constants) at the fitted shininess, the
+    learning rate the best of a sweep: seconds to every observed texel within 1e-4."""
+    from fitting import _texfit
+    from fitting._params import resolve_free
+
+    free = fitting.DEFAULT_FREE
+    with jax.enable_x64(True):
+        problem = build_problem(scene, exact, free=_texfit.textured_free(scene, free))
+        staged = _texfit.stage_textured(scene, problem, resolve_free(free, scene.material_names),
+                                        scene.gbuffers())
+        staged = eqx.tree_at(lambda p: p.shininess, staged, jnp.asarray(
+            [result.materials["print"].shininess]))
+        bases = _texfit._bases(staged, staged.shininess)
+        blocks = {b.field: b for b in staged.blocks}
+        target = {f: jnp.asarray(true["print"][f].reshape(-1, 3).T) for f in true["print"]}
+        seen = {f: jnp.asarray(result.observed_texels["print"][f].reshape(-1)) for f in target}
+
+        def loss(x):
+            images = _texfit._apply(staged, bases, x)
+            return 0.5 * sum(jnp.sum((a - v.target) ** 2) for v, a in zip(staged.views, images))
+
+        def error(x):
+            worst = 0.0
+            for f, t in target.items():
+                b = blocks[f]
+                e = jnp.abs(x[:, b.offset:b.offset + b.size] - t) / jnp.maximum(jnp.abs(t), 1e-3)
+                worst = jnp.maximum(worst, jnp.max(jnp.where(seen[f][None, :], e, 0.0)))
+            return worst
+
+        best = None
+        for rate in (1e-3, 3e-3, 1e-2, 3e-2):
+            optimizer = optax.adam(rate)
+
+            @jax.jit
+            def run(x, state, rate=rate, optimizer=optimizer):
+                def step(carry, _):
+                    x, state = carry
+                    g = jax.grad(loss)(x) * staged.free_mask
+                    updates, state = optimizer.update(g, state)
+                    x = optax.apply_updates(x, updates)
+                    return (x, state), error(x)
+                (x, state), errs = jax.lax.scan(step, (x, state), None, length=500)
+                return x, state, errs
+
+            x = staged.start
+            state = optimizer.init(x)
+            run(x, state)  # compile
+            start = time.perf_counter()
+            errs_all, reached = [], None
+            for chunk in range(8):  # at most 4000 steps
+                x, state, errs = jax.block_until_ready(run(x, state))
+                errs_all.extend(np.asarray(errs).tolist())
+                hit = np.flatnonzero(np.asarray(errs) < 1e-4)
+                if hit.size:
+                    reached = chunk * 500 + int(hit[0]) + 1
+                    break
+            seconds = time.perf_counter() - start
+            per_step = seconds / len(errs_all)
+            entry = {"rate": rate, "steps": reached, "final_error": errs_all[-1],
+                     "seconds": None if reached is None else reached * per_step,
+                     "ran_s": seconds, "ran_steps": len(errs_all)}
+            if best is None or (entry["seconds"] or math.inf, entry["final_error"]) < (
+                    best["seconds"] or math.inf, best["final_error"]):
+                best = entry
+    return best
+
+
+def _texture_picture(result, true, path: Path) -> None:
+    """target | fit | log10 relative error of the colour texture (unobserved texels gray)."""
+    from matplotlib.figure import Figure
+
+    fitted = np.asarray(result.textures["print"]["diffuse"].texels)
+    truth = true["print"]["diffuse"]
+    seen = result.observed_texels["print"]["diffuse"]
+    error = np.where(seen, np.log10(np.max(np.abs(fitted - truth) / np.maximum(truth, 1e-3),
+                                           axis=-1) + 1e-17), np.nan)
+    fig = Figure(figsize=(11, 3.6), layout="constrained")
+    axes = fig.subplots(1, 3)
+    shown = lambda t: np.asarray(dl.srgb_encode(np.clip(t, 0.0, 1.0)))
+    axes[0].imshow(shown(truth), interpolation="nearest")
+    axes[0].set_title("true colour texture")
+    axes[1].imshow(shown(fitted), interpolation="nearest")
+    axes[1].set_title("fitted (from flat gray)")
+    image = axes[2].imshow(error, cmap="magma", interpolation="nearest")
+    axes[2].set_title("log10 relative error per texel")
+    fig.colorbar(image, ax=axes[2], shrink=0.9)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.savefig(path, dpi=80)
+
+
+def run_textured(sizes=(64, 128, 256)) -> list[dict]:
+    rows = []
+    for size in sizes:
+        done = subprocess.run([sys.executable, __file__, "textured-one", str(size),
+                               "adam" if size <= 128 else "-"], capture_output=True, text=True,
+                              timeout=3600, env=dict(os.environ, DIFFLIGHT_CACHE="off"))
+        if done.returncode != 0:
+            raise RuntimeError(f"textured {size}: {done.stderr[-800:]}")
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        print(render_textured(rows[-1:]).splitlines()[-1], flush=True)
+    return rows
+
+
+def render_textured(rows: list[dict]) -> str:
+    lines = ["| size (views, colour texture) | unknowns | cold fit s | warm fit s | staging s | "
+             "solve s | analysis s | LM steps | max rel. error colour / specular | "
+             "Adam to 1e-4 s (rate) | peak RSS MiB |", "|---" * 11 + "|"]
+    for r in rows:
+        t = r["timings"]
+        e = r["errors"]
+        adam = r.get("adam")
+        if adam is None:
+            adam_text = "not run"
+        elif adam["seconds"] is None:
+            adam_text = (f"not reached in {adam['ran_steps']} steps ({adam['ran_s']:.0f} s, "
+                         f"error {adam['final_error']:.1e}; rate {adam['rate']:g})")
+        else:
+            adam_text = f"{adam['seconds']:.1f} ({adam['rate']:g})"
+        unknowns = 3 * (r["size"] ** 2 + (r["size"] // 8) ** 2 + 1)
+        lines.append(
+            f"| {r['size']}² | {unknowns} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
+            f"{t.get('staging', 0):.1f} | {t['solve']:.1f} | {t['analysis']:.1f} | {r['steps']} | "
+            f"{e['print.diffuse']['max']:.1e} / {e['print.specular']['max']:.1e} | {adam_text} | "
+            f"{r['peak_rss_mib']:.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a reduced set, under a minute")
@@ -707,6 +867,10 @@ if __name__ == "__main__":
     elif sys.argv[1:2] == ["materials"]:
         count, size, method = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
         print(json.dumps(_many_materials_one(count, size, method)))
+    elif sys.argv[1:2] == ["textured-one"]:
+        print(json.dumps(_textured_one(int(sys.argv[2]), sys.argv[3] == "adam")))
+    elif sys.argv[1:2] == ["textures"]:  # this section alone
+        print(render_textured(run_textured()))
     elif sys.argv[1:2] == ["many-materials"]:  # this section alone
         print(render_many_materials(run_many_materials()))
     elif sys.argv[1:2] == ["ttr"]:  # this section alone: `python benchmarks/bench.py ttr`

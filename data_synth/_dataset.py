@@ -9,6 +9,7 @@ import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,7 +43,9 @@ def _float32_tidy(value: float) -> float:
     return float(str(single)) if float(single) == value else value
 
 
-def _truth_materials(scene: dl.Scene) -> dict:
+def _truth_materials(scene: dl.Scene, written: dict) -> dict:
+    """The true materials in scene-file form; a textured field as the scene file gives it
+    (`{"texture": FILE, ...}`, the file beside `truth.json`)."""
     out = {}
     for name, material in zip(scene.material_names, dl.unstack_materials(scene.materials)):
         d = dl.material_to_dict(material)
@@ -50,6 +53,9 @@ def _truth_materials(scene: dl.Scene) -> dict:
             k: [_float32_tidy(x) for x in v] if isinstance(v, list) else _float32_tidy(v)
             for k, v in d.items()
         }
+        for field, value in written["materials"][name].items():
+            if isinstance(value, dict):
+                out[name][field] = value
     return out
 
 
@@ -180,7 +186,7 @@ def _write_dataset(scene, out: Path, capture, seed, preset, extra_files, info) -
         "capture": capture.to_dict(),
         "clipped": capture.clipped,
         "clip_level": 1.0 if capture.clipped else None,
-        "materials": _truth_materials(loaded),
+        "materials": _truth_materials(loaded, scene),
         "views": view_info,
         **dict(info or {}),
     }
@@ -304,9 +310,10 @@ def neutral_scene(scene_file: str | os.PathLike) -> dl.Scene:
         t.with_texels(np.broadcast_to(neutral(f), np.shape(t.texels)).copy())
         for t, f in zip(scene.textures.textures, scene.textures.fields))
     materials = scene.materials
-    for m, f in zip(textures.materials, textures.fields):
-        materials = dataclasses.replace(materials, **{
-            f: jnp.asarray(getattr(materials, f)).at[m].set(neutral(f))})
+    with jax.enable_x64(True):  # the scene's materials are float64 (see `parse_scene`)
+        for m, f in zip(textures.materials, textures.fields):
+            materials = dataclasses.replace(materials, **{
+                f: jnp.asarray(getattr(materials, f)).at[m].set(neutral(f))})
     return dataclasses.replace(scene, materials=materials, textures=textures)
 
 
@@ -343,7 +350,8 @@ def load_truth(target_paths) -> dict[str, dl.Material] | None:
         if truth_file.is_file():
             try:
                 block = json.loads(truth_file.read_text())["materials"]
-                return dl.parse_materials(block, file=str(truth_file))
+                return dl.parse_materials(block, file=str(truth_file),
+                                          folder=truth_file.parent)
             except (KeyError, ValueError, TypeError):
                 return None
     return None

@@ -37,7 +37,7 @@ class FitResult:
     - `loss`: `0.5 * sum(r^2)`; `rmse`: RMS of the usable residuals.
     - `iterations`; `result`: optimistix's `RESULTS` item (`message` is its text, "" for
       success); `solver`: the solver and strategy that ran; `seconds` (run, after compile),
-      `compile_seconds`; `dtype`.
+      `compile_seconds` (NaN for a textured fit, whose `seconds` include compiling); `dtype`.
     - `timings`: seconds per stage of the call, in order: `staging` (reading the targets and
       staging the problem), `geometry` (rasterizing; part of staging's wall time in `fit_many`),
       `multistart`, `compile` (the solver's), `solve`, `history` (with `history`: the

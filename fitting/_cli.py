@@ -7,6 +7,7 @@ not converge exits with status 1 and its reason.
 import argparse
 import dataclasses
 import json
+import math
 import os
 import runpy
 import sys
@@ -186,10 +187,11 @@ def _fit(args) -> int:
     truth = load_truth(paths)
     print(parameter_table(result, truth, load_truth_textures(paths) if result.textures
                           else None))
+    compiled = (f"+{result.compile_seconds:.2f} s compile" if math.isfinite(
+        result.compile_seconds) else "compile included")
     print(
         f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
-        f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
-        f"(+{result.compile_seconds:.2f} s compile)"
+        f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms ({compiled})"
     )
     for counts in result.pixels:
         print(f"views[{counts['view']}]: {counts['used']} of {counts['covered']} covered pixels "

@@ -679,7 +679,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                     for n in names if n in std},
         undetermined=undetermined,
         converged=not reason, reason=reason, loss=0.5 * rss, rmse=rmse, iterations=steps,
-        result=result, solver=solver_name, seconds=seconds, compile_seconds=0.0,
+        result=result, solver=solver_name, seconds=seconds, compile_seconds=math.nan,
         dtype="float64", notes=list(report.notes), pixels=list(report.pixels),
         pixel_use=list(report.pixel_use), textures=textures, texture_std_errors=texture_se,
         observed_texels=observed_texels,
