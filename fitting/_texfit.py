@@ -579,7 +579,7 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(used - unknowns, 1)
     probes = jnp.asarray(_probes(problem, spacing), problem.start.dtype)
     variance = sigma2 * np.asarray(_inverse_diagonal(problem, jnp.asarray(y), probes,
-                                                     CGSettings(1e-5, 500)))
+                                                     CGSettings(1e-3, 300)))
     shininess_se = np.zeros(0)
     if problem.shininess_free:
         jac_x, jac_r = _sensitivities(problem, jnp.asarray(y))

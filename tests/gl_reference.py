@@ -12,6 +12,7 @@ GL limits shininess and spot exponents to [0, 128] and has 8 lights; Mesa's spec
 at shininess exactly 0 under an attenuated light is `(n.l)^(n.l)`, so 0 is sent as 1e-6.
 """
 
+import dataclasses
 import math
 import os
 
@@ -97,21 +98,45 @@ def _light(GL, index: int, light: dl.AbstractLight):
 
 def _corners(obj) -> tuple[np.ndarray, np.ndarray]:
     """Each face's three corners and their normals, unrolled `(3F, 3)`: the vertex normals
-    difflight's rasterizer uses (trimesh's), or the face normal for a flat-normal object."""
+    difflight's rasterizer uses (trimesh's, welded across UV seams), or the face normal for a
+    flat-normal object."""
     mesh = obj.mesh
     faces = np.asarray(mesh.faces)
     position = np.asarray(mesh.vertices, np.float64)[faces].reshape(-1, 3)
     if obj.normals == "flat":
         normal = np.repeat(np.asarray(mesh.face_normals, np.float64), 3, axis=0)
+    elif dl.mesh_uv(mesh) is not None:  # welded across UV seams, as difflight's
+        normal = dl.welded_vertex_normals(np.asarray(mesh.vertices, np.float64),
+                                          faces)[faces].reshape(-1, 3)
     else:
         normal = np.asarray(mesh.vertex_normals, np.float64)[faces].reshape(-1, 3)
     return position, normal
 
 
+def _texture(GL, texture: dl.Texture) -> None:
+    """Bind `texture` as GL_TEXTURE_2D in float texels (no 8-bit rounding), GL's row 0 the
+    bottom (t = 0), modulating the lit colour (`GL_MODULATE`)."""
+    texels = np.ascontiguousarray(np.asarray(texture.texels, np.float32)[::-1])
+    h, w, _ = texels.shape
+    GL.glBindTexture(GL.GL_TEXTURE_2D, GL.glGenTextures(1))
+    GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+    GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_RGB32F, w, h, 0, GL.GL_RGB, GL.GL_FLOAT, texels)
+    wrap = GL.GL_REPEAT if texture.wrap == "repeat" else GL.GL_CLAMP_TO_EDGE
+    filter = GL.GL_LINEAR if texture.filter == "linear" else GL.GL_NEAREST
+    for name, value in ((GL.GL_TEXTURE_WRAP_S, wrap), (GL.GL_TEXTURE_WRAP_T, wrap),
+                        (GL.GL_TEXTURE_MIN_FILTER, filter), (GL.GL_TEXTURE_MAG_FILTER, filter)):
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, name, value)
+    GL.glTexEnvi(GL.GL_TEXTURE_ENV, GL.GL_TEXTURE_ENV_MODE, GL.GL_MODULATE)
+    GL.glEnable(GL.GL_TEXTURE_2D)
+
+
 def render(scene: dl.Scene, view_index: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """One view drawn by GL's fixed-function pipeline, into a float buffer with vertex
     clamping as the view's model says and no fragment or read clamping (what difflight's HDR
-    render computes). **Returns:** `(rgb (H, W, 3), covered (H, W))`, top row first."""
+    render computes). An object whose material has a diffuse texture is drawn with it
+    modulating the lit colour (`GL_MODULATE`, the material's diffuse at 1): difflight's
+    textured diffuse where the material has no other colour. **Returns:** `(rgb (H, W, 3),
+    covered (H, W))`, top row first."""
     GL, arrays, osmesa = _load()
     view = scene.views[view_index]
     camera, model = view.camera, view.model
@@ -153,6 +178,16 @@ def render(scene: dl.Scene, view_index: int = 0) -> tuple[np.ndarray, np.ndarray
             front = materials[scene.material_index(obj.material)]
             back = front if obj.back_material is None else materials[
                 scene.material_index(obj.back_material)]
+            texture = scene.textures.get(scene.material_index(obj.material), "diffuse")
+            if texture is not None:
+                front = dataclasses.replace(front, diffuse=np.ones(3))
+                _texture(GL, texture)
+                uv = np.asarray(obj.mesh.visual.uv, np.float64)[np.asarray(obj.mesh.faces)]
+                GL.glEnableClientState(GL.GL_TEXTURE_COORD_ARRAY)
+                GL.glTexCoordPointer(2, GL.GL_DOUBLE, 0, np.ascontiguousarray(uv.reshape(-1, 2)))
+            else:
+                GL.glDisable(GL.GL_TEXTURE_2D)
+                GL.glDisableClientState(GL.GL_TEXTURE_COORD_ARRAY)
             _material(GL, GL.GL_FRONT, front)
             _material(GL, GL.GL_BACK, back)
             position, normal = (np.ascontiguousarray(x, np.float64) for x in (position, normal))

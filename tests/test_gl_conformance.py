@@ -12,6 +12,7 @@ import gl_reference
 import jax
 import numpy as np
 import pytest
+from helpers import dataset
 
 import difflight as dl
 import fitting
@@ -198,3 +199,41 @@ def test_fit_through_clamped_vertices_from_gl():
         for field in ("ambient", "diffuse", "specular", "shininess"):
             np.testing.assert_allclose(getattr(fitted, field), getattr(true, field),
                                        rtol=2e-3, atol=2e-3, err_msg=f"{name}.{field}")
+
+
+@pytest.mark.parametrize("wrap, filter", [("repeat", "linear"), ("clamp", "nearest")])
+def test_textures_match_gl(tmp_path, wrap, filter):
+    """A diffuse texture in Gouraud shading against GL's `GL_MODULATE` of the lit colour (the
+    material's other colours 0, so the two models coincide): UVs from an OBJ, stretched past
+    [0, 1] so the wrap mode acts; GL's texture origin, texel centres, filtering and
+    perspective-correct interpolation. Bilinear: every interior pixel to 2e-5; nearest: the
+    same but for pixels whose UV falls within rounding of a texel edge."""
+    folder = dataset("textured", (64, 64))
+    obj = []
+    for line in (folder / "sheet.obj").read_text().splitlines():
+        if line.startswith("vt "):
+            u, v = (float(t) for t in line.split()[1:])
+            line = f"vt {1.6 * u - 0.3:.9g} {1.4 * v - 0.2:.9g}"
+        obj.append(line)
+    (tmp_path / "sheet.obj").write_text("\n".join(obj) + "\n")
+    (tmp_path / "albedo.exr").write_bytes((folder / "albedo.exr").read_bytes())
+    data = json.loads((folder / "scene.json").read_text())
+    data["materials"]["print"] = {
+        "ambient": [0, 0, 0], "specular": [0, 0, 0], "emission": [0, 0, 0], "shininess": 1,
+        "diffuse": {"texture": "albedo.exr", "wrap": wrap, "filter": filter}}
+    data.update(global_ambient=[0, 0, 0], shading="gouraud", clamp_vertex_color=False)
+    for view in data["views"]:
+        view.pop("target")
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    scene = dl.load_scene(tmp_path / "scene.json")
+    with jax.enable_x64(True):
+        ours = scene.render()
+    for v, (image, gbuffer) in enumerate(zip(ours, scene.gbuffers())):
+        gl, covered = gl_reference.render(scene, v)
+        inner = _interior(gbuffer.mask & covered)
+        assert inner.sum() > 3000
+        error = np.abs(image - gl)[inner].max(axis=-1)
+        if filter == "linear":
+            assert error.max() < 2e-5, np.quantile(error, [0.5, 0.99, 1.0])
+        else:
+            assert np.mean(error < 2e-5) > 0.99, np.quantile(error, [0.5, 0.99, 1.0])
