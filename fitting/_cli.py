@@ -185,8 +185,8 @@ def _fit(args) -> int:
         result = dataclasses.replace(result, timings={
             "import": args.import_seconds, **result.timings, "total": since_start})
     truth = load_truth(paths)
-    print(parameter_table(result, truth, load_truth_textures(paths) if result.textures
-                          else None))
+    print(parameter_table(result, truth, truth_textures=load_truth_textures(paths)
+                          if result.textures else None))
     compiled = (f"+{result.compile_seconds:.2f} s compile" if math.isfinite(
         result.compile_seconds) else "compile included")
     print(

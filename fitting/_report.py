@@ -56,7 +56,7 @@ def _fmt(x) -> str:
     return "   n/a   " if x is None or not np.isfinite(x) else f"{x:9.2e}"
 
 
-def parameter_table(result: FitResult, truth: dict | None = None,
+def parameter_table(result: FitResult, truth: dict | None = None, *,
                     truth_textures: Mapping | None = None) -> str:
     """Fitted free parameters with standard errors (and truth), one line per scalar; one line
     per fitted texture (observed texels, median standard error, and with `truth_textures`

@@ -204,6 +204,7 @@ SMOKE = {
     "fitting.relative_errors": lambda w: fitting.relative_errors(
         _fit_result(w), data_synth.load_truth([w["scene"].views[0].target])),
     "fitting.residuals": lambda w: fitting.residuals(w["problem"].start(), w["problem"]),
+    "fitting.texture_errors": lambda w: fitting.texture_errors(_fit_result(w), {}) == {},
     "fitting.shard_problem": lambda w: fitting.shard_problem(w["problem"],
                                                              fitting.device_mesh("pixels")),
     "fitting.solve": lambda w: fitting.solve(fitting.VariableProjection(),
@@ -215,6 +216,8 @@ SMOKE = {
     # data_synth
     "data_synth.Capture": lambda w: data_synth.Capture(noise_sigma=0.01),
     "data_synth.load_truth": lambda w: data_synth.load_truth([w["scene"].views[0].target]),
+    "data_synth.load_truth_textures": lambda w: data_synth.load_truth_textures(
+        [w["scene"].views[0].target]) is None,
     "data_synth.neutral_scene": lambda w: data_synth.neutral_scene(w["folder"] / "scene.json"),
     "data_synth.preset_capture": lambda w: data_synth.preset_capture("saturated"),
     "data_synth.preset_files": lambda w: data_synth.preset_files("mesh_file"),

@@ -131,7 +131,7 @@ def test_residual_far_above_noise_exits_1(tmp_path, capfd):
     the right emission exits 0 (the check is not trivially failing)."""
     out = tmp_path / "out.json"
     rc, _, err = _fit_cli(capfd, _scene_json(tmp_path, _wrong_emission, neutral=False),
-                          _target(), out, "--noise-sigma", "0.001", "--solver", "lm")
+                          _target(), out, "--noise-sigma", "0.001", "--method", "joint")
     assert rc == 1, err
     assert "fit did not converge" in err and "far above the noise level" in err, err
     saved = _saved(out)

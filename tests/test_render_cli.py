@@ -272,6 +272,7 @@ def test_console_script_fit_fills_and_reuses_the_compilation_cache(tmp_path):
     # across processes), all of them loaded by the second run.
     assert len(programs_first) >= 4 and programs_second == programs_first
     assert first["materials"] == second["materials"]
+    # --verbose records the steps: their parameters are a stage of their own.
     assert list(first["timings"]) == ["import", "staging", "geometry", "multistart", "compile",
-                                      "solve", "analysis", "total"]
+                                      "solve", "history", "analysis", "total"]
     assert all(v >= 0 for v in first["timings"].values())

@@ -3,6 +3,9 @@ probed standard errors against the dense inverse and against the scatter of nois
 texels no pixel sees, the result's files and the options that cannot apply."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +17,6 @@ import data_synth
 import difflight as dl
 import fitting
 from fitting import _texfit
-from fitting._cli import main
 from fitting._params import resolve_free
 from fitting._problem import build_problem
 
@@ -50,7 +52,7 @@ def test_fit_recovers_a_known_texture(fitted):
         assert e["observed"] > 0.9 * np.prod(result.textures["print"][name[6:]].shape)
     np.testing.assert_allclose(result.materials["print"].shininess, 40.0, rtol=1e-6)
     np.testing.assert_allclose(result.materials["print"].ambient, 0.05, rtol=1e-6)
-    table = fitting.parameter_table(result, None, truth_textures)
+    table = fitting.parameter_table(result, None, truth_textures=truth_textures)
     assert "print.diffuse: 40x40 texture" in table and "relative error max" in table
 
 
@@ -168,12 +170,16 @@ def test_options_that_cannot_apply_are_errors(options, match):
         fitting.fit(scene, **options)
 
 
-def test_cli_fits_a_textured_preset(tmp_path, capsys):
-    """`difflight fit` on a textured dataset: the table reports each texture against the
-    truth, and the textures are written beside the result."""
+def test_cli_fits_a_textured_preset(tmp_path):
+    """`difflight fit` (the console script, x64 off as a user runs it) on a textured dataset
+    from flat neutral textures: the table reports each texture against the truth, and the
+    textures are written beside the result."""
     folder = dataset("textured", (24, 24))
     out = tmp_path / "r.json"
-    assert main(["fit", str(folder / "scene.json"), "--init", "neutral", "-o", str(out)]) == 0
-    printed = capsys.readouterr().out
-    assert "print.diffuse: 24x24 texture" in printed and "relative error max" in printed
+    script = Path(sys.executable).parent / "difflight"
+    done = subprocess.run([str(script), "fit", str(folder / "scene.json"), "--init", "neutral",
+                           "-o", str(out)], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "print.diffuse: 24x24 texture" in done.stdout
+    assert "relative error max" in done.stdout
     assert (tmp_path / "r.print.diffuse.exr").is_file()
