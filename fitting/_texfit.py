@@ -226,7 +226,10 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         shininess=problem.fixed.shininess,
         blocks=blocks,
         fields=fields,
-        shininess_free=tuple(dict(user_free.materials).get("shininess", ())),
+        # The user's free shininess values of the materials in view (`problem.free` holds
+        # only those, two-sided back materials included).
+        shininess_free=tuple(m for m in dict(user_free.materials).get("shininess", ())
+                             if m in dict(problem.free.materials).get("shininess", ())),
         smoothness=float(smoothness),
     )
 
@@ -610,8 +613,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     """`fitting.fit` for a scene with textures (in float64; see the module): stages, solves
     and analyses, and returns the `FitResult` with the fitted textures, their standard
     errors and observed texels."""
-    used = sorted({int(m) for g in gbuffers for m in np.unique(g.material[g.mask])})
-    user = resolve_free(free, scene.material_names, used=used)
+    user = resolve_free(free, scene.material_names)
     problem = clock.time("staging", lambda: build_problem(
         scene, targets, free=textured_free(scene, free), init=init, weights=weights,
         clip_level=clip_level, gbuffers=gbuffers, budget=budget, report=report))
