@@ -36,6 +36,12 @@ from ._material import (
     unstack_materials as unstack_materials,
 )
 from ._model import LightingModel as LightingModel
+from ._mtl import (
+    MtlMaterial as MtlMaterial,
+    read_mtl as read_mtl,
+    write_mtl as write_mtl,
+    write_obj as write_obj,
+)
 from ._normals import (
     face_normals as face_normals,
     implicit_normal as implicit_normal,
@@ -53,8 +59,10 @@ from ._phong import (
     stage as stage,
 )
 from ._raster import (
+    MeshGroups as MeshGroups,
     RasterObject as RasterObject,
     load_mesh as load_mesh,
+    load_mesh_groups as load_mesh_groups,
     mesh_uv as mesh_uv,
     primitive_mesh as primitive_mesh,
     rasterize as rasterize,

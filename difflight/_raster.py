@@ -7,6 +7,7 @@ here is NumPy float64; the shading core only ever sees the resulting `GBuffer`.
 import dataclasses
 import difflib
 import inspect
+import io
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,19 +37,22 @@ class RasterObject:
 
     - `mesh`: the triangle mesh, already in world space (see `transform_mesh`). Faces wind
         counter-clockwise seen from outside, so face normals point outward.
-    - `material`: index of the material used on the front side.
-    - `back_material`: index of the material used on the back side; `None` means `material`.
+    - `material`: index of the material used on the front side: one for the whole mesh, or
+        `(F,)` per face (an OBJ's `usemtl` groups, `load_mesh_groups`).
+    - `back_material`: index of the material used on the back side (one, or per face);
+        `None` means `material`.
     - `flat`: shade with the face normal instead of interpolated vertex normals.
     - `vertex_normals`: `(V, 3)` vertex normals overriding trimesh's angle-weighted ones; they
         are normalised before use. Ignored when `flat`.
     - `uv`: `(V, 2)` texture coordinates per vertex, or `None`. A mesh with UVs has its
-        vertices split where UVs differ (a seam): its default normals are computed on the
-        surface welded at equal positions (`welded_vertex_normals`), smooth across seams.
+        vertices split where UVs differ (a seam), and one with materials per face where the
+        material changes (OBJ's loader splits its groups): their default normals are computed
+        on the surface welded at equal positions (`welded_vertex_normals`), smooth across.
     """
 
     mesh: trimesh.Trimesh
-    material: int
-    back_material: int | None = None
+    material: int | np.ndarray
+    back_material: int | np.ndarray | None = None
     flat: bool = False
     vertex_normals: np.ndarray | None = None
     uv: np.ndarray | None = None
@@ -78,11 +82,22 @@ def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray
     return np.asarray(welded.vertex_normals, np.float64)[inverse.reshape(-1)]
 
 
+class MeshGroups(NamedTuple):
+    """An OBJ file's material groups: face `k` was drawn under `usemtl names[face[k]]`
+    (`""` for faces before the first `usemtl`), and `libraries` are the MTL files its
+    `mtllib` lines name, resolved against the OBJ's folder."""
+
+    names: tuple[str, ...]
+    face: np.ndarray  # (F,) into `names`
+    libraries: tuple[Path, ...]
+
+
 def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
     """Load a triangle mesh from an OBJ, PLY, STL, OFF or GLB file.
 
     The mesh is used as stored: no vertices are merged, dropped or reordered
-    (`process=False`), so vertex indices match the file. The geometry of a GLB scene is merged
+    (`process=False`), so vertex indices match the file (an OBJ with `usemtl` groups has its
+    vertices split per group, see `load_mesh_groups`). The geometry of a GLB scene is merged
     into one mesh with its node transforms applied. STL stores unindexed triangles, so an STL
     mesh has three vertices per face.
 
@@ -101,6 +116,13 @@ def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trime
     `InputError` naming the path if the file is missing, a directory, of an unsupported format,
     unreadable, has no faces, has NaN/inf vertices, or has face indices out of range.
     """
+    return load_mesh_groups(path, budget=budget)[0]
+
+
+def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
+                     ) -> tuple[trimesh.Trimesh, MeshGroups | None]:
+    """`load_mesh`, and for an OBJ file with `usemtl` lines its faces' material groups
+    (`None` for other files). Faces keep the file's order; UVs are the file's `vt`."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such mesh file")
@@ -118,8 +140,12 @@ def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trime
             budget.add(what, estimate)
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
+    groups = None
     try:
-        mesh = trimesh.load_mesh(path, file_type=ext, process=False)
+        if ext == "obj":
+            mesh, groups = _load_obj(Path(path))
+        else:
+            mesh = trimesh.load_mesh(path, file_type=ext, process=False)
     # trimesh's loaders raise whatever their parser hits (ValueError, IndexError, KeyError,
     # struct.error, ...), so anything from here is reported as an unreadable file.
     except Exception as e:
@@ -139,7 +165,56 @@ def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trime
             f"{path}: face indices must lie in [0, {len(vertices) - 1}], "
             f"got [{int(faces.min())}, {int(faces.max())}]"
         )
-    return mesh
+    return mesh, groups
+
+
+def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
+    """An OBJ file as one mesh, with its `usemtl` groups.
+
+    trimesh's own grouping would not do: it loses the `usemtl` names when the MTL file is
+    missing, and merging groups packs their textures into one atlas, rewriting the UVs. So
+    every `usemtl` stretch becomes an object of its own (`o`, with `split_objects`; the
+    file's own `o`/`g` lines, which only name parts, are dropped) loaded without materials,
+    and the stretches are joined here in file order."""
+    data = path.read_bytes()
+    statement = lambda line, word: line.startswith(word) and line[len(word):len(word) + 1] in (
+        b" ", b"\t")
+    lines = data.replace(b"\r\n", b"\n").split(b"\n")
+    if not any(statement(line.lstrip(), b"usemtl") for line in lines):
+        return trimesh.load_mesh(str(path), file_type="obj", process=False), None
+    names, stretch, libraries = [""], [0], []
+    out = [b"o __stretch0"]
+    for line in lines:
+        text = line.lstrip()
+        if statement(text, b"usemtl"):
+            name = text[6:].strip().decode("utf-8", "replace")
+            if name not in names:
+                names.append(name)
+            stretch.append(names.index(name))
+            out.append(b"o __stretch%d" % (len(stretch) - 1))
+        elif statement(text, b"mtllib"):
+            libraries.extend(path.parent / n for n in text[6:].decode("utf-8", "replace").split())
+            out.append(b"#")
+        elif statement(text, b"o") or statement(text, b"g"):
+            out.append(b"#")
+        else:
+            out.append(line)
+    loaded = trimesh.load(io.BytesIO(b"\n".join(out)), file_type="obj", force="scene",
+                          process=False, split_objects=True, group_material=False,
+                          skip_materials=True)
+    parts = sorted(loaded.geometry.items(), key=lambda item: int(item[0].split("__stretch")[1]))
+    vertices, faces, uvs, group, offset = [], [], [], [], 0
+    for key, part in parts:
+        vertices.append(np.asarray(part.vertices, np.float64))
+        faces.append(np.asarray(part.faces, np.int64) + offset)
+        uvs.append(mesh_uv(part))
+        group.append(np.full(len(part.faces), stretch[int(key.split("__stretch")[1])]))
+        offset += len(part.vertices)
+    has_uv = all(uv is not None for uv in uvs)
+    mesh = trimesh.Trimesh(
+        vertices=np.concatenate(vertices), faces=np.concatenate(faces), process=False,
+        visual=trimesh.visual.TextureVisuals(uv=np.concatenate(uvs)) if has_uv else None)
+    return mesh, MeshGroups(tuple(names), np.concatenate(group), tuple(libraries))
 
 
 def primitive_mesh(name: str, params: Mapping, *, budget: Budget | None = None
@@ -368,15 +443,44 @@ class _Scene(NamedTuple):
     uv: np.ndarray | None  # (V, 2) texture coordinates (zeros for objects without), or None
     no_normal: np.ndarray  # (V,) the vertex's `normals` row is zero: use the face normal
     face_offsets: np.ndarray  # (objects + 1,): object k owns faces [offsets[k], offsets[k+1])
-    material: np.ndarray  # (objects,)
-    back_material: np.ndarray  # (objects,)
+    material: np.ndarray  # (F,) per face
+    back_material: np.ndarray  # (F,) per face
     flat: np.ndarray  # (objects,)
+
+
+def object_vertex_normals(obj: RasterObject, k: int = 0) -> np.ndarray:
+    """The `(V, 3)` vertex normals `rasterize` shades object `obj` (number `k`, for errors)
+    with: its own, or the mesh's (welded, see `RasterObject`); zeros for a flat object."""
+    v = np.asarray(obj.mesh.vertices, dtype=np.float64)
+    if obj.flat:
+        # Flat objects never read vertex normals; skip computing them.
+        return np.zeros_like(v)
+    if obj.vertex_normals is None and (obj.uv is not None or np.ndim(obj.material)):
+        return welded_vertex_normals(v, np.asarray(obj.mesh.faces, np.int64).reshape(-1, 3))
+    if obj.vertex_normals is None:
+        return np.asarray(obj.mesh.vertex_normals, dtype=np.float64)
+    n = np.asarray(obj.vertex_normals, dtype=np.float64)
+    if n.shape != v.shape or not np.isfinite(n).all():
+        raise ValueError(
+            f"`RasterObject(vertex_normals=...)` of object {k} must be finite with "
+            f"shape {v.shape}, got shape {n.shape}."
+        )
+    return n
+
+
+def _per_face(material, faces: int, k: int, name: str) -> np.ndarray:
+    if np.ndim(material) == 0:
+        return np.full(faces, int(material), np.int64)
+    if np.shape(material) != (faces,):
+        raise ValueError(f"`RasterObject({name}=...)` of object {k} must be one index or one "
+                         f"per face {(faces,)}, got shape {np.shape(material)}.")
+    return np.asarray(material, np.int64)
 
 
 def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
     if not objects:
         raise ValueError("`rasterize(objects=...)` must hold at least one object, got none.")
-    vertices, faces, normals, uvs = [], [], [], []
+    vertices, faces, normals, uvs, materials, back_materials = [], [], [], [], [], []
     face_offsets, vertex_offset = [0], 0
     for k, obj in enumerate(objects):
         if not isinstance(obj, RasterObject):
@@ -387,24 +491,15 @@ def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
             raise InputError(f"`rasterize(objects=...)`[{k}]: the mesh has NaN or inf vertices")
         if f.size and (f.min() < 0 or f.max() >= len(v)):
             raise ValueError(f"`rasterize(objects=...)`[{k}]: face indices out of range.")
-        if obj.flat:
-            # Flat objects never read vertex normals; skip computing them.
-            n = np.zeros_like(v)
-        elif obj.vertex_normals is None and obj.uv is not None:
-            n = welded_vertex_normals(v, f)
-        elif obj.vertex_normals is None:
-            n = np.asarray(obj.mesh.vertex_normals, dtype=np.float64)
-        else:
-            n = np.asarray(obj.vertex_normals, dtype=np.float64)
-            if n.shape != v.shape or not np.isfinite(n).all():
-                raise ValueError(
-                    f"`RasterObject(vertex_normals=...)` of object {k} must be finite with "
-                    f"shape {v.shape}, got shape {n.shape}."
-                )
+        n = object_vertex_normals(obj, k)
         if obj.uv is not None and np.shape(obj.uv) != (len(v), 2):
             raise ValueError(f"`RasterObject(uv=...)` of object {k} must have shape "
                              f"{(len(v), 2)}, got {np.shape(obj.uv)}.")
         uvs.append(np.zeros((len(v), 2)) if obj.uv is None else np.asarray(obj.uv, np.float64))
+        front = _per_face(obj.material, len(f), k, "material")
+        materials.append(front)
+        back_materials.append(front if obj.back_material is None
+                              else _per_face(obj.back_material, len(f), k, "back_material"))
         vertices.append(v)
         faces.append(f + vertex_offset)
         normals.append(n)
@@ -428,11 +523,8 @@ def _concatenate(objects: tuple[RasterObject, ...]) -> _Scene:
         uv=np.concatenate(uvs) if any(o.uv is not None for o in objects) else None,
         no_normal=~normals.any(axis=1),
         face_offsets=np.asarray(face_offsets),
-        material=np.array([o.material for o in objects], np.int64),
-        back_material=np.array(
-            [o.material if o.back_material is None else o.back_material for o in objects],
-            np.int64,
-        ),
+        material=np.concatenate(materials),
+        back_material=np.concatenate(back_materials),
         flat=np.array([o.flat for o in objects], bool),
     )
 
@@ -471,8 +563,8 @@ def _fill_hits(out, scene: _Scene, face, ray, location, direction):
     out["corner_normal"][ray] = corner_normal
     out["face"][ray] = face - scene.face_offsets[obj]
     out["object"][ray] = obj
-    out["material"][ray] = scene.material[obj]
-    out["back_material"][ray] = scene.back_material[obj]
+    out["material"][ray] = scene.material[face]
+    out["back_material"][ray] = scene.back_material[face]
     out["front_facing"][ray] = np.einsum("nd,nd->n", face_normal, view) > 0.0
     out["mask"][ray] = True
     out["view"][ray] = view

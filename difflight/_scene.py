@@ -24,6 +24,7 @@ from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._limits import RENDER_BYTES_PER_PIXEL, Budget, json_depth_error
 from ._material import Material, stack_materials
 from ._model import SHADING_MODES, SPECULAR_MODELS, LightingModel
+from ._mtl import MtlMaterial, read_mtl
 from ._texture import FILTERS, WRAP_MODES, MaterialTextures, Texture
 
 
@@ -139,13 +140,23 @@ class _Reader:
 
 @dataclasses.dataclass(frozen=True)
 class SceneObject:
-    """One object: its world-space mesh, material names and normal mode."""
+    """One object: its world-space mesh, material names and normal mode. `material` is one
+    name, or with `face_group` (an OBJ whose `usemtl` groups take their materials from its
+    MTL) one name per group, face `k` showing `material[face_group[k]]`."""
 
     name: str
     mesh: Any  # trimesh.Trimesh, in world space
-    material: str
+    material: str | tuple[str, ...]
     back_material: str | None
     normals: str  # "smooth" or "flat"
+    face_group: np.ndarray | None = None
+
+    @property
+    def material_names(self) -> tuple[str, ...]:
+        """Every material the object shows (front and back)."""
+        front = (self.material,) if self.face_group is None else tuple(
+            self.material[g] for g in np.unique(self.face_group))
+        return front + (() if self.back_material is None else (self.back_material,))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,10 +193,17 @@ class Scene:
         out = []
         for obj in self.objects:
             back = obj.back_material
+            if obj.face_group is None:
+                material = self.material_index(obj.material)
+            else:  # a group no face draws from (faces before any usemtl) has no material
+                lookup = np.full(len(obj.material), -1, np.int64)
+                for g in np.unique(obj.face_group):
+                    lookup[g] = self.material_index(obj.material[g])
+                material = lookup[obj.face_group]
             out.append(
                 RasterObject(
                     mesh=obj.mesh,
-                    material=self.material_index(obj.material),
+                    material=material,
                     back_material=None if back is None else self.material_index(back),
                     flat=obj.normals == "flat",
                     uv=mesh_uv(obj.mesh),
@@ -373,7 +391,8 @@ def _lights(r: _Reader, value, where: str) -> tuple[AbstractLight, ...]:
 
 
 def _mesh(r: _Reader, value, where: str, folder: Path):
-    from ._raster import load_mesh, primitive_mesh
+    """The object's mesh and, for an OBJ with `usemtl` lines, its `MeshGroups`."""
+    from ._raster import load_mesh_groups, primitive_mesh
 
     if not isinstance(value, dict):
         r.fail(where, "must be an object with 'primitive' or 'file'")
@@ -384,22 +403,75 @@ def _mesh(r: _Reader, value, where: str, folder: Path):
         path = Path(r.string(value["file"], f"{where}.file"))
         path = path if path.is_absolute() else folder / path
         try:
-            return load_mesh(path, budget=r.budget)
+            return load_mesh_groups(path, budget=r.budget)
         except InputError as e:
             r.fail(f"{where}.file", str(e))
     params = {k: v for k, v in value.items() if k != "primitive"}
     try:
         return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params,
-                              budget=r.budget)
+                              budget=r.budget), None
     except InputError as e:
         r.fail(where, str(e))
 
 
-def _object(r: _Reader, value, where: str, folder: Path, materials: dict) -> SceneObject:
+class _MtlMaterials:
+    """The materials an OBJ's MTL libraries give its `usemtl` groups, gathered over a scene
+    (each library read once; one name from two libraries must mean one material)."""
+
+    def __init__(self, r: _Reader):
+        self.r = r
+        self.libraries: dict[Path, dict] = {}
+        self.used: dict[str, tuple[Material, dict[str, Texture], MtlMaterial]] = {}
+
+    def get(self, name: str, libraries: tuple[Path, ...], where: str):
+        r = self.r
+        for path in libraries:
+            if path not in self.libraries:
+                try:
+                    self.libraries[path] = read_mtl(path)
+                except InputError as e:
+                    r.fail(where, str(e))
+            found = self.libraries[path].get(name)
+            if found is None:
+                continue
+            if name in self.used:
+                first = self.used[name][2]
+                if (first.colors, first.maps, first.shininess, first.illum) != (
+                        found.colors, found.maps, found.shininess, found.illum):
+                    r.fail(where, f"material '{name}' of {path} differs from the one of that "
+                                  f"name in {first.file}: rename one (usemtl and newmtl)")
+            else:
+                self.used[name] = (*self._material(found, where), found)
+            return
+        named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
+        r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
+
+    def _material(self, m: MtlMaterial, where: str) -> tuple[Material, dict[str, Texture]]:
+        colors, maps = m.fields()
+        where = f"{where}: {m.file} line {m.line} (newmtl {m.name})"
+        fields, textures = {}, {}
+        for name, default in _MATERIAL_DEFAULTS.items():
+            if name == "shininess":
+                fields[name] = default if m.shininess is None else m.shininess
+            elif name in maps:
+                texture = _texture(self.r, {"texture": str(maps[name].path),
+                                            "wrap": maps[name].wrap}, f"{where}: map_{name}")
+                if name in colors:  # a map is multiplied by its colour statement
+                    texture = texture.with_texels(np.asarray(texture.texels)
+                                                  * np.asarray(colors[name]))
+                textures[name] = texture
+                fields[name] = tuple(np.asarray(texture.texels).mean(axis=(0, 1)))
+            else:
+                fields[name] = colors.get(name, default)
+        return Material(**{k: jnp.asarray(v) for k, v in fields.items()}), textures
+
+
+def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
+            mtl: _MtlMaterials) -> SceneObject:
     from ._raster import transform_mesh
 
-    r.fields(value, where, _OBJECT_FIELDS, required=("mesh", "material"))
-    mesh = _mesh(r, value["mesh"], f"{where}.mesh", folder)
+    r.fields(value, where, _OBJECT_FIELDS, required=("mesh",))
+    mesh, groups = _mesh(r, value["mesh"], f"{where}.mesh", folder)
     scale = value.get("scale", 1.0)
     if isinstance(scale, list):
         scale = r.vector(scale, f"{where}.scale")
@@ -419,18 +491,46 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict) -> Sce
     for key in ("material", "back_material"):
         if key in value:
             name = r.string(value[key], f"{where}.{key}")
-            if name not in materials:
-                close = difflib.get_close_matches(name, list(materials), n=1)
+            if name not in materials and name not in mtl.used:
+                known = [*materials, *mtl.used]
+                close = difflib.get_close_matches(name, known, n=1)
                 hint = f" (did you mean '{close[0]}'?)" if close else ""
                 r.fail(f"{where}.{key}", f"unknown material '{name}'{hint}")
             names[key] = name
+    face_group = None
+    if "material" not in names:
+        if groups is None:
+            r.fail(where, "missing required field 'material' (only an OBJ mesh whose faces "
+                          "name materials, with mtllib and usemtl, may leave it out)")
+        before = int(np.count_nonzero(groups.face == 0))
+        if before:
+            r.fail(f"{where}.mesh.file", f"{before} face{'s come' if before > 1 else ' comes'} "
+                                         "before any usemtl: give the object a 'material'")
+        for g in np.unique(groups.face):
+            if groups.names[g] not in materials:
+                mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file")
+        names["material"], face_group = groups.names, groups.face
     return SceneObject(
         name=str(value.get("name", where)),
         mesh=mesh,
         material=names["material"],
         back_material=names.get("back_material"),
         normals=r.choice(value.get("normals", "smooth"), f"{where}.normals", ("smooth", "flat")),
+        face_group=face_group,
     )
+
+
+def _with_mtl(materials: dict, textures: MaterialTextures, mtl: _MtlMaterials
+              ) -> MaterialTextures:
+    """Add the MTL materials the objects use to `materials` (after the scene's own), and
+    their textures to `textures`."""
+    maps, slots = list(textures.textures), list(zip(textures.materials, textures.fields))
+    for name, (material, own, _) in mtl.used.items():
+        materials[name] = material
+        for field, texture in own.items():
+            maps.append(texture)
+            slots.append((list(materials).index(name), field))
+    return MaterialTextures(tuple(maps), tuple(m for m, _ in slots), tuple(f for _, f in slots))
 
 
 def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
@@ -447,26 +547,32 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
 def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -> Scene:
     r = _Reader(file, budget, folder)
     folder = r.folder
-    r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects", "materials"))
+    r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects"))
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
-    materials, textures = _materials(r, data["materials"], "materials")
+    # Without a materials block every object takes its materials from its OBJ's MTL.
+    materials, textures = (_materials(r, data["materials"], "materials") if "materials" in data
+                           else ({}, MaterialTextures()))
     if not isinstance(data["objects"], list) or not data["objects"]:
         r.fail("objects", "must be a non-empty list")
+    mtl = _MtlMaterials(r)
     objects = tuple(
-        _object(r, v, f"objects[{i}]", folder, materials) for i, v in enumerate(data["objects"])
+        _object(r, v, f"objects[{i}]", folder, materials, mtl)
+        for i, v in enumerate(data["objects"])
     )
+    textures = _with_mtl(materials, textures, mtl)
     from ._raster import mesh_uv
 
     names = list(materials)
     textured = {names[m] for m in textures.materials}
     for i, obj in enumerate(objects):
-        for key in ("material", "back_material"):
-            name = getattr(obj, key)
+        for name in obj.material_names:
             if name in textured and mesh_uv(obj.mesh) is None:
+                key = "back_material" if name == obj.back_material else "material"
                 fields = [f for m, f in zip(textures.materials, textures.fields)
                           if names[m] == name]
-                r.fail(f"objects[{i}].{key}",
+                r.fail(f"objects[{i}].{key}" if key in data["objects"][i] else
+                       f"objects[{i}].mesh.file",
                        f"material '{name}' has a texture ({', '.join(fields)}) but the mesh of "
                        f"'{obj.name}' has no texture coordinates (UVs: OBJ vt, GLB TEXCOORD_0, "
                        "PLY s t)")

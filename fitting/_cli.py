@@ -128,6 +128,8 @@ def _fit(args) -> int:
     for extra in (args.plot, args.convergence):
         if extra is not None:
             _check_output(Path(extra), PLOT_EXTENSIONS)
+    if args.mtl is not None:
+        _check_output(Path(args.mtl), (".mtl",))
     scene = dl.load_scene(args.scene)
     if args.target:
         if len(args.target) != len(scene.views):
@@ -206,6 +208,12 @@ def _fit(args) -> int:
     print("seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in result.timings.items()))
     result.save(out)
     print(f"wrote {out}" + (" and its textures beside it" if result.textures else ""))
+    if args.mtl is not None:
+        mtl = Path(args.mtl)
+        written = dl.write_mtl(mtl, result.materials, textures=result.textures)
+        obj = dl.write_obj(mtl.with_suffix(".obj"), scene, mtllib=mtl.name)
+        print(f"wrote {mtl} and {obj}" + (f" ({len(written) - 1} textures beside them)"
+                                          if len(written) > 1 else ""))
     if args.plot:
         fitted = scene.render(dl.stack_materials(result.materials.values()),
                               _fitted_textures(scene, result))
@@ -378,6 +386,9 @@ def _parser() -> argparse.ArgumentParser:
                    "inf keeps every value")
     p.add_argument("--noise-sigma", type=float, default=None,
                    help="known noise level: a fit far above it counts as not converged")
+    p.add_argument("--mtl", metavar="OUT.mtl",
+                   help="also write the fitted materials as an MTL file (textures as 16-bit PNG "
+                        "beside it) and the scene's objects as OUT.obj using them")
     p.add_argument("--texture-smoothness", type=float, default=0.0, metavar="LAMBDA",
                    help="textured scenes: weight of a Laplacian prior over neighbouring texels "
                    "(fills unseen texels, shrinks the standard errors; default 0: none)")

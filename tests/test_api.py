@@ -85,6 +85,12 @@ def _tmp(w, name):
     return w["tmp"] / name
 
 
+def _mtl_file(w):
+    path = _tmp(w, "a.mtl")
+    path.write_text("newmtl a\nKd 0.5 0.5 0.5\nNs 5\n")
+    return path
+
+
 def _box_file(w):
     path = _tmp(w, "box.obj")
     trimesh.creation.box().export(path)
@@ -132,6 +138,14 @@ SMOKE = {
     "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
     "dl.mesh_uv": lambda w: dl.mesh_uv(trimesh.creation.box()) is None,
+    "dl.load_mesh_groups": lambda w: dl.load_mesh_groups(_box_file(w))[1] is None,
+    "dl.MeshGroups": lambda w: dl.MeshGroups(("", "a"), np.ones(2, int), ()).names[1] == "a",
+    "dl.read_mtl": lambda w: dl.read_mtl(_mtl_file(w))["a"].shininess == 5.0,
+    "dl.MtlMaterial": lambda w: isinstance(dl.read_mtl(_mtl_file(w))["a"], dl.MtlMaterial),
+    "dl.write_mtl": lambda w: dl.write_mtl(_tmp(w, "out.mtl"), {"a": dl.Material()})[-1]
+    .is_file(),
+    "dl.write_obj": lambda w: dl.write_obj(_tmp(w, "out.obj"), w["scene"], mtllib="out.mtl")
+    .read_text().count("usemtl") >= 1,
     "dl.welded_vertex_normals": lambda w: dl.welded_vertex_normals(
         np.eye(3), np.array([[0, 1, 2]])).shape == (3, 3),
     "dl.sample_texture": lambda w: dl.sample_texture(
