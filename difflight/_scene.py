@@ -510,6 +510,11 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             if groups.names[g] not in materials:
                 mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file")
         names["material"], face_group = groups.names, groups.face
+    elif groups is not None:
+        # One material over the groups, kept per group: the loader split the vertices where
+        # groups meet, and per-face materials weld the smooth normals there.
+        names["material"] = (names["material"],) * len(groups.names)
+        face_group = groups.face
     return SceneObject(
         name=str(value.get("name", where)),
         mesh=mesh,

@@ -297,3 +297,30 @@ def test_cli_fit_writes_mtl(tmp_path):
     assert (tmp_path / "fit.obj").is_file() and (tmp_path / "fit.blue.diffuse.png").is_file()
     red = dl.read_mtl(tmp_path / "fit.mtl")["red"]
     np.testing.assert_allclose(red.colors["diffuse"], [0.7, 0.2, 0.1], rtol=1e-6)
+
+
+def test_groups_do_not_split_the_smooth_normals(tmp_path):
+    """A curved strip whose middle quad is another group: the loader splits the vertices
+    where groups meet, yet the normals there are those of the whole surface, with the
+    object's own material as with per-MTL materials."""
+    bent = STRIP_OBJ.replace("v 1 0 0\n", "v 1 0 0.3\n").replace("v 1 1 0\n", "v 1 1 0.3\n")
+    # No UVs (a mesh with UVs has its normals welded anyway).
+    bent = "\n".join(" ".join(c.split("/")[0] for c in line.split()) if line.startswith("f ")
+                     else line for line in bent.splitlines() if not line.startswith("vt "))
+    plain = "\n".join(line for line in bent.splitlines() if not line.startswith("usemtl"))
+    (tmp_path / "plain.obj").write_text(plain + "\n")
+    path = _write(tmp_path, obj=bent)
+    for material in (None, "red"):
+        data = json.loads(path.read_text())
+        if material:
+            data["objects"][0]["material"] = material
+        data["materials"] = {"red": {"diffuse": [0.5, 0.5, 0.5]},
+                             "blue": {"diffuse": [0.5, 0.5, 0.5]}}
+        path.write_text(json.dumps(data))
+        data["objects"][0]["mesh"]["file"] = "plain.obj"
+        data["objects"][0]["material"] = "red"
+        (tmp_path / "plain.json").write_text(json.dumps(data))
+        with jax.enable_x64(True):
+            got = dl.load_scene(path).render()[0]
+            want = dl.load_scene(tmp_path / "plain.json").render()[0]
+        np.testing.assert_allclose(got, want, atol=1e-12)
