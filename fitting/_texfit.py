@@ -52,6 +52,9 @@ from ._problem import Problem, _light_of_field, build_problem
 
 # Texels this far apart in both directions share one probing solve of the standard errors.
 PROBE_SPACING = 8
+# The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
+# Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
+TILE = 4
 # The colour fields in the order of a pixel's taps.
 _FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
@@ -97,12 +100,50 @@ class TexturedView(eqx.Module):
     lobe: bool = eqx.field(static=True)
 
 
+class Coupling(eqx.Module):
+    """The normal matrix's entries between two free unknown blocks of one material, rows of
+    block `row`, columns of block `column`, in ELL form: row `a` holds the entries at
+    columns `neighbours[a, :]` (padded with zero entries). `slots[v]` places each of view
+    `v`'s pixel contributions `(taps of row, taps of column, pixels)` among the flattened
+    `(rows, K)` entries; `diagonal` (for `row == column`) is each row's own entry there (a
+    zero pad for a row no pixel reads). `moving`: the entries change with the shininess (a
+    moving lobe's specular)."""
+
+    neighbours: Int[Array, "P K"]
+    slots: tuple[Int[Array, " _C"] | None, ...]
+    diagonal: Int[Array, " P"] | None
+    row: int = eqx.field(static=True)
+    column: int = eqx.field(static=True)
+    moving: bool = eqx.field(static=True)
+
+
+class Tiles(eqx.Module):
+    """A free texture's `TILE x TILE` texel tiles, the block-Jacobi preconditioner's blocks:
+    `texels[t]` the block's texels in tile `t` (padded: `valid` 0), `slots[t, i, j]` the
+    entry `(texels[t, i], texels[t, j])` among its self-coupling's entries (-1: none),
+    `prior` the smoothness prior's Laplacian there (`None` without one), `order` each
+    texel's place among the flattened tiles."""
+
+    texels: Int[Array, "T S"]
+    valid: Float[Array, "T S"]
+    slots: Int[Array, "T S S"]
+    prior: Float[Array, "T S S"] | None
+    order: Int[Array, " B"]
+    block: int = eqx.field(static=True)
+    coupling: int = eqx.field(static=True)
+
+
 class TexturedProblem(eqx.Module):
     """The textured fit's staged problem: views, the unknowns' start `(3, U)` (channel
     major), which are free, and the shininess values (`shininess_free` the materials whose
-    shininess the solver moves)."""
+    shininess the solver moves); the normal matrix's couplings, with the entries of those
+    that do not move with the shininess (`fixed_entries`, `None` for moving ones)."""
 
     views: tuple[TexturedView, ...]
+    couplings: tuple[Coupling, ...]
+    fixed_entries: tuple[Float[Array, "3 _PK"] | None, ...]
+    tiles: tuple[Tiles, ...]
+    fixed_tile_inverses: tuple[Float[Array, "3 _T _S _S"] | None, ...]
     start: Float[Array, "3 U"]
     free_mask: Float[Array, "1 U"]
     shininess: Float[Array, " M"]
@@ -219,8 +260,14 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
     for b in blocks:
         free_mask[0, b.offset:b.offset + b.size] = float(b.free)
     dtype = problem.fixed.shininess.dtype
-    return TexturedProblem(
+    couplings, layouts = _couplings(blocks, views)
+    tiles = _tiles(blocks, couplings, layouts, float(smoothness))
+    staged = TexturedProblem(
         views=tuple(views),
+        couplings=couplings,
+        fixed_entries=(None,) * len(couplings),
+        tiles=tiles,
+        fixed_tile_inverses=(None,) * len(tiles),
         start=jnp.asarray(start.T, dtype),
         free_mask=jnp.asarray(free_mask, dtype),
         shininess=problem.fixed.shininess,
@@ -232,6 +279,220 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                              if m in dict(problem.free.materials).get("shininess", ())),
         smoothness=float(smoothness),
     )
+    # The entries that do not move with the shininess, once (the staged bases hold them).
+    bases = [v.basis for v in staged.views]
+    fixed = tuple(None if c.moving else _entries(staged, bases, c) for c in couplings)
+    staged = eqx.tree_at(lambda p: p.fixed_entries, staged, fixed, is_leaf=lambda x: x is None)
+    inverses = tuple(None if couplings[t.coupling].moving else
+                     _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
+    return eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
+                       is_leaf=lambda x: x is None)
+
+
+def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
+           smoothness: float) -> tuple[Tiles, ...]:
+    """The preconditioner's tiles of every free texture read by some pixel (`layouts`: per
+    coupling its entries' sorted keys `row * columns + column` and their ELL slots)."""
+    out = []
+    for k, coupling in enumerate(couplings):
+        b = blocks[coupling.row]
+        if coupling.row != coupling.column or b.shape is None:
+            continue
+        h, w = b.shape
+        rows, columns = -(-h // TILE), -(-w // TILE)
+        grid = np.full((rows * TILE, columns * TILE), -1, np.int64)
+        grid[:h, :w] = np.arange(h * w).reshape(h, w)
+        texels = grid.reshape(rows, TILE, columns, TILE).transpose(0, 2, 1, 3).reshape(
+            rows * columns, TILE * TILE)
+        valid = texels >= 0
+        texels = np.where(valid, texels, 0)
+        keys, slot_of_key = layouts[k]
+        wanted = texels[:, :, None] * b.size + texels[:, None, :]
+        found = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
+        pair = valid[:, :, None] & valid[:, None, :]
+        slots = np.where(pair & (keys[found] == wanted), slot_of_key[found], -1)
+        prior = None
+        if smoothness:
+            prior = np.zeros(slots.shape)
+            tile_of, place = np.full(b.size, -1), np.full(b.size, -1)
+            tile_of[texels[valid]], place[texels[valid]] = np.nonzero(valid)
+            # The prior's principal blocks: every edge counts on its texels' diagonal, those
+            # within the tile off it too (a tile's own Laplacian alone would be singular).
+            i, j = _block_edges(b)
+            for a in (i, j):
+                np.add.at(prior, (tile_of[a], place[a], place[a]), smoothness)
+            inside = tile_of[i] == tile_of[j]
+            t, pi, pj = tile_of[i][inside], place[i][inside], place[j][inside]
+            np.add.at(prior, (t, pi, pj), -smoothness)
+            np.add.at(prior, (t, pj, pi), -smoothness)
+            prior = jnp.asarray(prior)
+        order = np.zeros(b.size, np.int64)
+        order[texels[valid]] = np.flatnonzero(valid.reshape(-1))
+        out.append(Tiles(jnp.asarray(texels, jnp.int32), jnp.asarray(valid, jnp.float64),
+                         jnp.asarray(slots, jnp.int32), prior, jnp.asarray(order, jnp.int32),
+                         coupling.row, k))
+    return tuple(out)
+
+
+def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, "3 PK"]
+                  ) -> Float[Array, "3 T S S"]:
+    """The inverses of the tiles' blocks of `A^T A + lambda L` per channel (an unread
+    texel, or a padding one, its own block of 1; each block shifted by 1e-12 of its largest
+    diagonal entry, so the preconditioner stays positive definite)."""
+    slots = tiles.slots
+    block = jnp.where(slots[None] >= 0, entries[:, jnp.maximum(slots, 0)], 0.0)
+    if tiles.prior is not None:
+        block = block + tiles.prior[None]
+    size = slots.shape[-1]
+    diagonal = jnp.diagonal(block, axis1=-2, axis2=-1)
+    shift = jnp.where(diagonal > 0, 1e-12 * jnp.max(diagonal, axis=-1, keepdims=True), 1.0)
+    return _spd_inverse(block + shift[..., None] * jnp.eye(size)[None, None])
+
+
+def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
+    """Batched inverse of symmetric positive definite matrices by Gauss-Jordan elimination
+    (no pivoting needed): plain XLA operations, where a LAPACK call (`eigh`, `inv`) inside
+    the fit's loops deadlocked XLA's CPU runtime here."""
+    n = matrix.shape[-1]
+    augmented = jnp.concatenate([matrix, jnp.broadcast_to(jnp.eye(n, dtype=matrix.dtype),
+                                                          matrix.shape)], axis=-1)
+
+    def eliminate(k, a):
+        row = a[..., k, :] / a[..., k, k][..., None]
+        a = a - a[..., :, k][..., None] * row[..., None, :]
+        return a.at[..., k, :].set(row)
+
+    return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n:]
+
+
+def _tile_inverses(problem: TexturedProblem, normal) -> tuple[Float[Array, "3 _T _S _S"], ...]:
+    """Every tile set's block inverses at these entries (the fixed ones as staged)."""
+    return tuple(_tile_inverse(problem, tiles, normal[tiles.coupling]) if fixed is None
+                 else fixed for tiles, fixed in zip(problem.tiles, problem.fixed_tile_inverses))
+
+
+def _precondition(problem: TexturedProblem, tile_inverses, inverse: Float[Array, "3 U"],
+                  v: Float[Array, "3 U"]) -> Float[Array, "3 U"]:
+    """Block-Jacobi: each free texture's tiles solved with their own block of the normal
+    matrix (`tile_inverses`), every other unknown scaled by its inverse diagonal
+    (`inverse`)."""
+    out = v * inverse
+    for tiles, blocks in zip(problem.tiles, tile_inverses):
+        b = problem.blocks[tiles.block]
+        local = v[:, b.offset:b.offset + b.size][:, tiles.texels] * tiles.valid[None]
+        solved = jnp.einsum("ctij,ctj->cti", blocks, local).reshape(3, -1)[:, tiles.order]
+        out = out.at[:, b.offset:b.offset + b.size].set(solved)
+    return out
+
+
+def _taps(view: TexturedView, k: int) -> np.ndarray:
+    """Block `k`'s texel indices `(taps, n)` over its pixels in `view` (a constant: one
+    tap, index 0)."""
+    start, end = view.ranges[k]
+    if view.index[k] is None:
+        return np.zeros((1, end - start), np.int64)
+    return np.asarray(view.index[k], np.int64)
+
+
+def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], list]:
+    """The normal matrix's structure: per ordered pair of free blocks of one material read by
+    some pixel, the ELL columns of every row and where each pixel contribution lands; and
+    per coupling its entries' sorted keys `row * columns + column` with their slots."""
+    out, layouts = [], []
+    for p, row in enumerate(blocks):
+        for q, column in enumerate(blocks):
+            if not (row.free and column.free and row.material == column.material):
+                continue
+            keys = []
+            for view in views:
+                start, end = view.ranges[p]
+                if start == end:
+                    keys.append(None)
+                    continue
+                a, b = _taps(view, p), _taps(view, q)
+                keys.append((a[:, None, :] * column.size + b[None, :, :]).reshape(-1))
+            if all(k is None for k in keys):
+                continue
+            unique, inverse = np.unique(np.concatenate([k for k in keys if k is not None]),
+                                        return_inverse=True)
+            rows, columns = unique // column.size, unique % column.size
+            counts = np.bincount(rows, minlength=row.size)
+            width = max(int(counts.max()), 1)
+            first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            position = np.arange(len(unique)) - first[rows]
+            neighbours = np.zeros((row.size, width), np.int64)
+            neighbours[rows, position] = columns
+            slot_of_unique = rows * width + position
+            slots, used = [], 0
+            for k in keys:
+                if k is None:
+                    slots.append(None)
+                else:
+                    slots.append(jnp.asarray(slot_of_unique[inverse[used:used + len(k)]],
+                                             jnp.int32))
+                    used += len(k)
+            diagonal = None
+            if p == q:
+                diagonal = np.arange(row.size) * width  # a pad (zero) where no pixel reads
+                own = rows == columns
+                diagonal[rows[own]] = slot_of_unique[own]
+                diagonal = jnp.asarray(diagonal, jnp.int32)
+            moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
+            out.append(Coupling(jnp.asarray(neighbours, jnp.int32), tuple(slots), diagonal,
+                                p, q, moving))
+            layouts.append((unique, slot_of_unique))
+    return tuple(out), layouts
+
+
+def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "3 PK"]:
+    """A coupling's entries: each pixel's `light_row light_column w_row w_column` summed
+    into its slot (one channel at a time: a 1-D scatter is the fast one on a CPU)."""
+    row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
+    size = row.size * coupling.neighbours.shape[1]
+    out = jnp.zeros((3, size), problem.start.dtype)
+    for view, basis, slots in zip(problem.views, bases, coupling.slots):
+        if slots is None:
+            continue
+        start, end = view.ranges[coupling.row]
+        light = (basis[problem.fields.index(row.field), :, start:end]
+                 * basis[problem.fields.index(column.field), :, start:end])  # (3, n)
+        weight = lambda k: (jnp.ones((1, end - start), light.dtype) if view.weight[k] is None
+                            else view.weight[k])
+        taps = (weight(coupling.row)[:, None, :]
+                * weight(coupling.column)[None, :, :]).reshape(-1, end - start)
+        out = out + jnp.stack([jax.ops.segment_sum((taps * light[c][None, :]).reshape(-1),
+                                                   slots, num_segments=size)
+                               for c in range(3)])
+    return out
+
+
+def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "3 PK"], ...]:
+    """Every coupling's entries at these bases (the fixed ones as staged)."""
+    return tuple(_entries(problem, bases, c) if fixed is None else fixed
+                 for c, fixed in zip(problem.couplings, problem.fixed_entries))
+
+
+def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
+                    ) -> Float[Array, "3 U"]:
+    """`A^T A v` from the assembled entries: per coupling, a gather of its columns."""
+    out = jnp.zeros_like(v)
+    for coupling, entries in zip(problem.couplings, normal):
+        row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
+        values = v[:, column.offset:column.offset + column.size][:, coupling.neighbours]
+        part = jnp.sum(entries.reshape(values.shape) * values, axis=-1)
+        out = out.at[:, row.offset:row.offset + row.size].add(part)
+    return out
+
+
+def _diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
+    """The normal matrix's diagonal (the squared column norms of `A`; zero for an unknown
+    no pixel reads, or a fixed one)."""
+    out = jnp.zeros((3, problem.size), problem.start.dtype)
+    for coupling, entries in zip(problem.couplings, normal):
+        if coupling.diagonal is not None:
+            b = problem.blocks[coupling.row]
+            out = out.at[:, b.offset:b.offset + b.size].set(entries[:, coupling.diagonal])
+    return out
 
 
 def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
@@ -279,11 +540,8 @@ def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"]) -> list:
     return out
 
 
-def _apply_transpose(problem: TexturedProblem, bases, residuals, *, square: bool = False
-                     ) -> Float[Array, "3 U"]:
-    """`A^T r`: each pixel's weighted residual onto the unknowns it reads. With `square`,
-    `residuals` are ignored and the squares of `A`'s entries are summed instead: its
-    column norms, the Jacobi preconditioner's inverse (zero for an unknown no pixel sees)."""
+def _apply_transpose(problem: TexturedProblem, bases, residuals) -> Float[Array, "3 U"]:
+    """`A^T r`: each pixel's weighted residual onto the unknowns it reads."""
     out = jnp.zeros((3, problem.size), problem.start.dtype)
     for view, basis, r in zip(problem.views, bases, residuals):
         for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
@@ -291,17 +549,13 @@ def _apply_transpose(problem: TexturedProblem, bases, residuals, *, square: bool
             if start == end:
                 continue
             light = basis[problem.fields.index(b.field), :, start:end]
-            values = light**2 if square else light * r[:, start:end]
+            values = light * r[:, start:end]
             if index is None:
                 part = jnp.sum(values, axis=1, keepdims=True)
             else:
-                part = _splat(values, index, weight**2 if square else weight, b.size)
+                part = _splat(values, index, weight, b.size)
             out = out.at[:, b.offset:b.offset + b.size].add(part)
     return out
-
-
-def _column_norms(problem: TexturedProblem, bases) -> Float[Array, "3 U"]:
-    return _apply_transpose(problem, bases, [None] * len(bases), square=True)
 
 
 def _neighbours(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -311,17 +565,27 @@ def _neighbours(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
     for b in problem.blocks:
         if b.shape is None or not b.free:
             continue
-        h, w = b.shape
-        grid = np.arange(h * w).reshape(h, w) + b.offset
-        for axis in (0, 1):
-            keep = np.ones_like(grid, bool)
-            if b.wrap == "clamp":  # no edge across the texture's border
-                keep[(-1, slice(None)) if axis == 0 else (slice(None), -1)] = False
-            first.append(grid[keep])
-            second.append(np.roll(grid, -1, axis=axis)[keep])
+        i, j = _block_edges(b)
+        first.append(i + b.offset)
+        second.append(j + b.offset)
     if not first:
         return np.zeros(0, np.int32), np.zeros(0, np.int32)
     return np.concatenate(first).astype(np.int32), np.concatenate(second).astype(np.int32)
+
+
+def _block_edges(b: Block) -> tuple[np.ndarray, np.ndarray]:
+    """A texture's pairs of 4-neighbouring texels (block-local indices), across the edge
+    where it repeats."""
+    h, w = b.shape
+    grid = np.arange(h * w).reshape(h, w)
+    first, second = [], []
+    for axis in (0, 1):
+        keep = np.ones_like(grid, bool)
+        if b.wrap == "clamp":  # no edge across the texture's border
+            keep[(-1, slice(None)) if axis == 0 else (slice(None), -1)] = False
+        first.append(grid[keep])
+        second.append(np.roll(grid, -1, axis=axis)[keep])
+    return np.concatenate(first), np.concatenate(second)
 
 
 def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array, "3 U"]:
@@ -331,14 +595,14 @@ def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array,
     return jnp.zeros_like(v).at[:, i].add(d).at[:, j].add(-d)
 
 
-def _normal_operator(problem: TexturedProblem, bases):
+def _normal_operator(problem: TexturedProblem, normal):
     """`v -> M (A^T A + lambda L) M v` (`M` the free mask, `L` the prior's graph
-    Laplacian), positive semidefinite."""
+    Laplacian, `A^T A` assembled: `_normal`), positive semidefinite."""
     mask = problem.free_mask
 
     def mv(v):
         v = v * mask
-        out = _apply_transpose(problem, bases, _apply(problem, bases, v))
+        out = _normal_product(problem, normal, v)
         if problem.smoothness:
             out = out + problem.smoothness * _laplacian(problem, v)
         return out * mask
@@ -349,30 +613,40 @@ def _normal_operator(problem: TexturedProblem, bases):
 @dataclasses.dataclass(frozen=True)
 class CGSettings:
     """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
-    largest entry) and step limit."""
+    largest entry) and step limit; the derivative's solves (`_project_jvp`) stop at
+    `derivative_tolerance`: they only steer the outer solve and its standard errors."""
 
-    tolerance: float = 1e-13
+    tolerance: float = 1e-12
     max_steps: int = 4000
+    derivative_tolerance: float = 1e-8
+
+    def for_derivative(self) -> "CGSettings":
+        return dataclasses.replace(self, tolerance=max(self.tolerance,
+                                                       self.derivative_tolerance))
 
 
-def _solve(problem: TexturedProblem, bases, rhs, settings: CGSettings):
+def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings):
     """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
-    Jacobi-preconditioned conjugate gradients. **Returns:** `(solution, steps)`."""
+    block-Jacobi-preconditioned conjugate gradients on the assembled normal matrix
+    (`_normal`; texel tiles, `_precondition`).
+    **Returns:** `(solution, steps)`."""
     dtype = problem.start.dtype
-    diagonal = _column_norms(problem, bases)
+    diagonal = _diagonal(problem, normal)
     if problem.smoothness:
         i, j = _neighbours(problem)
         count = jnp.zeros((1, problem.size), dtype).at[:, i].add(1.0).at[:, j].add(1.0)
         diagonal = diagonal + problem.smoothness * count
     seen = (diagonal > 0) & (problem.free_mask > 0)
     struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
-    operator = lx.FunctionLinearOperator(_normal_operator(problem, bases), struct,
+    operator = lx.FunctionLinearOperator(_normal_operator(problem, normal), struct,
                                          tags=lx.positive_semidefinite_tag)
     # The preconditioner and the tolerance only steer the iteration: no derivative flows
     # through them (lineax refuses a tangent in `options`).
-    inverse = jax.lax.stop_gradient(jnp.where(seen, 1.0 / jnp.where(seen, diagonal, 1.0), 1.0))
-    preconditioner = lx.FunctionLinearOperator(lambda v: v * inverse, struct,
-                                               tags=lx.positive_semidefinite_tag)
+    inverse = jnp.where(seen, 1.0 / jnp.where(seen, diagonal, 1.0), 1.0)
+    steer = jax.lax.stop_gradient((_tile_inverses(problem, normal), inverse))
+    preconditioner = lx.FunctionLinearOperator(
+        lambda v: _precondition(problem, steer[0], steer[1], v), struct,
+        tags=lx.positive_semidefinite_tag)
     rhs = jnp.where(seen, rhs, 0.0)
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
     # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
@@ -399,13 +673,13 @@ def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array
     return (math.sqrt(problem.smoothness) * (free[:, i] - free[:, j])).reshape(-1)
 
 
-def _solve_unknowns(problem: TexturedProblem, bases, settings: CGSettings):
+def _solve_unknowns(problem: TexturedProblem, bases, normal, settings: CGSettings):
     start = problem.start
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, start))]
     rhs = _apply_transpose(problem, bases, left)
     if problem.smoothness:
         rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
-    delta, steps = _solve(problem, bases, rhs * problem.free_mask, settings)
+    delta, steps = _solve(problem, normal, rhs * problem.free_mask, settings)
     return start + delta, steps
 
 
@@ -420,7 +694,7 @@ def _residual_at(problem: TexturedProblem, bases, x) -> Float[Array, " R"]:
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _project(log_shininess, problem: TexturedProblem, settings: CGSettings):
     bases = _bases(problem, _shininess(problem, log_shininess))
-    x, steps = _solve_unknowns(problem, bases, settings)
+    x, steps = _solve_unknowns(problem, bases, _normal(problem, bases), settings)
     return x, _residual_at(problem, bases, x), steps
 
 
@@ -434,14 +708,15 @@ def _project_jvp(settings, primals, tangents):
     direction = tangents[0]
     bases_of = lambda t: _bases(problem, _shininess(problem, t))
     bases = bases_of(log_shininess)
-    x, steps = _solve_unknowns(problem, bases, settings)
+    normal = _normal(problem, bases)
+    x, steps = _solve_unknowns(problem, bases, normal, settings)
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
     _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
                        (direction,))  # dA x
     _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
                         (log_shininess,), (direction,))  # dA^T (b - A x)
     rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
-    dx, _ = _solve(problem, bases, rhs, settings)
+    dx, _ = _solve(problem, normal, rhs, settings.for_derivative())
     image = _apply(problem, bases, dx)
     dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
     if problem.smoothness:
@@ -460,7 +735,7 @@ def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSe
 def _material_losses(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
     """Each material's share of the projected loss (materials own disjoint pixels), from a
     rougher solve: it only ranks the start candidates."""
-    x, _, _ = project(log_shininess, problem, CGSettings(1e-4, 80))
+    x, _, _ = project(log_shininess, problem, CGSettings(1e-3, 40))
     bases = _bases(problem, _shininess(problem, log_shininess))
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
     for view, image in zip(problem.views, _apply(problem, bases, x)):
@@ -479,19 +754,31 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     candidates = jnp.concatenate([given[None], jnp.broadcast_to(
         grid[:, None], (grid.size, given.size))])
     losses = jax.lax.map(lambda c: _material_losses(problem, c), candidates)
-    best = jnp.argmin(losses[:, jnp.asarray(problem.shininess_free)], axis=0)
-    return candidates[best, jnp.arange(given.size)]
+    losses = losses[:, jnp.asarray(problem.shininess_free)]
+    best = jnp.argmin(losses, axis=0)
+    start = candidates[best, jnp.arange(given.size)]
+    # A grid point between two others moves to the vertex of the parabola through the three
+    # losses (in log shininess), within half a grid step: Levenberg-Marquardt starts closer.
+    k = jnp.clip(best, 2, grid.size - 1)  # rows 1..grid.size of `losses` are the grid
+    low, mid, high = (losses[k + d, jnp.arange(given.size)] for d in (-1, 0, 1))
+    curvature = low - 2.0 * mid + high
+    step = grid[1] - grid[0]
+    offset = jnp.clip(0.5 * (low - high) / jnp.where(curvature > 0, curvature, 1.0), -0.5, 0.5)
+    inner = (best >= 2) & (best <= grid.size - 1) & (curvature > 0)
+    return jnp.where(inner, start + offset * step, start)
 
 
 def _residual(y, problem):
-    return project(y, problem)[1]
+    x, residual, steps = project(y, problem)
+    return residual, (x, steps)
 
 
 @eqx.filter_jit
 def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
-    solution = optx.least_squares(_residual, solver, y0, args=problem, max_steps=max_steps,
-                                  throw=False)
-    return solution.value, solution.result, solution.stats["num_steps"]
+    # `aux` is the projection at the solution: its unknowns, without a solve more.
+    solution = optx.least_squares(_residual, solver, y0, args=problem, has_aux=True,
+                                  max_steps=max_steps, throw=False)
+    return solution.value, solution.result, solution.stats["num_steps"], solution.aux
 
 
 @eqx.filter_jit
@@ -508,11 +795,12 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
         y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
-        y, result, steps = _lm(problem, y0, solver, max_steps)
+        y, result, steps, (x, cg_steps) = _lm(problem, y0, solver, max_steps)
+        residual = _residual_at(problem, _bases(problem, _shininess(problem, y)), x)
     else:
         y = jnp.zeros((0,), problem.start.dtype)
         result, steps = optx.RESULTS.successful, jnp.array(0)
-    x, residual, cg_steps = _final(problem, y)
+        x, residual, cg_steps = _final(problem, y)
     return x, y, result, int(steps), int(cg_steps), residual
 
 
@@ -549,11 +837,11 @@ def _probes(problem: TexturedProblem, spacing: int) -> np.ndarray:
 def _inverse_diagonal(problem: TexturedProblem, y, probes: Float[Array, "P U"],
                       settings: CGSettings):
     """The probed diagonal of `(A^T A + lambda L)^-1` per channel and unknown `(3, U)`."""
-    bases = _bases(problem, _shininess(problem, y))
+    normal = _normal(problem, _bases(problem, _shininess(problem, y)))
 
     def one(probe):
         rhs = jnp.broadcast_to(probe[None, :], (3, problem.size)) * problem.free_mask
-        return _solve(problem, bases, rhs, settings)[0] * probe[None, :]
+        return _solve(problem, normal, rhs, settings)[0] * probe[None, :]
 
     return jnp.sum(jax.lax.map(one, probes, batch_size=8), axis=0)
 
@@ -571,8 +859,8 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
     """`(observed, std_errors, shininess_std_errors)` at a solution: per channel and unknown
     `(3, U)` whether a usable pixel reads it (free ones only) and its standard error (NaN
     where not observed), and the free shininess values' (see the module)."""
-    bases = _bases(problem, _shininess(problem, jnp.asarray(y)))
-    norms = np.asarray(_column_norms(problem, bases))
+    norms = np.asarray(_diagonal(problem, _normal(problem, _bases(
+        problem, _shininess(problem, jnp.asarray(y))))))
     observed = (norms > 0) & (np.asarray(problem.free_mask) > 0)
     residual = np.asarray(residual)
     data_rows = sum(v.target.size for v in problem.views)
@@ -651,7 +939,9 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         texels = x[:, rows].T.reshape(h, w, 3)
         textures.setdefault(name, {})[b.field] = scene.textures.get(
             b.material, b.field).with_texels(texels)
-        values[b.field][b.material] = texels.reshape(-1, 3).mean(axis=0)
+        # The colour a report shows for the field (as a scene file's): the texture's mean,
+        # at least 0 (texels a few pixels barely read can come out far negative).
+        values[b.field][b.material] = np.maximum(texels.reshape(-1, 3).mean(axis=0), 0.0)
         if b.free:
             seen = observed[:, rows].all(axis=0).reshape(h, w)
             observed_texels.setdefault(name, {})[b.field] = seen

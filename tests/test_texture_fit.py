@@ -87,18 +87,49 @@ def _small_problem(folder, targets, free=("diffuse", "specular", "shininess")):
     return _texfit.stage_textured(scene, problem, user, scene.gbuffers())
 
 
+def _dense_normal(staged, y):
+    """`A^T A` per channel `(U, 3, U)`, column by column from the pixel-wise products `A`
+    and `A^T` (not from the assembled entries the solver uses), free unknowns only."""
+    bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+    mask = staged.free_mask
+    mv = lambda v: _texfit._apply_transpose(staged, bases, _texfit._apply(staged, bases,
+                                                                           v * mask)) * mask
+    u = staged.size
+    return jax.vmap(lambda e: mv(jnp.broadcast_to(e, (3, u))))(jnp.eye(u))
+
+
+@pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"),
+                                  ("ambient", "diffuse", "specular", "emission", "shininess"),
+                                  ("diffuse",)])
+def test_assembled_normal_matrix_is_a_transpose_a(free):
+    """The assembled entries (moving lobe or not, constants and textures coupled) times
+    random vectors are `A^T (A v)` computed pixel by pixel, and their diagonal is A's
+    squared column norms."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact, free)
+        y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
+        dense = np.asarray(_dense_normal(staged, y))
+        normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
+        v = jnp.asarray(np.random.default_rng(0).normal(size=(3, staged.size)))
+        got = np.asarray(_texfit._normal_operator(staged, normal)(v))
+        diagonal = np.asarray(_texfit._diagonal(staged, normal)) * np.asarray(staged.free_mask)
+    want = np.einsum("ucw,cu->cw", dense, np.asarray(v))
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    np.testing.assert_allclose(diagonal, np.einsum("ucu->cu", dense), rtol=1e-10, atol=1e-14)
+
+
 def test_probed_inverse_diagonal_matches_the_dense_inverse():
     """The probed diagonal of `(A^T A)^-1` against the inverse of the dense normal matrix
-    built column by column from the operator: within 1% (median), 10% at worst."""
+    built column by column from the pixel-wise operator: within 1% (median), 10% at
+    worst."""
     folder = dataset("textured", SIZE)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
         y = jnp.log(jnp.array([40.0]))
-        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
-        mv = _texfit._normal_operator(staged, bases)
-        u = staged.size
-        columns = jax.vmap(lambda e: mv(jnp.broadcast_to(e, (3, u))))(jnp.eye(u))
+        columns = _dense_normal(staged, y)
         probes = jnp.asarray(_texfit._probes(staged, _texfit.PROBE_SPACING))
         probed = np.asarray(_texfit._inverse_diagonal(staged, y, probes,
                                                       _texfit.CGSettings(1e-12, 4000)))
