@@ -9,6 +9,7 @@ import difflib
 import inspect
 import io
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -177,11 +178,11 @@ def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
     file's own `o`/`g` lines, which only name parts, are dropped) loaded without materials,
     and the stretches are joined here in file order."""
     data = path.read_bytes()
+    if not re.search(rb"^[ \t]*usemtl[ \t]", data, re.MULTILINE):
+        return trimesh.load_mesh(str(path), file_type="obj", process=False), None
     statement = lambda line, word: line.startswith(word) and line[len(word):len(word) + 1] in (
         b" ", b"\t")
     lines = data.replace(b"\r\n", b"\n").split(b"\n")
-    if not any(statement(line.lstrip(), b"usemtl") for line in lines):
-        return trimesh.load_mesh(str(path), file_type="obj", process=False), None
     names, stretch, libraries = [""], [0], []
     out = [b"o __stretch0"]
     for line in lines:

@@ -9,11 +9,17 @@ over the free (or textured) colour fields `f`, `L_f` the light the field multipl
 (`difflight.incoming_by_field`) and `(texel_t, w_t)` the lookup's taps (`texture_taps`; an
 untextured field is one "texel" with weight 1). All unknowns `x` (every texel of every
 texture, every constant colour) form one sparse linear least-squares problem: each pixel
-touches at most 4 unknowns per field and channel. It is solved matrix-free, by conjugate
-gradients on the normal equations `A^T A x = A^T b` (lineax's `CG`, Jacobi-preconditioned: one
-gather and one scatter-add per product), and Levenberg-Marquardt (optimistix) moves the
-free log-shininess values on the projected residual, differentiating through the solves
-(variable projection, as `fitting._varpro` does for untextured materials).
+touches at most 4 unknowns per field and channel. It is solved by conjugate gradients on the
+normal equations `A^T A x = A^T b` (lineax's `CG`) with `A^T A` assembled: per pair of
+unknown blocks of one material (a `Coupling`), each row's entries in ELL form, summed from
+the pixels' tap products (a texture's own block is a 9-point stencil). The entries that do
+not depend on the shininess (all but a moving lobe's specular) are assembled once at
+staging, so a CG step is a gather per coupling instead of a gather and a scatter over every
+pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles (their blocks of
+the normal matrix inverted; about half the steps of plain Jacobi). Levenberg-Marquardt
+(optimistix) moves the free log-shininess values on the projected residual, differentiating
+through the solves (variable projection, as `fitting._varpro` does for untextured
+materials).
 
 Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
 unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over
