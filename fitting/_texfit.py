@@ -357,8 +357,8 @@ def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, 
 
 def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
     """Batched inverse of symmetric positive definite matrices by Gauss-Jordan elimination
-    (no pivoting needed): plain XLA operations, where a LAPACK call (`eigh`, `inv`) inside
-    the fit's loops deadlocked XLA's CPU runtime here."""
+    (no pivoting needed): plain XLA operations. With `jnp.linalg.eigh` here instead, the
+    compiled Levenberg-Marquardt loop hung on its second call on this machine's CPU."""
     n = matrix.shape[-1]
     augmented = jnp.concatenate([matrix, jnp.broadcast_to(jnp.eye(n, dtype=matrix.dtype),
                                                           matrix.shape)], axis=-1)
