@@ -367,12 +367,8 @@ def run_bench(*, quick: bool, out: Path, runs: int = 5) -> list[dict]:
     results = []
     for preset, size in configs:
         print(f"bench {preset} {size}x{size} ...", flush=True)
-        cmd = [sys.executable, __file__, "child", preset, str(size), str(runs),
-               ",".join(solvers)]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise RuntimeError(f"bench {preset} {size}: {done.stderr.strip().splitlines()[-1]}")
-        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        results.append(_child(["child", preset, str(size), str(runs), ",".join(solvers)],
+                              f"bench {preset} {size}", timeout=None))
         (out / "bench.json").write_text(json.dumps(results, indent=1))  # partial, as it goes
         print(render_markdown(results[-1:]).split("\n\n")[0], flush=True)
     table = render_markdown(results)
@@ -439,6 +435,17 @@ def _whole_process(cmd, folder: Path, env=None) -> tuple[float, dict]:
     return wall, json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def _child(args: list[str], what: str, *, env: dict | None = None,
+           timeout: float | None = 1800):
+    """Run one section of this script in a fresh process (`env` added to this one's) and
+    return the JSON of its last output line."""
+    done = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True,
+                          timeout=timeout, env=None if env is None else dict(os.environ, **env))
+    if done.returncode != 0:
+        raise RuntimeError(f"{what}: exit {done.returncode}: {done.stderr[-800:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
     """What a user waits for: whole processes (`difflight fit` cold, with an empty
     compilation cache, and warm; the two peer scripts), medians of `repeats` rounds run in
@@ -469,21 +476,13 @@ def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
         walls = [w for w, _ in runs]
         median = runs[int(np.argsort(walls)[len(walls) // 2])][1]
         rows.append({"case": name, "wall_s": float(np.median(walls)), "runs": walls} | median)
-    done = subprocess.run([sys.executable, __file__, "ttr-inprocess", str(folder)],
-                          capture_output=True, text=True, timeout=1800,
-                          env=dict(os.environ, DIFFLIGHT_CACHE="off"))
-    if done.returncode != 0:
-        raise RuntimeError(f"time to result, in process: {done.stderr[-500:]}")
-    rows += json.loads(done.stdout.strip().splitlines()[-1])
+    rows += _child(["ttr-inprocess", str(folder)], "time to result, in process",
+                   env={"DIFFLIGHT_CACHE": "off"})
     large = _ttr_case(1024)
     for label in ("cold (empty cache)", "warm"):  # the same cache folder: filled, then read
-        done = subprocess.run([sys.executable, __file__, "ttr-first-fit", str(large)],
-                              capture_output=True, text=True, timeout=1800,
-                              env=dict(os.environ, DIFFLIGHT_CACHE=str(large / "cache")))
-        if done.returncode != 0:
-            raise RuntimeError(f"time to result, 1024²: {done.stderr[-500:]}")
         rows.append({"case": f"1024²: first fitting.fit in a fresh process, {label}"}
-                    | json.loads(done.stdout.strip().splitlines()[-1]))
+                    | _child(["ttr-first-fit", str(large)], "time to result, 1024²",
+                             env={"DIFFLIGHT_CACHE": str(large / "cache")}))
     return rows
 
 
@@ -607,13 +606,9 @@ def run_many_materials(*, sizes=(192, 512), counts=(2, 8, 32, 128)) -> list[dict
     for size in sizes:
         for count in counts:
             for method in ("joint", "varpro"):
-                done = subprocess.run(
-                    [sys.executable, __file__, "materials", str(count), str(size), method],
-                    capture_output=True, text=True, timeout=1800,
-                    env=dict(os.environ, DIFFLIGHT_CACHE="off"))
-                if done.returncode != 0:
-                    raise RuntimeError(f"materials {count} {method}: {done.stderr[-500:]}")
-                rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+                rows.append(_child(["materials", str(count), str(size), method],
+                                   f"materials {count} {method}",
+                                   env={"DIFFLIGHT_CACHE": "off"}))
                 print(render_many_materials(rows[-1:]).splitlines()[-1], flush=True)
     return rows
 
@@ -658,13 +653,10 @@ def run_many(*, count: int = 64, size: int = 64, repeats: int = 3) -> list[dict]
     runs: dict[int, list[dict]] = {1: [], 2: []}
     for _ in range(repeats):
         for devices in runs:
-            env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-            cmd = [sys.executable, __file__, "many", str(count), str(size)]
-            done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
-            if done.returncode != 0:
-                raise RuntimeError(f"bench many ({devices} devices): exit {done.returncode}: "
-                                   f"{(done.stderr.strip().splitlines() or [''])[-1]}")
-            runs[devices].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            flags = f"--xla_force_host_platform_device_count={devices}"
+            runs[devices].append(_child(["many", str(count), str(size)],
+                                        f"bench many ({devices} devices)",
+                                        env={"XLA_FLAGS": flags}))
     return [{key: float(np.median([r[key] for r in rows])) if isinstance(rows[0][key], float)
              else rows[0][key] for key in rows[0]} | {"repeats": repeats}
             for rows in runs.values()]
@@ -812,12 +804,8 @@ def _texture_picture(result, true, path: Path) -> None:
 def run_textured(sizes=(64, 128, 256)) -> list[dict]:
     rows = []
     for size in sizes:
-        done = subprocess.run([sys.executable, __file__, "textured-one", str(size),
-                               "adam" if size <= 128 else "-"], capture_output=True, text=True,
-                              timeout=3600, env=dict(os.environ, DIFFLIGHT_CACHE="off"))
-        if done.returncode != 0:
-            raise RuntimeError(f"textured {size}: {done.stderr[-800:]}")
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        rows.append(_child(["textured-one", str(size), "adam" if size <= 128 else "-"],
+                           f"textured {size}", env={"DIFFLIGHT_CACHE": "off"}, timeout=3600))
         print(render_textured(rows[-1:]).splitlines()[-1], flush=True)
     return rows
 
