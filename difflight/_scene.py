@@ -296,18 +296,26 @@ def _texture(r: _Reader, value: dict, where: str) -> Texture:
 
 def _material(r: _Reader, value, where: str) -> tuple[Material, dict[str, Texture]]:
     r.fields(value, where, _MATERIAL_FIELDS)
-    fields, textures = {}, {}
+    fields = {}
     for name, default in _MATERIAL_DEFAULTS.items():
         if name == "shininess":
             fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
         elif isinstance(value.get(name), dict):
-            textures[name] = _texture(r, value[name], f"{where}.{name}")
-            # The colour a report shows for the field: the texture's mean.
-            fields[name] = tuple(np.asarray(textures[name].texels).mean(axis=(0, 1)))
+            fields[name] = _texture(r, value[name], f"{where}.{name}")
         else:
             given = value[name] if name in value else list(default)
             fields[name] = r.color(given, f"{where}.{name}")
-    return Material(**{k: jnp.asarray(v) for k, v in fields.items()}), textures
+    return _with_textures(fields)
+
+
+def _with_textures(fields: dict) -> tuple[Material, dict[str, Texture]]:
+    """A material from its checked fields (an RGB, or a `Texture` for a textured colour
+    field), and its textures by field."""
+    textures = {k: v for k, v in fields.items() if isinstance(v, Texture)}
+    # The colour a report shows for a textured field: the texture's mean.
+    colors = {k: np.asarray(v.texels).mean(axis=(0, 1)) if k in textures else v
+              for k, v in fields.items()}
+    return Material(**{k: jnp.asarray(v) for k, v in colors.items()}), textures
 
 
 def _materials(r: _Reader, value, where: str
@@ -449,7 +457,7 @@ class _MtlMaterials:
     def _material(self, m: MtlMaterial, where: str) -> tuple[Material, dict[str, Texture]]:
         colors, maps = m.fields()
         where = f"{where}: {m.file} line {m.line} (newmtl {m.name})"
-        fields, textures = {}, {}
+        fields = {}
         for name, default in _MATERIAL_DEFAULTS.items():
             if name == "shininess":
                 fields[name] = default if m.shininess is None else m.shininess
@@ -459,11 +467,10 @@ class _MtlMaterials:
                 if name in colors:  # a map is multiplied by its colour statement
                     texture = texture.with_texels(np.asarray(texture.texels)
                                                   * np.asarray(colors[name]))
-                textures[name] = texture
-                fields[name] = tuple(np.asarray(texture.texels).mean(axis=(0, 1)))
+                fields[name] = texture
             else:
                 fields[name] = colors.get(name, default)
-        return Material(**{k: jnp.asarray(v) for k, v in fields.items()}), textures
+        return _with_textures(fields)
 
 
 def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
