@@ -61,6 +61,8 @@ PROBE_SPACING = 8
 # The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
 # Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
 TILE = 4
+# A stencil coupling's texel offsets `(dy, dx)`, in the order of its entries.
+STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 # The colour fields in the order of a pixel's taps.
 _FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
@@ -108,19 +110,28 @@ class TexturedView(eqx.Module):
 
 class Coupling(eqx.Module):
     """The normal matrix's entries between two free unknown blocks of one material, rows of
-    block `row`, columns of block `column`, in ELL form: row `a` holds the entries at
-    columns `neighbours[a, :]` (padded with zero entries). `slots[v]` places each of view
-    `v`'s pixel contributions `(taps of row, taps of column, pixels)` among the flattened
-    `(rows, K)` entries; `diagonal` (for `row == column`) is each row's own entry there (a
-    zero pad for a row no pixel reads). `moving`: the entries change with the shininess (a
-    moving lobe's specular)."""
+    block `row`, columns of block `column`. Two textures of one shape couple texels at most
+    one apart (a bilinear lookup reads a 2 x 2 square, across the edge where it repeats):
+    a 9-point `stencil`, entries `(9, P)` by offset `(dy, dx)` in row-major order of
+    `STENCIL`. Any other pair in ELL form: row `a` holds the entries at columns
+    `neighbours[a, :]` (padded with zero entries), flattened `(P, K)`. `slots[v]` places
+    each of view `v`'s pixel contributions `(taps of row, taps of column, pixels)` among
+    the flattened entries; `diagonal` (for `row == column`) is each row's own entry there
+    (a zero where no pixel reads the row). `moving`: the entries change with the shininess
+    (a moving lobe's specular)."""
 
-    neighbours: Int[Array, "P K"]
+    neighbours: Int[Array, "P K"] | None
     slots: tuple[Int[Array, " _C"] | None, ...]
     diagonal: Int[Array, " P"] | None
     row: int = eqx.field(static=True)
     column: int = eqx.field(static=True)
     moving: bool = eqx.field(static=True)
+    stencil: bool = eqx.field(static=True, default=False)
+
+    @property
+    def width(self) -> int:
+        """Entries per row."""
+        return len(STENCIL) if self.stencil else int(self.neighbours.shape[1])
 
 
 class Tiles(eqx.Module):
@@ -422,13 +433,21 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
             unique, inverse = np.unique(np.concatenate([k for k in keys if k is not None]),
                                         return_inverse=True)
             rows, columns = unique // column.size, unique % column.size
-            counts = np.bincount(rows, minlength=row.size)
-            width = max(int(counts.max()), 1)
-            first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            position = np.arange(len(unique)) - first[rows]
-            neighbours = np.zeros((row.size, width), np.int64)
-            neighbours[rows, position] = columns
-            slot_of_unique = rows * width + position
+            offset = _stencil_offsets(row, column, rows, columns)
+            if offset is not None:
+                neighbours, width = None, len(STENCIL)
+                slot_of_unique = offset * row.size + rows
+                own_slot = STENCIL.index((0, 0)) * row.size + np.arange(row.size)
+            else:
+                counts = np.bincount(rows, minlength=row.size)
+                width = max(int(counts.max()), 1)
+                first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+                position = np.arange(len(unique)) - first[rows]
+                neighbours = np.zeros((row.size, width), np.int64)
+                neighbours[rows, position] = columns
+                neighbours = jnp.asarray(neighbours, jnp.int32)
+                slot_of_unique = rows * width + position
+                own_slot = np.arange(row.size) * width  # a pad (zero) where no pixel reads
             slots, used = [], 0
             for k in keys:
                 if k is None:
@@ -439,22 +458,41 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
                     used += len(k)
             diagonal = None
             if p == q:
-                diagonal = np.arange(row.size) * width  # a pad (zero) where no pixel reads
                 own = rows == columns
-                diagonal[rows[own]] = slot_of_unique[own]
-                diagonal = jnp.asarray(diagonal, jnp.int32)
+                own_slot[rows[own]] = slot_of_unique[own]
+                diagonal = jnp.asarray(own_slot, jnp.int32)
             moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
-            out.append(Coupling(jnp.asarray(neighbours, jnp.int32), tuple(slots), diagonal,
-                                p, q, moving))
+            out.append(Coupling(neighbours, tuple(slots), diagonal, p, q, moving,
+                                offset is not None))
             layouts.append((unique, slot_of_unique))
     return tuple(out), layouts
+
+
+def _stencil_offsets(row: Block, column: Block, rows: np.ndarray, columns: np.ndarray
+                     ) -> np.ndarray | None:
+    """Each entry's place in `STENCIL` when both blocks are textures of one shape and every
+    entry couples texels at most one apart (across the edge too: the modular difference);
+    else `None`."""
+    if row.shape is None or row.shape != column.shape:
+        return None
+    h, w = row.shape
+    out = np.zeros(len(rows), np.int64)
+    for axis, size, stride in ((0, h, 3), (1, w, 1)):
+        a = rows // w if axis == 0 else rows % w
+        b = columns // w if axis == 0 else columns % w
+        step = (b - a) % size
+        delta = np.where(step == 0, 0, np.where(step == 1, 1, np.where(step == size - 1, -1, 2)))
+        if np.any(delta == 2):
+            return None
+        out += (delta + 1) * stride
+    return out
 
 
 def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "3 PK"]:
     """A coupling's entries: each pixel's `light_row light_column w_row w_column` summed
     into its slot (one channel at a time: a 1-D scatter is the fast one on a CPU)."""
     row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
-    size = row.size * coupling.neighbours.shape[1]
+    size = row.size * coupling.width
     out = jnp.zeros((3, size), problem.start.dtype)
     for view, basis, slots in zip(problem.views, bases, coupling.slots):
         if slots is None:
@@ -484,8 +522,16 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
     out = jnp.zeros_like(v)
     for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
-        values = v[:, column.offset:column.offset + column.size][:, coupling.neighbours]
-        part = jnp.sum(entries.reshape(values.shape) * values, axis=-1)
+        own = v[:, column.offset:column.offset + column.size]
+        if coupling.stencil:  # shifted copies of the texture: no gather
+            h, w = column.shape
+            padded = jnp.pad(own.reshape(3, h, w), ((0, 0), (1, 1), (1, 1)), mode="wrap")
+            entries = entries.reshape(3, len(STENCIL), h, w)
+            part = sum(entries[:, k] * padded[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+                       for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
+        else:
+            values = own[:, coupling.neighbours]
+            part = jnp.sum(entries.reshape(values.shape) * values, axis=-1)
         out = out.at[:, row.offset:row.offset + row.size].add(part)
     return out
 
@@ -707,9 +753,11 @@ def _project(log_shininess, problem: TexturedProblem, settings: CGSettings):
 @_project.defjvp
 def _project_jvp(settings, primals, tangents):
     """The derivative of the projection (Golub and Pereyra's): with `N = A^T A (+ lambda L)`
-    and `x` optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`. One more
-    CG solve per direction, whose failure to converge is reported in the result rather than
-    raised (lineax's own JVP raises)."""
+    and `x` optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`. The
+    Jacobians by every free log-shininess are materialised here (one more CG solve each,
+    whose failure to converge is reported in the result rather than raised, as lineax's
+    own JVP would): the tangents are then a dense product, which the solver applies and
+    transposes at no further solve (Levenberg-Marquardt builds `J^T J` from both)."""
     log_shininess, problem = primals
     direction = tangents[0]
     bases_of = lambda t: _bases(problem, _shininess(problem, t))
@@ -717,18 +765,25 @@ def _project_jvp(settings, primals, tangents):
     normal = _normal(problem, bases)
     x, steps = _solve_unknowns(problem, bases, normal, settings)
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
-    _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
-                       (direction,))  # dA x
-    _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
-                        (log_shininess,), (direction,))  # dA^T (b - A x)
-    rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
-    dx, _ = _solve(problem, normal, rhs, settings.for_derivative())
-    image = _apply(problem, bases, dx)
-    dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
-    if problem.smoothness:
-        dr.append(_prior_rows(problem, dx))
+
+    def column(unit):
+        _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
+                           (unit,))  # dA x
+        _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
+                            (log_shininess,), (unit,))  # dA^T (b - A x)
+        rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
+        dx, _ = _solve(problem, normal, rhs, settings.for_derivative())
+        image = _apply(problem, bases, dx)
+        dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
+        if problem.smoothness:
+            dr.append(_prior_rows(problem, dx))
+        return dx, jnp.concatenate(dr)
+
+    units = jnp.eye(log_shininess.shape[0], dtype=log_shininess.dtype)
+    jac_x, jac_r = jax.vmap(column)(units)  # (S, 3, U), (S, R)
     zero_steps = np.zeros(np.shape(steps), jax.dtypes.float0)
-    return (x, _residual_at(problem, bases, x), steps), (dx, jnp.concatenate(dr), zero_steps)
+    tangent = (jnp.tensordot(direction, jac_x, axes=1), direction @ jac_r, zero_steps)
+    return (x, _residual_at(problem, bases, x), steps), tangent
 
 
 def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
