@@ -11,11 +11,12 @@ untextured field is one "texel" with weight 1). All unknowns `x` (every texel of
 texture, every constant colour) form one sparse linear least-squares problem: each pixel
 touches at most 4 unknowns per field and channel. It is solved by conjugate gradients on the
 normal equations `A^T A x = A^T b` (lineax's `CG`) with `A^T A` assembled: per pair of
-unknown blocks of one material (a `Coupling`), each row's entries in ELL form, summed from
-the pixels' tap products (a texture's own block is a 9-point stencil). The entries that do
-not depend on the shininess (all but a moving lobe's specular) are assembled once at
-staging, so a CG step is a gather per coupling instead of a gather and a scatter over every
-pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles (their blocks of
+unknown blocks of one material (a `Coupling`), summed from the pixels' tap products: between
+two textures of one shape (a texture's own block among them) a 9-point stencil, applied as
+nine shifted copies of the texture; any other pair in ELL form, applied by a gather. The
+entries that do not depend on the shininess (all but a moving lobe's specular) are assembled
+once at staging, so a CG step is a few products per coupling instead of a gather and a
+scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles (their blocks of
 the normal matrix inverted; about half the steps of plain Jacobi). Levenberg-Marquardt
 (optimistix) moves the free log-shininess values on the projected residual, differentiating
 through the solves (variable projection, as `fitting._varpro` does for untextured
