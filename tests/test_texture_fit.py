@@ -3,6 +3,7 @@ probed standard errors against the dense inverse and against the scatter of nois
 texels no pixel sees, the result's files and the options that cannot apply."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -98,17 +99,10 @@ def _dense_normal(staged, y):
     return jax.vmap(lambda e: mv(jnp.broadcast_to(e, (3, u))))(jnp.eye(u))
 
 
-@pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"),
-                                  ("ambient", "diffuse", "specular", "emission", "shininess"),
-                                  ("diffuse",)])
-def test_assembled_normal_matrix_is_a_transpose_a(free):
-    """The assembled entries (moving lobe or not, constants and textures coupled) times
-    random vectors are `A^T (A v)` computed pixel by pixel, and their diagonal is A's
-    squared column norms."""
-    folder = dataset("textured", SIZE)
-    _, exact = _exact(folder)
+def _check_assembly(staged):
+    """The assembled entries times a random vector are `A^T (A v)` computed pixel by pixel,
+    and their diagonal is A's squared column norms."""
     with jax.enable_x64(True):
-        staged = _small_problem(folder, exact, free)
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
         dense = np.asarray(_dense_normal(staged, y))
         normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
@@ -118,6 +112,40 @@ def test_assembled_normal_matrix_is_a_transpose_a(free):
     want = np.einsum("ucw,cu->cw", dense, np.asarray(v))
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     np.testing.assert_allclose(diagonal, np.einsum("ucu->cu", dense), rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"),
+                                  ("ambient", "diffuse", "specular", "emission", "shininess"),
+                                  ("diffuse",)])
+def test_assembled_normal_matrix_is_a_transpose_a(free):
+    """The assembled entries (moving lobe or not, constants and textures coupled) against
+    the pixel-wise operator (`_check_assembly`)."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact, free)
+    _check_assembly(staged)
+
+
+@pytest.mark.parametrize("wrap, filter", [("repeat", "linear"), ("clamp", "linear"),
+                                          ("clamp", "nearest")])
+def test_textures_of_one_shape_couple_by_a_stencil(tmp_path, wrap, filter):
+    """A specular texture as large as the colour one (its wrap and filter varied) couples
+    to it, and to itself, by 9-point stencils, whose products are `A^T A v` as the
+    pixel-wise operator computes it."""
+    shutil.copytree(dataset("textured", SIZE), tmp_path, dirs_exist_ok=True)
+    gloss = np.random.default_rng(1).uniform(0.2, 0.8, (*SIZE, 3))
+    dl.write_image(tmp_path / "gloss.exr", gloss)
+    data = json.loads((tmp_path / "scene.json").read_text())
+    data["materials"]["print"]["specular"] = {"texture": "gloss.exr", "wrap": wrap,
+                                              "filter": filter}
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    _, exact = _exact(tmp_path)
+    with jax.enable_x64(True):
+        staged = _small_problem(tmp_path, exact)
+    stencils = [(c.row, c.column) for c in staged.couplings if c.stencil]
+    assert len(stencils) == 4, stencils  # colour-colour, colour-specular both ways, specular's
+    _check_assembly(staged)
 
 
 def test_probed_inverse_diagonal_matches_the_dense_inverse():
