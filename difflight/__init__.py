@@ -76,6 +76,7 @@ from ._scene import (
     View as View,
     load_scene as load_scene,
     material_to_dict as material_to_dict,
+    parse_material_textures as parse_material_textures,
     parse_materials as parse_materials,
     parse_scene as parse_scene,
 )

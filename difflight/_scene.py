@@ -336,8 +336,20 @@ def parse_materials(block: Any, *, file: str = "<materials>",
                     folder: Path | None = None) -> dict[str, Material]:
     """A scene file's `materials` block (name -> fields) as `Material`s, GL defaults filled in
     (a textured field, read relative to `folder`, as its texture's mean colour)."""
+    return parse_material_textures(block, file=file, folder=folder)[0]
+
+
+def parse_material_textures(block: Any, *, file: str = "<materials>", folder: Path | None = None
+                            ) -> tuple[dict[str, Material], dict[str, dict[str, Texture]]]:
+    """`parse_materials`, and the textures of the textured fields: `{name: {field:
+    Texture}}` (only the materials that have one)."""
     with jax.enable_x64(True):
-        return _materials(_Reader(file, folder=folder), block, "materials")[0]
+        materials, slots = _materials(_Reader(file, folder=folder), block, "materials")
+    names = list(materials)
+    textures: dict[str, dict[str, Texture]] = {}
+    for texture, m, field in zip(slots.textures, slots.materials, slots.fields):
+        textures.setdefault(names[m], {})[field] = texture
+    return materials, textures
 
 
 def as_default_float(tree):

@@ -1,5 +1,8 @@
 """Scale out: many independent fits in one compiled SPMD solve (`fit_many`).
 
+A scene with textures has as many unknowns as texels and is solved per texel in closed form
+(`fitting._texfit`): such scenes do not batch and are fitted one after another by `fit`.
+
 `fit_many` stages each scene alone (`build_problem`), then pads it to a common shape so one
 compiled solver serves them all: pixel counts up to a bucket size (a power of two, so a
 catalogue compiles a handful of times rather than once per scene), lights and materials up to
@@ -25,7 +28,7 @@ import difflight as dl
 
 from ._analysis import FitResult, Linearization, analyse, linearize
 from ._cache import Program, use_compilation_cache
-from ._fit import read_targets, resolve_solver
+from ._fit import fit, read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
 from ._problem import Plan, Problem, Report, bucket, build_problem
 from ._shard import device_mesh, on_host, pad_view, place
@@ -126,12 +129,18 @@ def fit_many(
       on every host once `jax.distributed.initialize()` has run; then every process calls
       `fit_many` with the same scenes and gets every result).
     - `max_memory`: keyword only; as in `fit`, for the whole batch: every scene's staged
-      problem counts against one limit.
+      problem counts against one limit (a scene with textures, fitted alone before the
+      batch, against the whole limit).
+
+    A scene with textures is fitted by `fit` (its texels in closed form, in float64), one
+    after another before the batch; its result's `solver` says so.
 
     **Returns:** `(results, timing)`: one `FitResult` per scene, in order (its `seconds` is the
     batch's run time divided by the batch size), and a `BatchTiming`.
     """
     check_options(dtype=dtype, max_steps=max_steps)
+    options = dict(free=free, solver=solver, max_steps=max_steps, dtype=dtype,
+                   multistart=multistart, max_memory=max_memory)
     solver, label, max_steps = resolve_solver(solver, dtype=dtype, max_steps=max_steps)
     if not scenes:
         return [], BatchTiming(0.0, 0.0, 0)
@@ -141,17 +150,31 @@ def fit_many(
     use_compilation_cache()
     mesh = device_mesh("batch", devices=devices)
     results: list[FitResult | None] = [None] * len(scenes)
-    compile_total = run_total = analysis_total = start_total = 0.0
+    compile_total = run_total = analysis_total = start_total = staging_total = 0.0
+    plain = []
+    for i, (scene, target) in enumerate(zip(scenes, targets)):
+        if not len(scene.textures):
+            plain.append(i)
+            continue
+        try:
+            result = fit(scene, target, **options)
+        except dl.InputError as e:
+            raise dl.InputError(f"scenes[{i}]: {e}") from None
+        results[i] = dataclasses.replace(result, solver=f"{result.solver} (textured, alone)")
+        seconds = result.timings
+        staging_total += seconds.get("staging", 0.0) + seconds.get("geometry", 0.0)
+        run_total += seconds.get("solve", 0.0)
+        analysis_total += seconds.get("analysis", 0.0)
     with jax.enable_x64(dtype == "float64"):
         start = time.perf_counter()
-        loaded = [read_targets(s, t, max_memory) for s, t in zip(scenes, targets)]
+        loaded = {i: read_targets(scenes[i], targets[i], max_memory) for i in plain}
         budget = dl.Budget(max_memory)
-        reports = [Report() for _ in scenes]
-        problems = [build_problem(s, t, free=free, budget=budget, report=r)
-                    for s, t, r in zip(scenes, loaded, reports)]
-        staging_total = time.perf_counter() - start
+        reports = {i: Report() for i in plain}
+        problems = {i: build_problem(scenes[i], loaded[i], free=free, budget=budget,
+                                     report=reports[i]) for i in plain}
+        staging_total += time.perf_counter() - start
         groups: dict = {}
-        for i, p in enumerate(problems):
+        for i, p in problems.items():
             key = (_structure(p), tuple(bucket(v.blend.shape[0]) for v in p.views))
             groups.setdefault(key, []).append(i)
         for (_, pixels), members in groups.items():

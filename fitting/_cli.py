@@ -85,22 +85,52 @@ def _free_option(values: list[str]):
             (v.partition(":") for v in values)}
 
 
-def _init_option(value: str, scene: dl.Scene) -> dl.Material:
-    """`--init`: `neutral` (every material at data_synth's neutral guess), or a JSON file
-    with a `materials` block (a result or a scene file) for the materials it names."""
+def _init_option(value: str, scene: dl.Scene) -> tuple[dl.Scene, dl.Material]:
+    """`--init`: `neutral` (every material at data_synth's neutral guess, every texture
+    flat at it), or a JSON file with a `materials` block (a result or a scene file) for the
+    materials it names: a textured field of the scene starts from the file's texture (of
+    the scene's size), or flat at the file's colour. **Returns:** the scene with those
+    start textures, and the start materials."""
     from data_synth import NEUTRAL
 
     if value == "neutral":
         table = {name: dict(NEUTRAL) for name in scene.material_names}
+        given, textures = dl.parse_material_textures(table, file=value)
     else:
         try:
             table = json.loads(Path(value).read_text())["materials"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise dl.InputError(f"--init {value}: not 'neutral' nor a JSON file with a "
                                 f"'materials' block ({type(e).__name__})") from None
-    given = dl.parse_materials(table, file=value)
-    current = dict(zip(scene.material_names, dl.unstack_materials(scene.materials)))
-    return dl.stack_materials([given.get(name, current[name]) for name in scene.material_names])
+        given, textures = dl.parse_material_textures(table, file=value,
+                                                     folder=Path(value).parent)
+    names = scene.material_names
+    for name, fields in textures.items():
+        for field, texture in fields.items():
+            own = scene.textures.get(names.index(name), field) if name in names else None
+            if name in names and own is None:
+                raise dl.InputError(f"--init {value}: materials.{name}.{field} is a texture, "
+                                    f"but the scene's {name}.{field} is one colour")
+            if own is not None and own.shape != texture.shape:
+                raise dl.InputError(
+                    f"--init {value}: materials.{name}.{field} is a "
+                    f"{texture.shape[0]}x{texture.shape[1]} texture, the scene's "
+                    f"{own.shape[0]}x{own.shape[1]}")
+    start = []
+    for texture, m, field in zip(scene.textures.textures, scene.textures.materials,
+                                 scene.textures.fields):
+        name = names[m]
+        if field in textures.get(name, {}):
+            start.append(texture.with_texels(textures[name][field].texels))
+        elif name in given:
+            colour = np.asarray(getattr(given[name], field), np.float64)
+            start.append(texture.with_texels(np.broadcast_to(colour, np.shape(texture.texels))
+                                             .copy()))
+        else:
+            start.append(texture)
+    scene = dataclasses.replace(scene, textures=scene.textures.replace(start))
+    current = dict(zip(names, dl.unstack_materials(scene.materials)))
+    return scene, dl.stack_materials([given.get(name, current[name]) for name in names])
 
 
 def _mask_option(paths: list[str], scene: dl.Scene) -> list:
@@ -151,13 +181,8 @@ def _fit(args) -> int:
         kwargs["free"] = _free_option(args.free)
     if args.free_lights:
         kwargs["free_lights"] = [f.strip() for f in args.free_lights.split(",") if f.strip()]
-    if args.init == "neutral" and len(scene.textures):
-        # The neutral guess of a textured scene has flat textures too.
-        from data_synth import neutral_scene
-
-        scene = neutral_scene(args.scene)
-    elif args.init:
-        kwargs["init"] = _init_option(args.init, scene)
+    if args.init:
+        scene, kwargs["init"] = _init_option(args.init, scene)
     if args.mask:
         kwargs["weights"] = _mask_option(args.mask, scene)
     # `--solver varpro` (older spelling) is `--method varpro` with its default solver, lm.

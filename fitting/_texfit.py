@@ -16,11 +16,11 @@ two textures of one shape (a texture's own block among them) a 9-point stencil, 
 nine shifted copies of the texture; any other pair in ELL form, applied by a gather. The
 entries that do not depend on the shininess (all but a moving lobe's specular) are assembled
 once at staging, so a CG step is a few products per coupling instead of a gather and a
-scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles (their blocks of
-the normal matrix inverted; about half the steps of plain Jacobi). Levenberg-Marquardt
-(optimistix) moves the free log-shininess values on the projected residual, differentiating
-through the solves (variable projection, as `fitting._varpro` does for untextured
-materials).
+scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles
+(their blocks of the normal matrix inverted; about half the steps of plain Jacobi).
+Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected
+residual, differentiating through the solves (variable projection, as `fitting._varpro`
+does for untextured materials).
 
 Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
 unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over

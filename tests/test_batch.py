@@ -240,3 +240,20 @@ def test_target_count_must_match_scene_count():
     scene = dl.load_scene(dataset("default", (16, 16)) / "scene.json")
     with pytest.raises(dl.InputError, match="targets: 1 given for 2 scenes"):
         fitting.fit_many([scene, scene], [[None]])
+
+
+@pytest.mark.slow
+def test_batch_with_a_textured_scene_fits_it_alone():
+    """A scene with textures in a batch is fitted by `fit` on its own (its texels in closed
+    form): the same result as `fit`'s; the other scenes are batched as without it."""
+    textured, exact, _, _ = problem("textured", (24, 24))
+    scenes, targets, _ = _cases()
+    results, timing = fitting.fit_many([scenes[0], textured], [targets[0], exact])
+    alone = fitting.fit(textured, exact)
+    assert "textured, alone" in results[1].solver and timing.groups == 1
+    for field in ("diffuse", "specular"):
+        np.testing.assert_allclose(results[1].textures["print"][field].texels,
+                                   alone.textures["print"][field].texels, rtol=1e-9, atol=1e-12)
+    assert _max_difference(results[0], fitting.fit(scenes[0], targets[0])) < 1e-5
+    with pytest.raises(dl.InputError, match=r"^scenes\[1\]: dtype: a textured fit"):
+        fitting.fit_many([scenes[0], textured], [targets[0], exact], dtype="float32")

@@ -242,3 +242,39 @@ def test_cli_fits_a_textured_preset(tmp_path):
     assert "print.diffuse: 24x24 texture" in done.stdout
     assert "relative error max" in done.stdout
     assert (tmp_path / "r.print.diffuse.exr").is_file()
+
+
+def test_init_file_gives_the_start_textures(tmp_path):
+    """`--init FILE`: the scene's textured fields start from the file's textures (here the
+    dataset's own scene file, the truth), or flat at a colour the file gives; a texture of
+    another size, or one for a field the scene has as one colour, is an error."""
+    from fitting._cli import _init_option
+
+    folder = dataset("textured", (24, 24))
+    truth, _ = _exact(folder)
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    started, init = _init_option(str(folder / "scene.json"), scene)
+    for field in ("diffuse", "specular"):
+        np.testing.assert_array_equal(started.textures.get(0, field).texels,
+                                      truth.textures.get(0, field).texels)
+    np.testing.assert_allclose(init.ambient, truth.materials.ambient)
+    data = json.loads((folder / "scene.json").read_text())
+    block = data["materials"]["print"]
+
+    def init_with(**fields):
+        path = tmp_path / "init.json"
+        path.write_text(json.dumps({"materials": {"print": {**block, **fields}}}))
+        return _init_option(str(path), scene)
+
+    for name in ("albedo.exr", "gloss.exr"):
+        shutil.copy(folder / name, tmp_path)
+    flat, _ = init_with(diffuse=[0.3, 0.2, 0.1])
+    np.testing.assert_allclose(flat.textures.get(0, "diffuse").texels,
+                               np.broadcast_to([0.3, 0.2, 0.1], (24, 24, 3)))
+    dl.write_image(tmp_path / "small.exr", np.full((8, 8, 3), 0.5))
+    with pytest.raises(dl.InputError, match=r"materials\.print\.diffuse is a 8x8 texture, "
+                                            r"the scene's 24x24"):
+        init_with(diffuse={"texture": "small.exr"})
+    with pytest.raises(dl.InputError, match=r"materials\.print\.ambient is a texture, but the "
+                                            r"scene's print\.ambient is one colour"):
+        init_with(ambient={"texture": "albedo.exr"})
