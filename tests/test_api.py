@@ -161,6 +161,8 @@ SMOKE = {
     "dl.load_scene": lambda w: dl.load_scene(w["folder"] / "scene.json"),
     "dl.material_to_dict": lambda w: dl.material_to_dict(w["material"]),
     "dl.parse_materials": lambda w: dl.parse_materials({"clay": {"diffuse": [0.5, 0.4, 0.3]}}),
+    "dl.parse_material_textures": lambda w: dl.parse_material_textures(
+        {"clay": {"diffuse": [0.5, 0.4, 0.3]}}),
     "dl.parse_scene": lambda w: dl.parse_scene(
         {"camera": {"eye": [0, 0, 4], "look_at": [0, 0, 0], "width": 4, "height": 4},
          "materials": {"clay": {}}, "lights": [{"type": "directional", "direction": [0, 0, -1]}],
