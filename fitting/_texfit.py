@@ -112,9 +112,12 @@ class TexturedView(eqx.Module):
 class Coupling(eqx.Module):
     """The normal matrix's entries between two free unknown blocks of one material, rows of
     block `row`, columns of block `column`. Two textures of one shape couple texels at most
-    one apart (a bilinear lookup reads a 2 x 2 square, across the edge where it repeats):
-    a 9-point `stencil`, entries `(9, P)` by offset `(dy, dx)` in row-major order of
-    `STENCIL`. Any other pair in ELL form: row `a` holds the entries at columns
+    one apart (a bilinear lookup reads a 2 x 2 square, across the edge where it repeats): a
+    9-point `stencil`, entries `(9, P)` by offset `(dy, dx)` in row-major order of
+    `STENCIL`. So do a texture and one `stride = (sy, sx)` times coarser (row texel
+    `(i, j)` and column texel `(i // sy + dy, j // sx + dx)`); the coarse one's rows are
+    then this coupling's transpose, applied from its entries (`partner`, no entries of its
+    own). Any other pair in ELL form: row `a` holds the entries at columns
     `neighbours[a, :]` (padded with zero entries), flattened `(P, K)`. `slots[v]` places
     each of view `v`'s pixel contributions `(taps of row, taps of column, pixels)` among
     the flattened entries; `diagonal` (for `row == column`) is each row's own entry there
@@ -128,10 +131,14 @@ class Coupling(eqx.Module):
     column: int = eqx.field(static=True)
     moving: bool = eqx.field(static=True)
     stencil: bool = eqx.field(static=True, default=False)
+    stride: tuple[int, int] = eqx.field(static=True, default=(1, 1))
+    partner: int | None = eqx.field(static=True, default=None)
 
     @property
     def width(self) -> int:
         """Entries per row."""
+        if self.partner is not None:
+            return 0
         return len(STENCIL) if self.stencil else int(self.neighbours.shape[1])
 
 
@@ -434,7 +441,7 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
             unique, inverse = np.unique(np.concatenate([k for k in keys if k is not None]),
                                         return_inverse=True)
             rows, columns = unique // column.size, unique % column.size
-            offset = _stencil_offsets(row, column, rows, columns)
+            offset, stride = _stencil_offsets(row, column, rows, columns)
             if offset is not None:
                 neighbours, width = None, len(STENCIL)
                 slot_of_unique = offset * row.size + rows
@@ -464,29 +471,40 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
                 diagonal = jnp.asarray(own_slot, jnp.int32)
             moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
             out.append(Coupling(neighbours, tuple(slots), diagonal, p, q, moving,
-                                offset is not None))
+                                offset is not None, stride))
             layouts.append((unique, slot_of_unique))
+    # A texture's rows against a finer one it couples to by a strided stencil: that
+    # stencil's transpose (the normal matrix is symmetric).
+    where = {(c.row, c.column): k for k, c in enumerate(out)}
+    for k, c in enumerate(out):
+        finer = out[where[(c.column, c.row)]]
+        if finer.stencil and finer.stride != (1, 1):
+            out[k] = Coupling(None, (None,) * len(views), None, c.row, c.column, c.moving,
+                              partner=where[(c.column, c.row)])
     return tuple(out), layouts
 
 
 def _stencil_offsets(row: Block, column: Block, rows: np.ndarray, columns: np.ndarray
-                     ) -> np.ndarray | None:
-    """Each entry's place in `STENCIL` when both blocks are textures of one shape and every
-    entry couples texels at most one apart (across the edge too: the modular difference);
-    else `None`."""
-    if row.shape is None or row.shape != column.shape:
-        return None
-    h, w = row.shape
+                     ) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """`(places, stride)`: each entry's place in `STENCIL` and the stride, when both blocks
+    are textures, the row one `stride` times the column one's size (`(1, 1)`: one shape),
+    and every entry couples row texel `(i, j)` to column texels at most one from
+    `(i // sy, j // sx)` (across the edge too: the modular difference); else `None`."""
+    if row.shape is None or column.shape is None:
+        return None, (1, 1)
+    (h, w), (hc, wc) = row.shape, column.shape
+    if h % hc or w % wc:
+        return None, (1, 1)
+    stride = (h // hc, w // wc)
     out = np.zeros(len(rows), np.int64)
-    for axis, size, stride in ((0, h, 3), (1, w, 1)):
-        a = rows // w if axis == 0 else rows % w
-        b = columns // w if axis == 0 else columns % w
-        step = (b - a) % size
-        delta = np.where(step == 0, 0, np.where(step == 1, 1, np.where(step == size - 1, -1, 2)))
+    for a, b, size, step, place in ((rows // w, columns // wc, hc, stride[0], 3),
+                                    (rows % w, columns % wc, wc, stride[1], 1)):
+        gap = (b - a // step) % size
+        delta = np.where(gap == 0, 0, np.where(gap == 1, 1, np.where(gap == size - 1, -1, 2)))
         if np.any(delta == 2):
-            return None
-        out += (delta + 1) * stride
-    return out
+            return None, (1, 1)
+        out += (delta + 1) * place
+    return out, stride
 
 
 def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "3 PK"]:
@@ -494,6 +512,8 @@ def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array
     into its slot (one channel at a time: a 1-D scatter is the fast one on a CPU)."""
     row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
     size = row.size * coupling.width
+    if coupling.partner is not None:  # applied from its partner's entries
+        return jnp.zeros((3, 0), problem.start.dtype)
     out = jnp.zeros((3, size), problem.start.dtype)
     for view, basis, slots in zip(problem.views, bases, coupling.slots):
         if slots is None:
@@ -524,11 +544,23 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
     for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
         own = v[:, column.offset:column.offset + column.size]
-        if coupling.stencil:  # shifted copies of the texture: no gather
-            h, w = column.shape
-            padded = jnp.pad(own.reshape(3, h, w), ((0, 0), (1, 1), (1, 1)), mode="wrap")
+        if coupling.stencil:  # shifted copies of the (upsampled) texture: no gather
+            (h, w), (hc, wc), (sy, sx) = row.shape, column.shape, coupling.stride
+            padded = jnp.pad(own.reshape(3, hc, wc), ((0, 0), (1, 1), (1, 1)), mode="wrap")
+            padded = jnp.repeat(jnp.repeat(padded, sy, axis=1), sx, axis=2)
             entries = entries.reshape(3, len(STENCIL), h, w)
-            part = sum(entries[:, k] * padded[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            part = sum(entries[:, k] * padded[:, sy * (1 + dy):sy * (1 + dy) + h,
+                                              sx * (1 + dx):sx * (1 + dx) + w]
+                       for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
+        elif coupling.partner is not None:
+            # The transpose of a strided stencil: each fine texel's products summed over
+            # the coarse texel it lies in, then moved by the entry's offset.
+            (h, w), (sy, sx) = column.shape, problem.couplings[coupling.partner].stride
+            hc, wc = row.shape
+            fine = own.reshape(3, h, w)
+            coarse = normal[coupling.partner].reshape(3, len(STENCIL), h, w)
+            part = sum(jnp.roll((coarse[:, k] * fine).reshape(3, hc, sy, wc, sx).sum((2, 4)),
+                                (dy, dx), axis=(1, 2))
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
         else:
             values = own[:, coupling.neighbours]

@@ -127,14 +127,22 @@ def test_assembled_normal_matrix_is_a_transpose_a(free):
     _check_assembly(staged)
 
 
-@pytest.mark.parametrize("wrap, filter", [("repeat", "linear"), ("clamp", "linear"),
-                                          ("clamp", "nearest")])
-def test_textures_of_one_shape_couple_by_a_stencil(tmp_path, wrap, filter):
-    """A specular texture as large as the colour one (its wrap and filter varied) couples
-    to it, and to itself, by 9-point stencils, whose products are `A^T A v` as the
-    pixel-wise operator computes it."""
-    shutil.copytree(dataset("textured", SIZE), tmp_path, dirs_exist_ok=True)
-    gloss = np.random.default_rng(1).uniform(0.2, 0.8, (*SIZE, 3))
+@pytest.mark.parametrize("shape, wrap, filter, kinds", [
+    ((16, 16), "repeat", "linear", ["stencil 1x1"] * 4),
+    ((16, 16), "clamp", "linear", ["stencil 1x1"] * 4),
+    ((16, 16), "clamp", "nearest", ["stencil 1x1"] * 4),
+    ((8, 4), "repeat", "linear", ["stencil 1x1", "stencil 2x4", "transpose", "stencil 1x1"]),
+    ((8, 4), "clamp", "nearest", ["stencil 1x1", "stencil 2x4", "transpose", "stencil 1x1"]),
+    ((5, 5), "repeat", "linear", ["stencil 1x1", "ELL", "ELL", "stencil 1x1"]),
+])
+def test_texture_couplings_by_stencil_or_ell(tmp_path, shape, wrap, filter, kinds):
+    """A specular texture beside the 16x16 colour one (four 16x16 views), as large, coarser
+    by whole factors, or neither (its wrap and filter varied): the couplings colour-colour,
+    colour-specular, specular-colour and specular-specular are stencils (strided by the
+    factors), their transposes, or ELL, and every product is `A^T A v` as the pixel-wise
+    operator computes it."""
+    shutil.copytree(dataset("textured", (16, 16)), tmp_path, dirs_exist_ok=True)
+    gloss = np.random.default_rng(1).uniform(0.2, 0.8, (*shape, 3))
     dl.write_image(tmp_path / "gloss.exr", gloss)
     data = json.loads((tmp_path / "scene.json").read_text())
     data["materials"]["print"]["specular"] = {"texture": "gloss.exr", "wrap": wrap,
@@ -143,8 +151,9 @@ def test_textures_of_one_shape_couple_by_a_stencil(tmp_path, wrap, filter):
     _, exact = _exact(tmp_path)
     with jax.enable_x64(True):
         staged = _small_problem(tmp_path, exact)
-    stencils = [(c.row, c.column) for c in staged.couplings if c.stencil]
-    assert len(stencils) == 4, stencils  # colour-colour, colour-specular both ways, specular's
+    kind = lambda c: ("transpose" if c.partner is not None else
+                      f"stencil {c.stride[0]}x{c.stride[1]}" if c.stencil else "ELL")
+    assert [kind(c) for c in staged.couplings] == kinds
     _check_assembly(staged)
 
 
