@@ -17,4 +17,8 @@ from ._presets import (
     preset_scene as preset_scene,
     with_size as with_size,
 )
-from ._random import random_scene as random_scene, scene_seed as scene_seed
+from ._random import (
+    add_textures as add_textures,
+    random_scene as random_scene,
+    scene_seed as scene_seed,
+)

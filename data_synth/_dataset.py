@@ -17,7 +17,7 @@ import difflight as dl
 
 from ._capture import Capture
 from ._presets import preset_capture, preset_files, preset_scene
-from ._random import random_scene, scene_seed
+from ._random import add_textures, random_scene, scene_seed
 
 
 def _check_seed(seed: int, where: str) -> int:
@@ -250,11 +250,13 @@ def write_random(
     seed: int,
     capture: Capture = Capture(),
     size: Sequence[int] | None = None,
+    textures: bool = False,
 ) -> list[Path]:
     """Write `n` random problems into `out_dir/scene_000`, `out_dir/scene_001`, ...
 
-    Scene `k` is `random_scene(seed=scene_seed(seed, k))`, and that scene seed also seeds its
-    noise; both seeds and `k` are recorded in its `truth.json` under `"random"`.
+    Scene `k` is `random_scene(seed=scene_seed(seed, k))` (with `textures`, passed through
+    `add_textures`, its meshes and textures written beside it), and that scene seed also
+    seeds its noise; both seeds and `k` are recorded in its `truth.json` under `"random"`.
 
     **Arguments:**
 
@@ -263,6 +265,7 @@ def write_random(
     - `seed`: integer `>= 0`. Keyword only argument.
     - `capture`: the capture model of every scene. Keyword only argument.
     - `size`: `(width, height)`, default 256x256. Keyword only argument.
+    - `textures`: textured materials on UV spheres (`add_textures`). Keyword only argument.
 
     **Returns:**
 
@@ -275,13 +278,18 @@ def write_random(
     paths = []
     for k in range(n):
         s = scene_seed(seed, k)
+        scene, files = random_scene(seed=s, size=size), {}
+        if textures:
+            scene, files = add_textures(scene, seed=s)
         paths.append(
             write_dataset(
-                random_scene(seed=s, size=size),
+                scene,
                 out / f"scene_{k:03d}",
                 capture=capture,
                 seed=s,
-                info={"random": {"seed": seed, "index": k, "scene_seed": s}},
+                extra_files=files,
+                info={"random": {"seed": seed, "index": k, "scene_seed": s,
+                                 "textures": bool(textures)}},
             )
         )
     return paths

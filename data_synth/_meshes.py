@@ -123,6 +123,44 @@ def curved_sheet(*, width: float = 2.0, height: float = 2.0, radius: float = 2.5
     return vertices, np.ascontiguousarray(faces), np.stack([uu, vv], -1).reshape(-1, 2)
 
 
+def uv_sphere(*, rings: int = 32, segments: int = 64
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A unit sphere with the equirectangular UV map (`u` once around the vertical axis, `v`
+    from the south pole 0 to the north pole 1): a `(segments + 1) x (rings + 1)` vertex grid,
+    the seam and pole vertices repeated with their own UVs (no degenerate faces at the
+    poles).
+
+    **Returns:** `(vertices, faces, uv)`, outward-wound.
+    """
+    u = np.linspace(0.0, 1.0, segments + 1)
+    v = np.linspace(1.0, 0.0, rings + 1)  # row 0 is the north pole
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    theta, phi = np.pi * (1.0 - vv), 2.0 * np.pi * uu
+    vertices = np.stack([np.sin(theta) * np.cos(phi), np.cos(theta),
+                         -np.sin(theta) * np.sin(phi)], -1).reshape(-1, 3)
+    nv = rings + 1
+    i, j = np.meshgrid(np.arange(segments), np.arange(rings), indexing="ij")
+    a, b, c, d = i * nv + j, (i + 1) * nv + j, (i + 1) * nv + j + 1, i * nv + j + 1
+    # Away from the poles two triangles per cell; at a pole the one with an area.
+    first = np.stack([a, c, d], -1)[:, :rings - 1].reshape(-1, 3)
+    second = np.stack([a, b, c], -1)[:, 1:].reshape(-1, 3)
+    vertices, faces = _outward(vertices, np.concatenate([first, second]))
+    return vertices, faces, np.stack([uu, vv], -1).reshape(-1, 2)
+
+
+def random_texture(rng: np.random.Generator, size: tuple[int, int], *,
+                   low: float = 0.05, high: float = 0.9) -> np.ndarray:
+    """A procedural colour texture `(H, W, 3)`, linear: checks of three random colours in
+    `[low, high]` (3 to 8 across, 2 to 5 down) over a smooth gradient."""
+    h, w = size
+    y, x = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    across, down = int(rng.integers(3, 9)), int(rng.integers(2, 6))
+    checks = (np.floor(x * across) + np.floor(y * down)).astype(int) % 3
+    palette = rng.uniform(low, high, (3, 3))
+    shade = 0.8 + 0.2 * np.sin(2 * np.pi * (x + rng.uniform())) [..., None]
+    return np.clip(palette[checks] * shade, low * 0.8, high)
+
+
 def obj_text(vertices: np.ndarray, faces: np.ndarray, *, comment: str = "",
              uv: np.ndarray | None = None) -> str:
     """A Wavefront OBJ file's text: `v` and `f` lines (normals are computed on load), with

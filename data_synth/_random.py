@@ -1,10 +1,14 @@
 """Random scenes: primitives, materials, lights and a camera drawn from stated ranges."""
 
+import copy
 import math
 from collections.abc import Sequence
 
 import numpy as np
 
+import difflight as dl
+
+from ._meshes import obj_text, random_texture, uv_sphere
 from ._presets import DEFAULT_SIZE, with_size
 
 
@@ -197,3 +201,50 @@ def random_scene(*, seed: int, size: Sequence[int] | None = None) -> dict:
         "background": [0.0, 0.0, 0.0],
     }
     return with_size(scene, size)
+
+
+# A textured random object's sphere mesh and texture sizes (W x H texels: once around, pole
+# to pole); its specular texture, when it has one, 4x coarser.
+_SPHERE = {"rings": 48, "segments": 96}
+_TEXTURE_SIZE = (64, 32)
+
+
+def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
+    """A random scene (`random_scene`) with textured materials, and the files they need.
+
+    Each object becomes textured with probability 1/2 (the first one always): its mesh
+    turns into a UV-mapped sphere (an OBJ file, `uv_sphere`) as large as the object's
+    bounding sphere, in the same place, and its material's diffuse colour into a 64 x 32
+    texture (`random_texture`, colours 0.05 to 0.9), with probability 1/2 its specular too
+    (16 x 8 texels, a level 0 to 1 times the material's tint). Drawn from
+    `np.random.default_rng([seed, 1])`, a stream of its own: the scene's other draws are
+    those of `random_scene(seed=seed)`.
+
+    **Returns:** `(scene, files)`: a new scene dict and `{file name: OBJ text or linear
+    (H, W, 3) texture}` for `data_synth.write_dataset(..., extra_files=files)`.
+    """
+    rng = np.random.default_rng([seed, 1])
+    scene = copy.deepcopy(scene)
+    vertices, faces, uv = uv_sphere(**_SPHERE)
+    files = {}
+    width, height = _TEXTURE_SIZE
+    for k, obj in enumerate(scene["objects"]):
+        if k and rng.random() < 0.5:
+            continue
+        mesh = obj["mesh"]
+        bound = float(np.max(np.linalg.norm(dl.primitive_mesh(
+            mesh["primitive"], {n: v for n, v in mesh.items() if n != "primitive"}).vertices,
+            axis=1)))
+        files["sphere.obj"] = obj_text(vertices, faces, uv=uv, comment="UV sphere, radius 1")
+        obj["mesh"] = {"file": "sphere.obj"}
+        obj["scale"] = round(float(obj["scale"]) * bound, 4)
+        material = scene["materials"][obj["material"]]
+        name = obj["material"]
+        files[f"{name}_diffuse.exr"] = random_texture(rng, (height, width))
+        material["diffuse"] = {"texture": f"{name}_diffuse.exr"}
+        if rng.random() < 0.5:
+            level = rng.uniform(0.0, 1.0, (height // 4, width // 4, 1))
+            files[f"{name}_specular.exr"] = level * np.asarray(material["specular"])
+            material["specular"] = {"texture": f"{name}_specular.exr"}
+        obj["name"] = f"textured_sphere{k}"
+    return scene, files

@@ -268,6 +268,9 @@ def _synth(args) -> int:
         raise dl.InputError(
             "synth: give --list, or --out DIR with one of --preset NAME, --random N"
         )
+    if args.textures and args.random is None:
+        raise dl.InputError("--textures: applies to --random scenes (a preset has its own "
+                            "materials)")
     if args.preset is not None and args.preset not in data_synth.PRESETS:
         raise dl.InputError(
             f"--preset: unknown preset '{args.preset}' "
@@ -286,7 +289,8 @@ def _synth(args) -> int:
         )]
     else:
         folders = data_synth.write_random(
-            args.random, args.out, seed=args.seed, capture=capture, size=size
+            args.random, args.out, seed=args.seed, capture=capture, size=size,
+            textures=args.textures,
         )
     for folder in folders:
         print(f"wrote {folder}")
@@ -428,6 +432,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true", help="list the presets")
     p.add_argument("--preset", help="preset name (see --list)")
     p.add_argument("--random", type=int, metavar="N", help="write N random scenes")
+    p.add_argument("--textures", action="store_true",
+                   help="--random: textured materials on UV spheres (each object with "
+                        "probability 1/2, the first always)")
     p.add_argument("--out", help="output folder")
     p.add_argument("--noise-sigma", type=float, default=0.0, help="Gaussian read noise sigma")
     p.add_argument("--photons", type=float, default=None, help="photon count at white (shot noise)")

@@ -539,7 +539,8 @@ def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "3 PK"], ...]
 
 def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
                     ) -> Float[Array, "3 U"]:
-    """`A^T A v` from the assembled entries: per coupling, a gather of its columns."""
+    """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
+    block sums of a strided stencil's transpose, or an ELL gather of its columns."""
     out = jnp.zeros_like(v)
     for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
@@ -558,8 +559,8 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
             (h, w), (sy, sx) = column.shape, problem.couplings[coupling.partner].stride
             hc, wc = row.shape
             fine = own.reshape(3, h, w)
-            coarse = normal[coupling.partner].reshape(3, len(STENCIL), h, w)
-            part = sum(jnp.roll((coarse[:, k] * fine).reshape(3, hc, sy, wc, sx).sum((2, 4)),
+            stencil = normal[coupling.partner].reshape(3, len(STENCIL), h, w)
+            part = sum(jnp.roll((stencil[:, k] * fine).reshape(3, hc, sy, wc, sx).sum((2, 4)),
                                 (dy, dx), axis=(1, 2))
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
         else:

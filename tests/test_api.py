@@ -249,6 +249,8 @@ SMOKE = {
                                                                  size=(8, 8)),
     "data_synth.write_random": lambda w: data_synth.write_random(1, _tmp(w, "r"), seed=0,
                                                                  size=(8, 8)),
+    "data_synth.add_textures": lambda w: data_synth.add_textures(
+        data_synth.random_scene(seed=0, size=(8, 8)), seed=0),
 }
 _SHORT = {"difflight": "dl", "fitting": "fitting", "data_synth": "data_synth"}
 NAMES = [f"{_SHORT[p]}.{n}" for p, n, _ in CALLABLES]

@@ -125,6 +125,22 @@ def test_open_cylinder_faces_outward():
     assert np.all(np.einsum("ij,ij->i", mesh.face_normals, radial) > 0)
 
 
+def test_uv_sphere_is_closed_outward_and_mapped():
+    """The UV sphere: on the unit sphere, every face with an area and outward, `u` once
+    around, `v` 1 at the north pole (+y) and 0 at the south; welded at the seam and poles
+    it is watertight."""
+    vertices, faces, uv = _meshes.uv_sphere(rings=8, segments=16)
+    np.testing.assert_allclose(np.linalg.norm(vertices, axis=1), 1.0)
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    assert np.linalg.norm(normal, axis=1).min() > 1e-3
+    assert np.all(np.einsum("ij,ij->i", normal, a + b + c) > 0)
+    np.testing.assert_allclose(uv[:, 1], (vertices[:, 1] + 1.0) / 2.0, atol=0.2)
+    assert uv[:, 0].min() == 0.0 and uv[:, 0].max() == 1.0
+    welded = trimesh.Trimesh(vertices, faces)  # merges the repeated vertices
+    assert welded.is_watertight and welded.volume > 0
+
+
 # --- Presets ------------------------------------------------------------------------------------
 
 
@@ -320,7 +336,8 @@ def test_write_random(tmp_path):
     assert len({ds.scene_seed(5, k) for k in range(100)} | {ds.scene_seed(6, 0)}) == 101
     for k, path in enumerate(paths):
         truth = json.loads((path / "truth.json").read_text())
-        assert truth["random"] == {"seed": 5, "index": k, "scene_seed": ds.scene_seed(5, k)}
+        assert truth["random"] == {"seed": 5, "index": k, "scene_seed": ds.scene_seed(5, k),
+                                   "textures": False}
         assert truth["seed"] == ds.scene_seed(5, k)
         written = json.loads((path / "scene.json").read_text())
         del written["views"]
@@ -329,3 +346,29 @@ def test_write_random(tmp_path):
         np.testing.assert_array_equal(
             np.asarray(image, np.float32), dl.read_image(path / "view0.exr").pixels
         )
+
+
+def test_write_random_with_textures(tmp_path):
+    """`textures=True`: the same scene draws (lights, camera, places), the first object (and
+    some others) a UV sphere under a textured diffuse colour, its texture beside the scene
+    and in the truth; the target is the written scene's rendering."""
+    (path,) = ds.write_random(1, tmp_path, seed=5, size=(32, 32), textures=True)
+    plain = ds.random_scene(seed=ds.scene_seed(5, 0), size=(32, 32))
+    written = json.loads((path / "scene.json").read_text())
+    assert written["lights"] == plain["lights"] and written["camera"] == plain["camera"]
+    assert [o["translate"] for o in written["objects"]] == [
+        o["translate"] for o in plain["objects"]]
+    first = written["objects"][0]
+    assert first["mesh"] == {"file": "sphere.obj"}
+    assert written["materials"][first["material"]]["diffuse"] == {
+        "texture": f"{first['material']}_diffuse.exr"}
+    truth = json.loads((path / "truth.json").read_text())
+    assert truth["random"]["textures"] is True
+    scene = dl.load_scene(path / "scene.json")
+    assert len(scene.textures) >= 1 and scene.textures.get(0, "diffuse").shape == (32, 64)
+    textures = ds.load_truth_textures([path / "view0.exr"])
+    np.testing.assert_array_equal(textures[first["material"]]["diffuse"],
+                                  scene.textures.get(0, "diffuse").texels)
+    image = scene.render()[0]
+    np.testing.assert_array_equal(np.asarray(image, np.float32),
+                                  dl.read_image(path / "view0.exr").pixels)
