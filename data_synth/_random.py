@@ -203,10 +203,8 @@ def random_scene(*, seed: int, size: Sequence[int] | None = None) -> dict:
     return with_size(scene, size)
 
 
-# A textured random object's sphere mesh and texture sizes (W x H texels: once around, pole
-# to pole); its specular texture, when it has one, 4x coarser.
+# A textured random object's sphere mesh.
 _SPHERE = {"rings": 48, "segments": 96}
-_TEXTURE_SIZE = (64, 32)
 
 
 def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
@@ -214,9 +212,11 @@ def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
 
     Each object becomes textured with probability 1/2 (the first one always): its mesh
     turns into a UV-mapped sphere (an OBJ file, `uv_sphere`) as large as the object's
-    bounding sphere, in the same place, and its material's diffuse colour into a 64 x 32
-    texture (`random_texture`, colours 0.05 to 0.9), with probability 1/2 its specular too
-    (16 x 8 texels, a level 0 to 1 times the material's tint). Drawn from
+    bounding sphere, in the same place, and its material's diffuse colour into a `2n x n`
+    texture (`random_texture`, colours 0.05 to 0.9; `n` an eighth of the camera's smaller
+    side, 4 to 32: 32 x 16 texels at 256 x 256, so that a visible texel covers a few
+    pixels), with probability 1/2 its specular too (4x coarser, at least 2 x 1; a level 0
+    to 1 times the material's tint). Drawn from
     `np.random.default_rng([seed, 1])`, a stream of its own: the scene's other draws are
     those of `random_scene(seed=seed)`.
 
@@ -227,7 +227,8 @@ def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
     scene = copy.deepcopy(scene)
     vertices, faces, uv = uv_sphere(**_SPHERE)
     files = {}
-    width, height = _TEXTURE_SIZE
+    height = int(np.clip(min(scene["camera"]["width"], scene["camera"]["height"]) // 8, 4, 32))
+    width = 2 * height
     for k, obj in enumerate(scene["objects"]):
         if k and rng.random() < 0.5:
             continue
@@ -243,7 +244,7 @@ def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
         files[f"{name}_diffuse.exr"] = random_texture(rng, (height, width))
         material["diffuse"] = {"texture": f"{name}_diffuse.exr"}
         if rng.random() < 0.5:
-            level = rng.uniform(0.0, 1.0, (height // 4, width // 4, 1))
+            level = rng.uniform(0.0, 1.0, (max(height // 4, 1), max(width // 4, 2), 1))
             files[f"{name}_specular.exr"] = level * np.asarray(material["specular"])
             material["specular"] = {"texture": f"{name}_specular.exr"}
         obj["name"] = f"textured_sphere{k}"

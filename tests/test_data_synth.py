@@ -365,7 +365,7 @@ def test_write_random_with_textures(tmp_path):
     truth = json.loads((path / "truth.json").read_text())
     assert truth["random"]["textures"] is True
     scene = dl.load_scene(path / "scene.json")
-    assert len(scene.textures) >= 1 and scene.textures.get(0, "diffuse").shape == (32, 64)
+    assert len(scene.textures) >= 1 and scene.textures.get(0, "diffuse").shape == (4, 8)
     textures = ds.load_truth_textures([path / "view0.exr"])
     np.testing.assert_array_equal(textures[first["material"]]["diffuse"],
                                   scene.textures.get(0, "diffuse").texels)
