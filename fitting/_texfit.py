@@ -441,6 +441,14 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
             unique, inverse = np.unique(np.concatenate([k for k in keys if k is not None]),
                                         return_inverse=True)
             rows, columns = unique // column.size, unique % column.size
+            moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
+            # Against a finer texture it couples to by a strided stencil, this block's rows
+            # are that stencil's transpose (the normal matrix is symmetric; its pairs are
+            # these, transposed): no entries of their own (the partner is found below).
+            if _stencil_offsets(column, row, columns, rows)[1] != (1, 1):
+                out.append(Coupling(None, (None,) * len(views), None, p, q, moving, partner=-1))
+                layouts.append(None)
+                continue
             offset, stride = _stencil_offsets(row, column, rows, columns)
             if offset is not None:
                 neighbours, width = None, len(STENCIL)
@@ -469,18 +477,13 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
                 own = rows == columns
                 own_slot[rows[own]] = slot_of_unique[own]
                 diagonal = jnp.asarray(own_slot, jnp.int32)
-            moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
             out.append(Coupling(neighbours, tuple(slots), diagonal, p, q, moving,
                                 offset is not None, stride))
             layouts.append((unique, slot_of_unique))
-    # A texture's rows against a finer one it couples to by a strided stencil: that
-    # stencil's transpose (the normal matrix is symmetric).
     where = {(c.row, c.column): k for k, c in enumerate(out)}
-    for k, c in enumerate(out):
-        finer = out[where[(c.column, c.row)]]
-        if finer.stencil and finer.stride != (1, 1):
-            out[k] = Coupling(None, (None,) * len(views), None, c.row, c.column, c.moving,
-                              partner=where[(c.column, c.row)])
+    out = [c if c.partner is None else Coupling(
+        None, c.slots, None, c.row, c.column, c.moving, partner=where[(c.column, c.row)])
+        for c in out]
     return tuple(out), layouts
 
 
