@@ -226,6 +226,7 @@ def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
     rng = np.random.default_rng([seed, 1])
     scene = copy.deepcopy(scene)
     vertices, faces, uv = uv_sphere(**_SPHERE)
+    sphere = obj_text(vertices, faces, uv=uv, comment="UV sphere, radius 1")
     files = {}
     height = int(np.clip(min(scene["camera"]["width"], scene["camera"]["height"]) // 8, 4, 32))
     width = 2 * height
@@ -236,7 +237,7 @@ def add_textures(scene: dict, *, seed: int) -> tuple[dict, dict]:
         bound = float(np.max(np.linalg.norm(dl.primitive_mesh(
             mesh["primitive"], {n: v for n, v in mesh.items() if n != "primitive"}).vertices,
             axis=1)))
-        files["sphere.obj"] = obj_text(vertices, faces, uv=uv, comment="UV sphere, radius 1")
+        files["sphere.obj"] = sphere
         obj["mesh"] = {"file": "sphere.obj"}
         obj["scale"] = round(float(obj["scale"]) * bound, 4)
         material = scene["materials"][obj["material"]]
