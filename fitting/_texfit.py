@@ -30,11 +30,16 @@ are then those of the posterior under that prior, not of the data alone.
 
 Standard errors: `sigma^2 (A^T A)^-1` on the diagonal, plus the shininess uncertainty carried
 into the texels (`dx/ds cov(s) dx/ds^T`: the marginal of the joint linearization), with
-`sigma^2` from the residual. The diagonal of `(A^T A)^-1` is probed: texels `d` apart in both
-directions (`PROBE_SPACING`) share one solve, whose entries at those texels are the diagonal
-plus the inverse's couplings `d` or more texels away, which decay with the distance: at
-`d = 8` on the `textured` preset the probed diagonal is within 0.3% of the dense inverse's
-(median; 5% at worst; `tests/test_texture_fit.py` checks it).
+`sigma^2` from the residual. The diagonal of `(A^T A)^-1` (`_inverse_diagonal`) splits the
+unknowns into fine ones (per material its largest texture and those near its size) and
+coarse ones (constants, much coarser textures), and uses the block inverse: the coarse
+variances are the inverse of the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine
+ones `diag(N_FF^-1)` plus the coarse ones carried through `N_FF^-1 N_FC`. `N_FF^-1`'s
+diagonal is probed: texels `d` apart in both directions (`PROBE_SPACING`) share one solve of
+the fine unknowns, whose entries at those texels are the diagonal plus the inverse's
+couplings `d` or more texels away, which decay with the distance (at `d = 8` within 0.1% of
+the exact diagonal, median, 7.5% at worst on the 256x256 textured preset). `N_FF^-1 N_FC` is
+solved exactly, coarse unknowns whose columns reach disjoint texels sharing a solve.
 """
 
 import dataclasses
@@ -48,7 +53,9 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float, Int
+import scipy.ndimage
+import scipy.sparse
+from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
 
@@ -59,6 +66,16 @@ from ._problem import Problem, _light_of_field, build_problem
 
 # Texels this far apart in both directions share one probing solve of the standard errors.
 PROBE_SPACING = 8
+# A material's textures with at most 1/COARSE_RATIO of the texels of its largest free one
+# are coarse (with the constants): eliminated exactly in the standard errors, while there are
+# at most COARSE_LIMIT coarse unknowns in all (a dense Schur complement of that size).
+COARSE_RATIO = 16
+COARSE_LIMIT = 4096
+# A coarse unknown's column solved through the fine texels is kept this many texels beyond
+# the texels its column couples to: the fine inverse's couplings decay within it (on the
+# 64x64 textured preset the coarse variances are within 2e-5 of the dense inverse's at 3,
+# 1e-6 at 8; the fine ones' error is the probing's at any margin).
+REACH_MARGIN = 4
 # The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
 # Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
 TILE = 4
@@ -162,7 +179,8 @@ class TexturedProblem(eqx.Module):
     """The textured fit's staged problem: views, the unknowns' start `(3, U)` (channel
     major), which are free, and the shininess values (`shininess_free` the materials whose
     shininess the solver moves); the normal matrix's couplings, with the entries of those
-    that do not move with the shininess (`fixed_entries`, `None` for moving ones)."""
+    that do not move with the shininess (`fixed_entries`, `None` for moving ones); `skip`:
+    couplings the normal products leave out (a block of the normal matrix, `_restricted`)."""
 
     views: tuple[TexturedView, ...]
     couplings: tuple[Coupling, ...]
@@ -176,6 +194,7 @@ class TexturedProblem(eqx.Module):
     fields: tuple[str, ...] = eqx.field(static=True)
     shininess_free: tuple[int, ...] = eqx.field(static=True)
     smoothness: float = eqx.field(static=True, default=0.0)
+    skip: frozenset[int] = eqx.field(static=True, default=frozenset())
 
     @property
     def size(self) -> int:
@@ -545,7 +564,9 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns."""
     out = jnp.zeros_like(v)
-    for coupling, entries in zip(problem.couplings, normal):
+    for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
+        if index in problem.skip:
+            continue
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
         own = v[:, column.offset:column.offset + column.size]
         if coupling.stencil:  # shifted copies of the (upsampled) texture: no gather
@@ -714,18 +735,30 @@ class CGSettings:
                                                        self.derivative_tolerance))
 
 
+def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
+    """The diagonal of `A^T A + lambda L`."""
+    diagonal = _diagonal(problem, normal)
+    if problem.smoothness:
+        i, j = _neighbours(problem)
+        count = jnp.zeros((1, problem.size), diagonal.dtype).at[:, i].add(1.0).at[:, j].add(1.0)
+        diagonal = diagonal + problem.smoothness * count
+    return diagonal
+
+
+def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array, "3 U"]:
+    """The unknowns a solve determines: free, with a positive diagonal of the normal matrix
+    (with the prior's, `diagonal`)."""
+    return (diagonal > 0) & (problem.free_mask > 0)
+
+
 def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings):
     """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
     block-Jacobi-preconditioned conjugate gradients on the assembled normal matrix
     (`_normal`; texel tiles, `_precondition`).
     **Returns:** `(solution, steps)`."""
     dtype = problem.start.dtype
-    diagonal = _diagonal(problem, normal)
-    if problem.smoothness:
-        i, j = _neighbours(problem)
-        count = jnp.zeros((1, problem.size), dtype).at[:, i].add(1.0).at[:, j].add(1.0)
-        diagonal = diagonal + problem.smoothness * count
-    seen = (diagonal > 0) & (problem.free_mask > 0)
+    diagonal = _prior_diagonal(problem, normal)
+    seen = _seen(problem, diagonal)
     struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
     operator = lx.FunctionLinearOperator(_normal_operator(problem, normal), struct,
                                          tags=lx.positive_semidefinite_tag)
@@ -902,19 +935,28 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
     return x, y, result, int(steps), int(cg_steps), residual
 
 
-def _probes(problem: TexturedProblem, spacing: int) -> np.ndarray:
-    """Probe vectors `(P, U)`: one per field for the constants (different materials' are
-    independent), and per field and offset `(a, b)` the texels `(a + i d, b + j d)` of its
-    free textures."""
+def _fine_blocks(problem: TexturedProblem) -> tuple[int, ...]:
+    """The free textures whose diagonal is probed: per material its largest free texture and
+    any within `COARSE_RATIO` of its texels. The other free unknowns (constants, coarser
+    textures: the coarse ones) are eliminated exactly (`_inverse_diagonal`), unless they are
+    more than `COARSE_LIMIT`: then the coarser textures are probed too."""
+    textures = [k for k, b in enumerate(problem.blocks) if b.free and b.shape is not None]
+    largest = {}
+    for k in textures:
+        b = problem.blocks[k]
+        largest[b.material] = max(largest.get(b.material, 0), b.size)
+    fine = tuple(k for k in textures if problem.blocks[k].size * COARSE_RATIO
+                 > largest[problem.blocks[k].material])
+    coarse = sum(b.size for k, b in enumerate(problem.blocks) if b.free and k not in fine)
+    return fine if coarse <= COARSE_LIMIT else tuple(textures)
+
+
+def _probes(problem: TexturedProblem, blocks: tuple[int, ...], spacing: int) -> np.ndarray:
+    """Probe vectors `(P, U)` over these texture blocks: per field and offset `(a, b)` the
+    texels `(a + i d, b + j d)` of its textures (different materials' are independent)."""
     probes = []
     for field in problem.fields:
-        constants = [b for b in problem.blocks if b.field == field and b.free and b.shape is None]
-        if constants:
-            p = np.zeros(problem.size)
-            p[[b.offset for b in constants]] = 1.0
-            probes.append(p)
-        textures = [b for b in problem.blocks if b.field == field and b.free
-                    and b.shape is not None]
+        textures = [problem.blocks[k] for k in blocks if problem.blocks[k].field == field]
         if not textures:
             continue
         dy = min(spacing, max(b.shape[0] for b in textures))
@@ -932,16 +974,185 @@ def _probes(problem: TexturedProblem, spacing: int) -> np.ndarray:
 
 
 @eqx.filter_jit
-def _inverse_diagonal(problem: TexturedProblem, y, probes: Float[Array, "P U"],
-                      settings: CGSettings):
-    """The probed diagonal of `(A^T A + lambda L)^-1` per channel and unknown `(3, U)`."""
-    normal = _normal(problem, _bases(problem, _shininess(problem, y)))
+def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "3 _PK"], ...]:
+    return _normal(problem, _bases(problem, _shininess(problem, y)))
 
+
+@eqx.filter_jit
+def _probed(problem: TexturedProblem, normal, probes: Float[Array, "P U"],
+            settings: CGSettings) -> Float[Array, "3 U"]:
+    """Each probe's solve at its own unknowns, summed: the probed diagonal of `N^-1`."""
     def one(probe):
         rhs = jnp.broadcast_to(probe[None, :], (3, problem.size)) * problem.free_mask
         return _solve(problem, normal, rhs, settings)[0] * probe[None, :]
 
     return jnp.sum(jax.lax.map(one, probes, batch_size=8), axis=0)
+
+
+@eqx.filter_jit
+def _solves(problem: TexturedProblem, normal, rhs: Float[Array, "G 3 U"],
+            settings: CGSettings) -> Float[Array, "G 3 U"]:
+    """`_solve` for each right-hand side, eight at a time."""
+    return jax.lax.map(lambda r: _solve(problem, normal, r, settings)[0], rhs, batch_size=8)
+
+
+@eqx.filter_jit
+def _columns(problem: TexturedProblem, normal, unknowns: Int[Array, " K"]
+             ) -> Float[Array, "K 3 U"]:
+    """The normal matrix's columns (with the prior's) at these unknowns, per channel."""
+    mv = _normal_operator(problem, normal)
+    unit = lambda k: jnp.zeros((3, problem.size), problem.start.dtype).at[:, k].set(1.0)
+    return jax.vmap(lambda k: mv(unit(k)))(unknowns)
+
+
+def _reach(problem: TexturedProblem, blocks: tuple[int, ...], support: np.ndarray
+           ) -> np.ndarray:
+    """`support` (a mask over the unknowns) widened by `REACH_MARGIN` texels within each of
+    these texture blocks (across the edge where it repeats)."""
+    out = support.copy()
+    size = 2 * REACH_MARGIN + 1
+    for k in blocks:
+        b = problem.blocks[k]
+        part = support[b.offset:b.offset + b.size]
+        if part.any():
+            grown = scipy.ndimage.maximum_filter(
+                part.reshape(b.shape).astype(np.uint8), size=size,
+                mode="wrap" if b.wrap == "repeat" else "constant")
+            out[b.offset:b.offset + b.size] = grown.reshape(-1) > 0
+    return out
+
+
+def _colour(reaches: list[np.ndarray], size: int) -> list[list[int]]:
+    """Groups of the coarse unknowns whose reaches (index arrays) are disjoint, greedily,
+    the widest first."""
+    groups, taken = [], []
+    for k in sorted(range(len(reaches)), key=lambda k: -len(reaches[k])):
+        for group, used in zip(groups, taken):
+            if not used[reaches[k]].any():
+                group.append(k)
+                used[reaches[k]] = True
+                break
+        else:
+            used = np.zeros(size, bool)
+            used[reaches[k]] = True
+            groups.append([k])
+            taken.append(used)
+    return groups
+
+
+def _quadratic_diagonal(rows: scipy.sparse.csr_matrix, inner: np.ndarray) -> np.ndarray:
+    """`diag(Y G Y^T)` for a sparse `Y` (`rows`) and a dense symmetric `G`, row by row from
+    the entries each row holds."""
+    counts = np.diff(rows.indptr)
+    out = np.zeros(rows.shape[0])
+    width = int(counts.max()) if counts.size else 0
+    if width == 0:
+        return out
+    place = np.arange(rows.nnz) - np.repeat(rows.indptr[:-1], counts)
+    line = np.repeat(np.arange(rows.shape[0]), counts)
+    index = np.zeros((rows.shape[0], width), np.int64)
+    value = np.zeros((rows.shape[0], width))
+    index[line, place], value[line, place] = rows.indices, rows.data
+    for start in range(0, rows.shape[0], 4096):
+        i, v = index[start:start + 4096], value[start:start + 4096]
+        pairs = inner[i[:, :, None], i[:, None, :]]
+        out[start:start + 4096] = np.einsum("ra,rab,rb->r", v, pairs, v)
+    return out
+
+
+def _restricted(problem: TexturedProblem, free: np.ndarray, rows: np.ndarray,
+                columns: np.ndarray) -> TexturedProblem:
+    """The problem over the unknowns `free` (a mask), its normal products only from the
+    couplings of blocks in `rows` to blocks in `columns` (masks over the unknowns)."""
+    inside = lambda mask, b: bool(mask[b.offset:b.offset + b.size].any())
+    skip = frozenset(k for k, c in enumerate(problem.couplings)
+                     if not (inside(rows, problem.blocks[c.row])
+                             and inside(columns, problem.blocks[c.column])))
+    return dataclasses.replace(problem, skip=skip, free_mask=jnp.asarray(
+        free[None], problem.start.dtype))
+
+
+def _inverse_diagonal(problem: TexturedProblem, y, spacing: int = PROBE_SPACING,
+                      probe_settings: CGSettings = CGSettings(1e-3, 300),
+                      settings: CGSettings = CGSettings(1e-6, 4000)) -> np.ndarray:
+    """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
+    per channel `(3, U)` (zero elsewhere). With the fine unknowns `F` (`_fine_blocks`) and
+    the coarse ones `C`,
+
+        (N^-1)_FF = N_FF^-1 + Y S^-1 Y^T,   (N^-1)_CC = S^-1,
+        Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y:
+
+    `diag(N_FF^-1)` is probed (texels `spacing` apart share a solve of the fine unknowns
+    alone, whose inverse couplings decay within a few texels), and `Y` is solved exactly:
+    coarse unknowns whose columns' reaches (the texels their column couples to, widened by
+    `REACH_MARGIN`) are disjoint share a solve. Probing the whole `N` at once would count
+    the couplings through a coarse texture (a fine texel's variance shares the coarse
+    texel's over its whole footprint, several spacings wide) as part of the diagonal: at
+    64^2 on the `textured` preset 26% too high (median)."""
+    normal = _normal_at(problem, jnp.asarray(y))
+    dtype = problem.start.dtype
+    free = np.asarray(problem.free_mask[0]) > 0
+    seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))
+    fine_blocks = _fine_blocks(problem)
+    fine = np.zeros(problem.size, bool)
+    for k in fine_blocks:
+        b = problem.blocks[k]
+        fine[b.offset:b.offset + b.size] = True
+    fine &= free
+    coarse = np.flatnonzero(free & ~fine)
+    fine_only = _restricted(problem, fine, fine, fine)
+    out = np.zeros((3, problem.size))
+    probes = _probes(problem, fine_blocks, spacing)
+    if len(probes):
+        out += np.asarray(_probed(fine_only, normal, jnp.asarray(probes, dtype), probe_settings))
+    if coarse.size == 0:
+        return np.where(seen, out, 0.0)
+    # The coarse unknowns' columns, a batch of at most 2^24 numbers at a time (the last
+    # padded with its first unknown): their coarse rows dense, their fine rows sparse (per
+    # channel), and their supports.
+    k_all = coarse.size
+    by_coarse = _restricted(problem, free, free, free & ~fine)
+    n_cc = np.zeros((3, k_all, k_all))
+    triplets = [([], [], []) for _ in range(3)]
+    supports = []
+    size = int(np.clip(2 ** 24 // (3 * problem.size), 1, 64))
+    for start in range(0, k_all, size):
+        batch = coarse[start:start + size]
+        padded = np.concatenate([batch, np.full(size - batch.size, batch[0])])
+        block = np.asarray(_columns(by_coarse, normal, jnp.asarray(padded)))[:batch.size]
+        n_cc[:, :, start:start + batch.size] = block[:, :, coarse].transpose(1, 2, 0)
+        for k, column in enumerate(block):
+            support = np.any(column != 0, axis=0) & fine
+            supports.append(support)
+            rows = np.flatnonzero(support)
+            for c in range(3):
+                triplets[c][0].append(rows)
+                triplets[c][1].append(np.full(rows.size, start + k))
+                triplets[c][2].append(column[c, rows])
+    n_fc = [scipy.sparse.csc_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(k))),
+                                    (problem.size, k_all)) for r, k, v in triplets]
+    reaches = [np.flatnonzero(_reach(problem, fine_blocks, s)) for s in supports]
+    groups = _colour(reaches, problem.size)
+    rhs = np.zeros((len(groups), 3, problem.size))
+    for g, group in enumerate(groups):
+        rhs[g] = np.stack([np.asarray(n[:, group].sum(axis=1)).ravel() for n in n_fc])
+    solved = (np.asarray(_solves(fine_only, normal, jnp.asarray(rhs, dtype), settings))
+              if fine.any() else rhs)  # no fine unknowns: `rhs` is zero
+    group_of = np.zeros(k_all, np.int64)
+    for g, group in enumerate(groups):
+        group_of[group] = g
+    column_of = np.repeat(np.arange(k_all), [r.size for r in reaches])
+    row_of = np.concatenate(reaches)
+    for c in range(3):
+        y_c = scipy.sparse.csc_matrix((solved[group_of[column_of], c, row_of],
+                                       (row_of, column_of)), (problem.size, k_all))
+        schur = n_cc[c] - (n_fc[c].T @ y_c).toarray()
+        keep = seen[c, coarse]
+        schur = 0.5 * (schur + schur.T)[np.ix_(keep, keep)]
+        inverse = np.linalg.pinv(schur, hermitian=True)
+        out[c, coarse[keep]] = np.diag(inverse)
+        out[c] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
+    return np.where(seen, out, 0.0)
 
 
 @eqx.filter_jit
@@ -966,9 +1177,7 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
         [np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])))
     unknowns = int(observed.sum()) + len(problem.shininess_free)
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(used - unknowns, 1)
-    probes = jnp.asarray(_probes(problem, spacing), problem.start.dtype)
-    variance = sigma2 * np.asarray(_inverse_diagonal(problem, jnp.asarray(y), probes,
-                                                     CGSettings(1e-3, 300)))
+    variance = sigma2 * _inverse_diagonal(problem, y, spacing)
     shininess_se = np.zeros(0)
     if problem.shininess_free:
         jac_x, jac_r = _sensitivities(problem, jnp.asarray(y))

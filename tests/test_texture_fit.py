@@ -81,11 +81,11 @@ def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
         np.testing.assert_allclose(a, b, atol=2e-6)  # float32 EXR texels
 
 
-def _small_problem(folder, targets, free=("diffuse", "specular", "shininess")):
+def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), smoothness=0.0):
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
     problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free))
-    return _texfit.stage_textured(scene, problem, user, scene.gbuffers())
+    return _texfit.stage_textured(scene, problem, user, scene.gbuffers(), smoothness)
 
 
 def _dense_normal(staged, y):
@@ -96,7 +96,7 @@ def _dense_normal(staged, y):
     mv = lambda v: _texfit._apply_transpose(staged, bases, _texfit._apply(staged, bases,
                                                                            v * mask)) * mask
     u = staged.size
-    return jax.vmap(lambda e: mv(jnp.broadcast_to(e, (3, u))))(jnp.eye(u))
+    return jax.lax.map(lambda e: mv(jnp.broadcast_to(e, (3, u))), jnp.eye(u), batch_size=256)
 
 
 def _check_assembly(staged):
@@ -157,25 +157,39 @@ def test_texture_couplings_by_stencil_or_ell(tmp_path, shape, wrap, filter, kind
     _check_assembly(staged)
 
 
-def test_probed_inverse_diagonal_matches_the_dense_inverse():
-    """The probed diagonal of `(A^T A)^-1` against the inverse of the dense normal matrix
-    built column by column from the pixel-wise operator: within 1% (median), 10% at
-    worst."""
-    folder = dataset("textured", SIZE)
+@pytest.mark.parametrize("size, smoothness", [((64, 64), 0.0), ((40, 40), 1e-3)])
+def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness):
+    """The diagonal of `(A^T A + lambda L)^-1` (the colour texture probed, the ambient colour
+    and the 8x coarser specular texture eliminated exactly) against the inverse of the dense
+    normal matrix built column by column from the pixel-wise operator: the colour texels
+    within 0.5% (median) and 5% at worst, the coarse unknowns within 1e-4. (Probing every
+    texture at once was 26% too high at 64x64, median: through the specular texture a colour
+    texel's variance is shared over the specular texel's footprint, 24 texels wide.)"""
+    folder = dataset("textured", size)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
-        staged = _small_problem(folder, exact)
+        staged = _small_problem(folder, exact, smoothness=smoothness)
         y = jnp.log(jnp.array([40.0]))
-        columns = _dense_normal(staged, y)
-        probes = jnp.asarray(_texfit._probes(staged, _texfit.PROBE_SPACING))
-        probed = np.asarray(_texfit._inverse_diagonal(staged, y, probes,
-                                                      _texfit.CGSettings(1e-12, 4000)))
+        columns = np.asarray(_dense_normal(staged, y))
+        if smoothness:
+            prior = lambda e: smoothness * _texfit._laplacian(staged, e * staged.free_mask)
+            columns = columns + np.asarray(jax.lax.map(
+                lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
+                jnp.eye(staged.size), batch_size=256))
+        diagonal = _texfit._inverse_diagonal(staged, y)
     for c in range(3):
-        normal = np.asarray(columns[:, c, :])
+        normal = columns[:, c, :]
         seen = np.diag(normal) > 0
-        exact_diag = np.diag(np.linalg.inv(normal[np.ix_(seen, seen)]))
-        error = np.abs(probed[c, seen] - exact_diag) / exact_diag
-        assert np.median(error) < 0.01 and error.max() < 0.1, np.quantile(error, [0.5, 1])
+        want = np.full(staged.size, np.nan)
+        want[seen] = np.diag(np.linalg.inv(normal[np.ix_(seen, seen)]))
+        for b in staged.blocks:
+            part = slice(b.offset, b.offset + b.size)
+            error = (np.abs(diagonal[c, part] - want[part]) / want[part])[seen[part]]
+            if b.field == "diffuse":
+                assert np.median(error) < 0.005 and error.max() < 0.05, np.quantile(error,
+                                                                                     [0.5, 1])
+            else:
+                assert error.max() < 1e-4, (b.field, error.max())
 
 
 @pytest.mark.slow
