@@ -160,17 +160,14 @@ class Coupling(eqx.Module):
 
 
 class Tiles(eqx.Module):
-    """A free texture's `TILE x TILE` texel tiles, the block-Jacobi preconditioner's blocks:
-    `texels[t]` the block's texels in tile `t` (padded: `valid` 0), `slots[t, i, j]` the
-    entry `(texels[t, i], texels[t, j])` among its self-coupling's entries (-1: none),
-    `prior` the smoothness prior's Laplacian there (`None` without one), `order` each
-    texel's place among the flattened tiles."""
+    """A free texture's `TILE x TILE` texel tiles, the block-Jacobi preconditioner's blocks
+    (the texture padded to whole tiles; tile `t` in row-major order of the tiles, its texels
+    in row-major order within it): `slots[t, i, j]` the entry between the tile's texels `i`
+    and `j` among its self-coupling's entries (-1: none, or a padding texel), `prior` the
+    smoothness prior's Laplacian there (`None` without one)."""
 
-    texels: Int[Array, "T S"]
-    valid: Float[Array, "T S"]
     slots: Int[Array, "T S S"]
     prior: Float[Array, "T S S"] | None
-    order: Int[Array, " B"]
     block: int = eqx.field(static=True)
     coupling: int = eqx.field(static=True)
 
@@ -186,7 +183,7 @@ class TexturedProblem(eqx.Module):
     couplings: tuple[Coupling, ...]
     fixed_entries: tuple[Float[Array, "3 _PK"] | None, ...]
     tiles: tuple[Tiles, ...]
-    fixed_tile_inverses: tuple[Float[Array, "3 _T _S _S"] | None, ...]
+    fixed_tile_inverses: tuple[Float[Array, "3 _S _S _T"] | None, ...]
     start: Float[Array, "3 U"]
     free_mask: Float[Array, "1 U"]
     shininess: Float[Array, " M"]
@@ -370,19 +367,15 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
             np.add.at(prior, (t, pi, pj), -smoothness)
             np.add.at(prior, (t, pj, pi), -smoothness)
             prior = jnp.asarray(prior)
-        order = np.zeros(b.size, np.int64)
-        order[texels[valid]] = np.flatnonzero(valid.reshape(-1))
-        out.append(Tiles(jnp.asarray(texels, jnp.int32), jnp.asarray(valid, jnp.float64),
-                         jnp.asarray(slots, jnp.int32), prior, jnp.asarray(order, jnp.int32),
-                         coupling.row, k))
+        out.append(Tiles(jnp.asarray(slots, jnp.int32), prior, coupling.row, k))
     return tuple(out)
 
 
 def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, "3 PK"]
-                  ) -> Float[Array, "3 T S S"]:
-    """The inverses of the tiles' blocks of `A^T A + lambda L` per channel (an unread
-    texel, or a padding one, its own block of 1; each block shifted by 1e-12 of its largest
-    diagonal entry, so the preconditioner stays positive definite)."""
+                  ) -> Float[Array, "3 S S T"]:
+    """The inverses of the tiles' blocks of `A^T A + lambda L` per channel, the tile last
+    (an unread texel, or a padding one, its own block of 1; each block shifted by 1e-12 of
+    its largest diagonal entry, so the preconditioner stays positive definite)."""
     slots = tiles.slots
     block = jnp.where(slots[None] >= 0, entries[:, jnp.maximum(slots, 0)], 0.0)
     if tiles.prior is not None:
@@ -390,7 +383,9 @@ def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, 
     size = slots.shape[-1]
     diagonal = jnp.diagonal(block, axis1=-2, axis2=-1)
     shift = jnp.where(diagonal > 0, 1e-12 * jnp.max(diagonal, axis=-1, keepdims=True), 1.0)
-    return _spd_inverse(block + shift[..., None] * jnp.eye(size)[None, None])
+    inverse = _spd_inverse(block + shift[..., None] * jnp.eye(size)[None, None])
+    # The tile last: the preconditioner's products then run along it (a fifth faster).
+    return jnp.moveaxis(inverse, 1, -1)
 
 
 def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
@@ -409,7 +404,7 @@ def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n
     return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n:]
 
 
-def _tile_inverses(problem: TexturedProblem, normal) -> tuple[Float[Array, "3 _T _S _S"], ...]:
+def _tile_inverses(problem: TexturedProblem, normal) -> tuple[Float[Array, "3 _S _S _T"], ...]:
     """Every tile set's block inverses at these entries (the fixed ones as staged)."""
     return tuple(_tile_inverse(problem, tiles, normal[tiles.coupling]) if fixed is None
                  else fixed for tiles, fixed in zip(problem.tiles, problem.fixed_tile_inverses))
@@ -423,9 +418,15 @@ def _precondition(problem: TexturedProblem, tile_inverses, inverse: Float[Array,
     out = v * inverse
     for tiles, blocks in zip(problem.tiles, tile_inverses):
         b = problem.blocks[tiles.block]
-        local = v[:, b.offset:b.offset + b.size][:, tiles.texels] * tiles.valid[None]
-        solved = jnp.einsum("ctij,ctj->cti", blocks, local).reshape(3, -1)[:, tiles.order]
-        out = out.at[:, b.offset:b.offset + b.size].set(solved)
+        (h, w), rows, columns = b.shape, -(-b.shape[0] // TILE), -(-b.shape[1] // TILE)
+        local = jnp.pad(v[:, b.offset:b.offset + b.size].reshape(3, h, w),
+                        ((0, 0), (0, rows * TILE - h), (0, columns * TILE - w)))
+        local = local.reshape(3, rows, TILE, columns, TILE).transpose(0, 2, 4, 1, 3).reshape(
+            3, TILE * TILE, rows * columns)  # (channel, texel in tile, tile)
+        solved = jnp.sum(blocks * local[:, None], axis=2).reshape(
+            3, TILE, TILE, rows, columns).transpose(0, 3, 1, 4, 2).reshape(
+            3, rows * TILE, columns * TILE)[:, :h, :w]
+        out = out.at[:, b.offset:b.offset + b.size].set(solved.reshape(3, -1))
     return out
 
 
