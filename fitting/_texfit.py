@@ -936,20 +936,29 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
     return x, y, result, int(steps), int(cg_steps), residual
 
 
-def _fine_blocks(problem: TexturedProblem) -> tuple[int, ...]:
-    """The free textures whose diagonal is probed: per material its largest free texture and
-    any within `COARSE_RATIO` of its texels. The other free unknowns (constants, coarser
-    textures: the coarse ones) are eliminated exactly (`_inverse_diagonal`), unless they are
-    more than `COARSE_LIMIT`: then the coarser textures are probed too."""
+def _coarse_textures(problem: TexturedProblem) -> tuple[int, ...]:
+    """The free textures with at most 1/`COARSE_RATIO` of the texels of their material's
+    largest free texture."""
     textures = [k for k, b in enumerate(problem.blocks) if b.free and b.shape is not None]
     largest = {}
     for k in textures:
         b = problem.blocks[k]
         largest[b.material] = max(largest.get(b.material, 0), b.size)
-    fine = tuple(k for k in textures if problem.blocks[k].size * COARSE_RATIO
-                 > largest[problem.blocks[k].material])
-    coarse = sum(b.size for k, b in enumerate(problem.blocks) if b.free and k not in fine)
-    return fine if coarse <= COARSE_LIMIT else tuple(textures)
+    return tuple(k for k in textures
+                 if problem.blocks[k].size * COARSE_RATIO <= largest[problem.blocks[k].material])
+
+
+def _fine_blocks(problem: TexturedProblem) -> tuple[int, ...]:
+    """The free textures whose diagonal is probed: all but the coarse ones. The other free
+    unknowns (constants, coarse textures) are eliminated exactly (`_inverse_diagonal`),
+    unless they are more than `COARSE_LIMIT`: then the coarse textures are probed too (and
+    their couplings through the coarse texels count in the probed diagonal)."""
+    coarse = _coarse_textures(problem)
+    textures = tuple(k for k, b in enumerate(problem.blocks) if b.free and b.shape is not None)
+    eliminated = sum(b.size for k, b in enumerate(problem.blocks)
+                     if b.free and (b.shape is None or k in coarse))
+    return (tuple(k for k in textures if k not in coarse) if eliminated <= COARSE_LIMIT
+            else textures)
 
 
 def _probes(problem: TexturedProblem, blocks: tuple[int, ...], spacing: int) -> np.ndarray:
@@ -1273,6 +1282,15 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         reason = (f"the texels' conjugate-gradient solve did not converge in {cg_steps} steps "
                   "(texels seen too little to be determined: add views, or a "
                   "texture_smoothness prior)")
+    notes = list(report.notes)
+    probed = [k for k in _coarse_textures(staged) if k in _fine_blocks(staged)]
+    if probed:
+        fields = ", ".join(f"{names[staged.blocks[k].material]}.{staged.blocks[k].field}"
+                           for k in probed)
+        notes.append(f"texel standard errors: more than {COARSE_LIMIT} coarse unknowns, so the "
+                     f"coarse textures ({fields}) are probed with the fine ones: the fine "
+                     "texels' standard errors can be too high (on the textured preset by 13% "
+                     "median)")
     return FitResult(
         materials=dict(zip(names, materials)),
         std_errors={n: {f: std[n][f] for f in MATERIAL_FIELDS if f in std[n]}
@@ -1280,7 +1298,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         undetermined=undetermined,
         converged=not reason, reason=reason, loss=0.5 * rss, rmse=rmse, iterations=steps,
         result=result, solver=solver_name, seconds=seconds, compile_seconds=math.nan,
-        dtype="float64", notes=list(report.notes), pixels=list(report.pixels),
+        dtype="float64", notes=notes, pixels=list(report.pixels),
         pixel_use=list(report.pixel_use), textures=textures, texture_std_errors=texture_se,
         observed_texels=observed_texels,
     )

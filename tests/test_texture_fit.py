@@ -192,6 +192,19 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness):
                 assert error.max() < 1e-4, (b.field, error.max())
 
 
+def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
+    """Past `COARSE_LIMIT` coarse unknowns the coarse texture is probed with the fine one,
+    and the result says so."""
+    folder = dataset("textured", (16, 16))
+    _, exact = _exact(folder)
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    monkeypatch.setattr(_texfit, "COARSE_LIMIT", 2)  # the 2x2 specular texture and ambient
+    result = fitting.fit(scene, exact)
+    assert result.converged, result.reason
+    assert any("print.specular" in n and "probed with the fine ones" in n
+               for n in result.notes), result.notes
+
+
 @pytest.mark.slow
 def test_texel_standard_errors_are_calibrated():
     """Gaussian noise on the targets: the errors of the observed texels, divided by their
