@@ -315,8 +315,7 @@ def neutral_scene(scene_file: str | os.PathLike) -> dl.Scene:
         return scene
     neutral = lambda field: np.asarray(NEUTRAL.get(field, [0.0, 0.0, 0.0]), np.float64)
     textures = scene.textures.replace(
-        t.with_texels(np.broadcast_to(neutral(f), np.shape(t.texels)).copy())
-        for t, f in zip(scene.textures.textures, scene.textures.fields))
+        t.filled(neutral(f)) for t, f in zip(scene.textures.textures, scene.textures.fields))
     materials = scene.materials
     with jax.enable_x64(True):  # the scene's materials are float64 (see `parse_scene`)
         for m, f in zip(textures.materials, textures.fields):

@@ -61,6 +61,11 @@ class Texture(eqx.Module):
         """The same sampling state over other texels (a fitted texture)."""
         return Texture(texels, wrap=self.wrap, filter=self.filter)
 
+    def filled(self, colour) -> "Texture":
+        """The same size and sampling state, every texel at `colour` (RGB; a flat start)."""
+        colour = np.asarray(colour, np.float64)
+        return self.with_texels(np.broadcast_to(colour, np.shape(self.texels)).copy())
+
 
 def _wrap_index(index: Array, size: int, wrap: str) -> Array:
     return jnp.mod(index, size) if wrap == "repeat" else jnp.clip(index, 0, size - 1)

@@ -123,9 +123,7 @@ def _init_option(value: str, scene: dl.Scene) -> tuple[dl.Scene, dl.Material]:
         if field in textures.get(name, {}):
             start.append(texture.with_texels(textures[name][field].texels))
         elif name in given:
-            colour = np.asarray(getattr(given[name], field), np.float64)
-            start.append(texture.with_texels(np.broadcast_to(colour, np.shape(texture.texels))
-                                             .copy()))
+            start.append(texture.filled(getattr(given[name], field)))
         else:
             start.append(texture)
     scene = dataclasses.replace(scene, textures=scene.textures.replace(start))

@@ -157,3 +157,12 @@ def test_eight_bit_textures_are_srgb_decoded(tmp_path):
     scene = dl.load_scene(tmp_path / "scene.json")
     got = np.asarray(scene.textures.textures[0].texels)[0, 0]
     np.testing.assert_allclose(got, texels[0, 0], atol=4e-3)  # 8-bit steps; linear: 0.73
+
+
+def test_filled_texture_keeps_size_and_sampling():
+    """`Texture.filled`: every texel at one colour, the size, wrap and filter kept."""
+    texture = dl.Texture(np.random.default_rng(0).uniform(size=(3, 5, 3)), wrap="clamp",
+                         filter="nearest")
+    flat = texture.filled([0.1, 0.2, 0.3])
+    assert (flat.shape, flat.wrap, flat.filter) == ((3, 5), "clamp", "nearest")
+    np.testing.assert_array_equal(flat.texels, np.broadcast_to([0.1, 0.2, 0.3], (3, 5, 3)))
