@@ -1082,12 +1082,12 @@ def _restricted(problem: TexturedProblem, free: np.ndarray, rows: np.ndarray,
         free[None], problem.start.dtype))
 
 
-def _inverse_diagonal(problem: TexturedProblem, y, spacing: int = PROBE_SPACING,
+def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING,
                       probe_settings: CGSettings = CGSettings(1e-3, 300),
                       settings: CGSettings = CGSettings(1e-6, 4000)) -> np.ndarray:
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
-    per channel `(3, U)` (zero elsewhere). With the fine unknowns `F` (`_fine_blocks`) and
-    the coarse ones `C`,
+    per channel `(3, U)` (zero elsewhere), `normal` its entries (`_normal_at`). With the
+    fine unknowns `F` (`_fine_blocks`) and the coarse ones `C`,
 
         (N^-1)_FF = N_FF^-1 + Y S^-1 Y^T,   (N^-1)_CC = S^-1,
         Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y:
@@ -1099,7 +1099,6 @@ def _inverse_diagonal(problem: TexturedProblem, y, spacing: int = PROBE_SPACING,
     the couplings through a coarse texture (a fine texel's variance shares the coarse
     texel's over its whole footprint, several spacings wide) as part of the diagonal: at
     64^2 on the `textured` preset 26% too high (median)."""
-    normal = _normal_at(problem, jnp.asarray(y))
     dtype = problem.start.dtype
     free = np.asarray(problem.free_mask[0]) > 0
     seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))
@@ -1178,8 +1177,8 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
     """`(observed, std_errors, shininess_std_errors)` at a solution: per channel and unknown
     `(3, U)` whether a usable pixel reads it (free ones only) and its standard error (NaN
     where not observed), and the free shininess values' (see the module)."""
-    norms = np.asarray(_diagonal(problem, _normal(problem, _bases(
-        problem, _shininess(problem, jnp.asarray(y))))))
+    normal = _normal_at(problem, jnp.asarray(y))
+    norms = np.asarray(_diagonal(problem, normal))
     observed = (norms > 0) & (np.asarray(problem.free_mask) > 0)
     residual = np.asarray(residual)
     data_rows = sum(v.target.size for v in problem.views)
@@ -1187,7 +1186,7 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
         [np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])))
     unknowns = int(observed.sum()) + len(problem.shininess_free)
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(used - unknowns, 1)
-    variance = sigma2 * _inverse_diagonal(problem, y, spacing)
+    variance = sigma2 * _inverse_diagonal(problem, normal, spacing)
     shininess_se = np.zeros(0)
     if problem.shininess_free:
         jac_x, jac_r = _sensitivities(problem, jnp.asarray(y))
@@ -1283,7 +1282,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                   "(texels seen too little to be determined: add views, or a "
                   "texture_smoothness prior)")
     notes = list(report.notes)
-    probed = [k for k in _coarse_textures(staged) if k in _fine_blocks(staged)]
+    probed = sorted(set(_coarse_textures(staged)) & set(_fine_blocks(staged)))
     if probed:
         fields = ", ".join(f"{names[staged.blocks[k].material]}.{staged.blocks[k].field}"
                            for k in probed)

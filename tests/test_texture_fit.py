@@ -176,7 +176,7 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness):
             columns = columns + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        diagonal = _texfit._inverse_diagonal(staged, y)
+        diagonal = _texfit._inverse_diagonal(staged, _texfit._normal_at(staged, y))
     for c in range(3):
         normal = columns[:, c, :]
         seen = np.diag(normal) > 0
