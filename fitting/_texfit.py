@@ -34,7 +34,9 @@ into the texels (`dx/ds cov(s) dx/ds^T`: the marginal of the joint linearization
 unknowns into fine ones (per material its largest texture and those near its size) and
 coarse ones (constants, much coarser textures), and uses the block inverse: the coarse
 variances are the inverse of the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine
-ones `diag(N_FF^-1)` plus the coarse ones carried through `N_FF^-1 N_FC`. `N_FF^-1`'s
+ones `diag(N_FF^-1)` plus the coarse ones carried through `N_FF^-1 N_FC`, both by solves
+with a sparse LU factorization of `N_FF` (SuperLU: at 256^2 one factorization and ~100
+solves per channel take a third of the time of the same solves by CG). `N_FF^-1`'s
 diagonal is probed: texels `d` apart in both directions (`PROBE_SPACING`) share one solve of
 the fine unknowns, whose entries at those texels are the diagonal plus the inverse's
 couplings `d` or more texels away, which decay with the distance (at `d = 8` within 0.1% of
@@ -55,6 +57,7 @@ import numpy as np
 import optimistix as optx
 import scipy.ndimage
 import scipy.sparse
+import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
@@ -176,8 +179,7 @@ class TexturedProblem(eqx.Module):
     """The textured fit's staged problem: views, the unknowns' start `(3, U)` (channel
     major), which are free, and the shininess values (`shininess_free` the materials whose
     shininess the solver moves); the normal matrix's couplings, with the entries of those
-    that do not move with the shininess (`fixed_entries`, `None` for moving ones); `skip`:
-    couplings the normal products leave out (a block of the normal matrix, `_restricted`)."""
+    that do not move with the shininess (`fixed_entries`, `None` for moving ones)."""
 
     views: tuple[TexturedView, ...]
     couplings: tuple[Coupling, ...]
@@ -191,7 +193,6 @@ class TexturedProblem(eqx.Module):
     fields: tuple[str, ...] = eqx.field(static=True)
     shininess_free: tuple[int, ...] = eqx.field(static=True)
     smoothness: float = eqx.field(static=True, default=0.0)
-    skip: frozenset[int] = eqx.field(static=True, default=frozenset())
 
     @property
     def size(self) -> int:
@@ -565,9 +566,7 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns."""
     out = jnp.zeros_like(v)
-    for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
-        if index in problem.skip:
-            continue
+    for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
         own = v[:, column.offset:column.offset + column.size]
         if coupling.stencil:  # shifted copies of the (upsampled) texture: no gather
@@ -988,31 +987,61 @@ def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "3 _PK"], ...]
     return _normal(problem, _bases(problem, _shininess(problem, y)))
 
 
-@eqx.filter_jit
-def _probed(problem: TexturedProblem, normal, probes: Float[Array, "P U"],
-            settings: CGSettings) -> Float[Array, "3 U"]:
-    """Each probe's solve at its own unknowns, summed: the probed diagonal of `N^-1`."""
-    def one(probe):
-        rhs = jnp.broadcast_to(probe[None, :], (3, problem.size)) * problem.free_mask
-        return _solve(problem, normal, rhs, settings)[0] * probe[None, :]
+def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:
+    """The normal matrix `A^T A + lambda L` over the unknowns, one sparse `(U, U)` matrix per
+    channel, from its assembled entries (`normal`, as `_normal_product` applies them): the
+    standard errors' direct solves."""
+    rows, columns, values = [], [], []
+    transposed = {c.partner for c in problem.couplings if c.partner is not None}
+    for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
+        if coupling.partner is not None:  # its partner's transpose, added with it
+            continue
+        row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
+        if coupling.stencil:
+            (h, w), (hc, wc), (sy, sx) = row.shape, column.shape, coupling.stride
+            i, j = np.divmod(np.arange(h * w), w)
+            r = np.tile(np.arange(h * w), len(STENCIL))
+            c = np.concatenate([((i // sy + dy) % hc) * wc + (j // sx + dx) % wc
+                                for dy, dx in STENCIL])
+        else:
+            r = np.repeat(np.arange(row.size), coupling.width)
+            c = np.asarray(coupling.neighbours).reshape(-1)
+        r, c, v = r + row.offset, c + column.offset, np.asarray(entries).reshape(3, -1)
+        rows.append(r), columns.append(c), values.append(v)
+        if index in transposed:
+            rows.append(c), columns.append(r), values.append(v)
+    if problem.smoothness:
+        i, j = _neighbours(problem)
+        ones = np.full((3, i.size), problem.smoothness)
+        rows += [i, j, i, j]
+        columns += [i, j, j, i]
+        values += [ones, ones, -ones, -ones]
+    r, c, v = np.concatenate(rows), np.concatenate(columns), np.concatenate(values, axis=1)
+    shape = (problem.size, problem.size)
+    out = []
+    for channel in v:  # COO sums the duplicates, as the products do
+        matrix = scipy.sparse.coo_matrix((channel, (r, c)), shape).tocsr()
+        matrix.eliminate_zeros()
+        out.append(matrix)
+    return out
 
-    return jnp.sum(jax.lax.map(one, probes, batch_size=8), axis=0)
+
+def _factor(matrix: scipy.sparse.spmatrix):
+    """A sparse LU factorization of a symmetric positive (semi)definite matrix (SuperLU, a
+    minimum-degree order of `A + A^T`: half the fill of COLAMD on a texture's 9-point
+    stencil). A relative ridge of 1e-12 on the diagonal keeps a singular one (texels read
+    only in a fixed combination) factorable: their variances come out huge, not a crash;
+    a well-determined variance moves by about its condition number times 1e-12."""
+    ridge = scipy.sparse.diags(1e-12 * matrix.diagonal())
+    return scipy.sparse.linalg.splu((matrix + ridge).tocsc(), permc_spec="MMD_AT_PLUS_A")
 
 
-@eqx.filter_jit
-def _solves(problem: TexturedProblem, normal, rhs: Float[Array, "G 3 U"],
-            settings: CGSettings) -> Float[Array, "G 3 U"]:
-    """`_solve` for each right-hand side, eight at a time."""
-    return jax.lax.map(lambda r: _solve(problem, normal, r, settings)[0], rhs, batch_size=8)
-
-
-@eqx.filter_jit
-def _columns(problem: TexturedProblem, normal, unknowns: Int[Array, " K"]
-             ) -> Float[Array, "K 3 U"]:
-    """The normal matrix's columns (with the prior's) at these unknowns, per channel."""
-    mv = _normal_operator(problem, normal)
-    unit = lambda k: jnp.zeros((3, problem.size), problem.start.dtype).at[:, k].set(1.0)
-    return jax.vmap(lambda k: mv(unit(k)))(unknowns)
+def _solved(factor, rhs: np.ndarray, batch: int = 16) -> np.ndarray:
+    """`factor`'s solves of the columns of a dense `rhs`, `batch` columns at a time."""
+    out = np.empty_like(rhs)
+    for start in range(0, rhs.shape[1], batch):
+        out[:, start:start + batch] = factor.solve(rhs[:, start:start + batch])
+    return out
 
 
 def _reach(problem: TexturedProblem, blocks: tuple[int, ...], support: np.ndarray
@@ -1070,36 +1099,23 @@ def _quadratic_diagonal(rows: scipy.sparse.csr_matrix, inner: np.ndarray) -> np.
     return out
 
 
-def _restricted(problem: TexturedProblem, free: np.ndarray, rows: np.ndarray,
-                columns: np.ndarray) -> TexturedProblem:
-    """The problem over the unknowns `free` (a mask), its normal products only from the
-    couplings of blocks in `rows` to blocks in `columns` (masks over the unknowns)."""
-    inside = lambda mask, b: bool(mask[b.offset:b.offset + b.size].any())
-    skip = frozenset(k for k, c in enumerate(problem.couplings)
-                     if not (inside(rows, problem.blocks[c.row])
-                             and inside(columns, problem.blocks[c.column])))
-    return dataclasses.replace(problem, skip=skip, free_mask=jnp.asarray(
-        free[None], problem.start.dtype))
-
-
-def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING,
-                      probe_settings: CGSettings = CGSettings(1e-3, 300),
-                      settings: CGSettings = CGSettings(1e-6, 4000)) -> np.ndarray:
+def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
+                      ) -> np.ndarray:
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
     per channel `(3, U)` (zero elsewhere), `normal` its entries (`_normal_at`). With the
     fine unknowns `F` (`_fine_blocks`) and the coarse ones `C`,
 
         (N^-1)_FF = N_FF^-1 + Y S^-1 Y^T,   (N^-1)_CC = S^-1,
-        Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y:
+        Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y,
 
-    `diag(N_FF^-1)` is probed (texels `spacing` apart share a solve of the fine unknowns
-    alone, whose inverse couplings decay within a few texels), and `Y` is solved exactly:
-    coarse unknowns whose columns' reaches (the texels their column couples to, widened by
-    `REACH_MARGIN`) are disjoint share a solve. Probing the whole `N` at once would count
-    the couplings through a coarse texture (a fine texel's variance shares the coarse
-    texel's over its whole footprint, several spacings wide) as part of the diagonal: at
-    64^2 on the `textured` preset 26% too high (median)."""
-    dtype = problem.start.dtype
+    with `N_FF` factored (`_factor`): `diag(N_FF^-1)` is probed (texels `spacing` apart
+    share a solve, whose entries at them are the diagonal plus inverse couplings `spacing`
+    or more texels away, which decay within a few texels), and `Y` is solved column by
+    column, coarse unknowns whose columns' reaches (the texels their column couples to,
+    widened by `REACH_MARGIN`) are disjoint sharing a solve. Probing the whole `N` at once
+    would count the couplings through a coarse texture (a fine texel's variance shares the
+    coarse texel's over its whole footprint, several spacings wide) as part of the
+    diagonal: at 64^2 on the `textured` preset 26% too high (median)."""
     free = np.asarray(problem.free_mask[0]) > 0
     seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))
     fine_blocks = _fine_blocks(problem)
@@ -1108,59 +1124,50 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         b = problem.blocks[k]
         fine[b.offset:b.offset + b.size] = True
     fine &= free
-    coarse = np.flatnonzero(free & ~fine)
-    fine_only = _restricted(problem, fine, fine, fine)
-    out = np.zeros((3, problem.size))
+    coarse = np.flatnonzero(free & ~fine & seen.any(axis=0))
+    matrices = _sparse_normal(problem, normal)
     probes = _probes(problem, fine_blocks, spacing)
-    if len(probes):
-        out += np.asarray(_probed(fine_only, normal, jnp.asarray(probes, dtype), probe_settings))
-    if coarse.size == 0:
-        return np.where(seen, out, 0.0)
-    # The coarse unknowns' columns, a batch of at most 2^24 numbers at a time (the last
-    # padded with its first unknown): their coarse rows dense, their fine rows sparse (per
-    # channel), and their supports.
-    k_all = coarse.size
-    by_coarse = _restricted(problem, free, free, free & ~fine)
-    n_cc = np.zeros((3, k_all, k_all))
-    triplets = [([], [], []) for _ in range(3)]
-    supports = []
-    size = int(np.clip(2 ** 24 // (3 * problem.size), 1, 64))
-    for start in range(0, k_all, size):
-        batch = coarse[start:start + size]
-        padded = np.concatenate([batch, np.full(size - batch.size, batch[0])])
-        block = np.asarray(_columns(by_coarse, normal, jnp.asarray(padded)))[:batch.size]
-        n_cc[:, :, start:start + batch.size] = block[:, :, coarse].transpose(1, 2, 0)
-        for k, column in enumerate(block):
-            support = np.any(column != 0, axis=0) & fine
-            supports.append(support)
-            rows = np.flatnonzero(support)
-            for c in range(3):
-                triplets[c][0].append(rows)
-                triplets[c][1].append(np.full(rows.size, start + k))
-                triplets[c][2].append(column[c, rows])
-    n_fc = [scipy.sparse.csc_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(k))),
-                                    (problem.size, k_all)) for r, k, v in triplets]
-    reaches = [np.flatnonzero(_reach(problem, fine_blocks, s)) for s in supports]
-    groups = _colour(reaches, problem.size)
-    rhs = np.zeros((len(groups), 3, problem.size))
-    for g, group in enumerate(groups):
-        rhs[g] = np.stack([np.asarray(n[:, group].sum(axis=1)).ravel() for n in n_fc])
-    solved = (np.asarray(_solves(fine_only, normal, jnp.asarray(rhs, dtype), settings))
-              if fine.any() else rhs)  # no fine unknowns: `rhs` is zero
-    group_of = np.zeros(k_all, np.int64)
+    groups, reaches = [], []
+    if coarse.size:
+        # The coarse unknowns' reaches among the fine texels (in any channel), coloured.
+        pattern = sum(abs(m[:, coarse]) for m in matrices).tocsc()
+        for k in range(coarse.size):
+            support = np.zeros(problem.size, bool)
+            support[pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]]] = True
+            reaches.append(np.flatnonzero(_reach(problem, fine_blocks, support & fine)))
+        groups = _colour(reaches, problem.size)
+    group_of = np.zeros(coarse.size, np.int64)
     for g, group in enumerate(groups):
         group_of[group] = g
-    column_of = np.repeat(np.arange(k_all), [r.size for r in reaches])
-    row_of = np.concatenate(reaches)
-    for c in range(3):
-        y_c = scipy.sparse.csc_matrix((solved[group_of[column_of], c, row_of],
-                                       (row_of, column_of)), (problem.size, k_all))
-        schur = n_cc[c] - (n_fc[c].T @ y_c).toarray()
+    column_of = np.repeat(np.arange(coarse.size), [r.size for r in reaches])
+    row_of = np.concatenate(reaches) if reaches else np.zeros(0, np.int64)
+    out = np.zeros((3, problem.size))
+    for c, matrix in enumerate(matrices):
+        f = np.flatnonzero(fine & seen[c])
         keep = seen[c, coarse]
+        n_fc = matrix[f][:, coarse].tocsc()
+        place = np.full(problem.size, -1)
+        place[f] = np.arange(f.size)
+        y_c = scipy.sparse.csc_matrix((f.size, coarse.size))
+        if f.size:
+            factor = _factor(matrix[f][:, f])
+            if len(probes):
+                out[c, f] = np.sum(_solved(factor, probes[:, f].T) * probes[:, f].T, axis=1)
+            if coarse.size:
+                rhs = np.stack([np.asarray(n_fc[:, group].sum(axis=1)).ravel()
+                                for group in groups], axis=1)
+                solved = _solved(factor, rhs)
+                inside = place[row_of] >= 0
+                y_c = scipy.sparse.csc_matrix(
+                    (solved[place[row_of[inside]], group_of[column_of[inside]]],
+                     (place[row_of[inside]], column_of[inside])), (f.size, coarse.size))
+        if not keep.any():
+            continue
+        schur = matrix[coarse][:, coarse].toarray() - (n_fc.T @ y_c).toarray()
         schur = 0.5 * (schur + schur.T)[np.ix_(keep, keep)]
         inverse = np.linalg.pinv(schur, hermitian=True)
         out[c, coarse[keep]] = np.diag(inverse)
-        out[c] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
+        out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
     return np.where(seen, out, 0.0)
 
 

@@ -101,7 +101,8 @@ def _dense_normal(staged, y):
 
 def _check_assembly(staged):
     """The assembled entries times a random vector are `A^T (A v)` computed pixel by pixel,
-    and their diagonal is A's squared column norms."""
+    as is the sparse matrix built from them (the standard errors' direct solves), and their
+    diagonal is A's squared column norms."""
     with jax.enable_x64(True):
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
         dense = np.asarray(_dense_normal(staged, y))
@@ -109,8 +110,11 @@ def _check_assembly(staged):
         v = jnp.asarray(np.random.default_rng(0).normal(size=(3, staged.size)))
         got = np.asarray(_texfit._normal_operator(staged, normal)(v))
         diagonal = np.asarray(_texfit._diagonal(staged, normal)) * np.asarray(staged.free_mask)
+        sparse = [m @ np.asarray(v * staged.free_mask)[c]
+                  for c, m in enumerate(_texfit._sparse_normal(staged, normal))]
     want = np.einsum("ucw,cu->cw", dense, np.asarray(v))
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    np.testing.assert_allclose(np.stack(sparse), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     np.testing.assert_allclose(diagonal, np.einsum("ucu->cu", dense), rtol=1e-10, atol=1e-14)
 
 
