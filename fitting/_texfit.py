@@ -723,7 +723,7 @@ def _normal_operator(problem: TexturedProblem, normal):
 @dataclasses.dataclass(frozen=True)
 class CGSettings:
     """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
-    largest entry) and step limit; the derivative's solves (`_project_jvp`) stop at
+    largest entry) and step limit; the derivative's solves (`_jacobians`) stop at
     `derivative_tolerance`: they only steer the outer solve and its standard errors."""
 
     tolerance: float = 1e-12
@@ -751,24 +751,28 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
     return (diagonal > 0) & (problem.free_mask > 0)
 
 
-def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings):
+def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings, warm=None):
     """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
     block-Jacobi-preconditioned conjugate gradients on the assembled normal matrix
-    (`_normal`; texel tiles, `_precondition`).
-    **Returns:** `(solution, steps)`."""
+    (`_normal`; texel tiles, `_precondition`), from `warm` (zero by default). The tolerance
+    is against `rhs` wherever the solve starts, so a start near the solution saves the
+    steps it is nearer by. **Returns:** `(solution, steps)`."""
     dtype = problem.start.dtype
     diagonal = _prior_diagonal(problem, normal)
     seen = _seen(problem, diagonal)
     struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
     operator = lx.FunctionLinearOperator(_normal_operator(problem, normal), struct,
                                          tags=lx.positive_semidefinite_tag)
-    # The preconditioner and the tolerance only steer the iteration: no derivative flows
-    # through them (lineax refuses a tangent in `options`).
+    # The preconditioner, the start and the tolerance only steer the iteration: no
+    # derivative flows through them (lineax refuses a tangent in `options`).
     inverse = jnp.where(seen, 1.0 / jnp.where(seen, diagonal, 1.0), 1.0)
     steer = jax.lax.stop_gradient((_tile_inverses(problem, normal), inverse))
     preconditioner = lx.FunctionLinearOperator(
         lambda v: _precondition(problem, steer[0], steer[1], v), struct,
         tags=lx.positive_semidefinite_tag)
+    options = {"preconditioner": preconditioner}
+    if warm is not None:
+        options["y0"] = jax.lax.stop_gradient(jnp.where(seen, warm, 0.0))
     rhs = jnp.where(seen, rhs, 0.0)
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
     # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
@@ -776,8 +780,7 @@ def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings):
     # otherwise never pass.
     solver = lx.CG(rtol=settings.tolerance, atol=settings.tolerance * scale,
                    max_steps=settings.max_steps)
-    solution = lx.linear_solve(operator, rhs, solver,
-                               options={"preconditioner": preconditioner}, throw=False)
+    solution = lx.linear_solve(operator, rhs, solver, options=options, throw=False)
     return jnp.where(seen, solution.value, 0.0), solution.stats["num_steps"]
 
 
@@ -795,13 +798,17 @@ def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array
     return (math.sqrt(problem.smoothness) * (free[:, i] - free[:, j])).reshape(-1)
 
 
-def _solve_unknowns(problem: TexturedProblem, bases, normal, settings: CGSettings):
+def _solve_unknowns(problem: TexturedProblem, bases, normal, settings: CGSettings,
+                    warm=None):
+    """The least-squares unknowns `(3, U)` at these bases, from `warm` (the start values by
+    default), and the CG steps taken."""
     start = problem.start
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, start))]
     rhs = _apply_transpose(problem, bases, left)
     if problem.smoothness:
         rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
-    delta, steps = _solve(problem, normal, rhs * problem.free_mask, settings)
+    delta, steps = _solve(problem, normal, rhs * problem.free_mask, settings,
+                          None if warm is None else warm - start)
     return start + delta, steps
 
 
@@ -813,36 +820,30 @@ def _residual_at(problem: TexturedProblem, bases, x) -> Float[Array, " R"]:
     return jnp.concatenate(residual)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
-def _project(log_shininess, problem: TexturedProblem, settings: CGSettings):
+def _project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
+    """The least-squares unknowns `(3, U)` at these shininess values, the weighted residual
+    they leave (and the prior's rows, with a smoothness prior), and the CG steps taken."""
     bases = _bases(problem, _shininess(problem, log_shininess))
     x, steps = _solve_unknowns(problem, bases, _normal(problem, bases), settings)
     return x, _residual_at(problem, bases, x), steps
 
 
-@_project.defjvp
-def _project_jvp(settings, primals, tangents):
-    """The derivative of the projection (Golub and Pereyra's): with `N = A^T A (+ lambda L)`
-    and `x` optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`. The
-    Jacobians by every free log-shininess are materialised here (one more CG solve each,
-    whose failure to converge is reported in the result rather than raised, as lineax's
-    own JVP would): the tangents are then a dense product, which the solver applies and
-    transposes at no further solve (Levenberg-Marquardt builds `J^T J` from both)."""
-    log_shininess, problem = primals
-    direction = tangents[0]
+def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settings: CGSettings,
+               warm):
+    """The projection's Jacobians by every free log-shininess, the unknowns' `(S, 3, U)` and
+    the residual's `(S, R)` (Golub and Pereyra's): with `N = A^T A (+ lambda L)` and `x`
+    optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`; one CG solve per
+    column, from `warm` (`(S, 3, U)`, or `None`), at `settings.derivative_tolerance`."""
     bases_of = lambda t: _bases(problem, _shininess(problem, t))
-    bases = bases_of(log_shininess)
-    normal = _normal(problem, bases)
-    x, steps = _solve_unknowns(problem, bases, normal, settings)
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
 
-    def column(unit):
+    def column(unit, start):
         _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
                            (unit,))  # dA x
         _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
                             (log_shininess,), (unit,))  # dA^T (b - A x)
         rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
-        dx, _ = _solve(problem, normal, rhs, settings.for_derivative())
+        dx, _ = _solve(problem, normal, rhs, settings.for_derivative(), start)
         image = _apply(problem, bases, dx)
         dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
         if problem.smoothness:
@@ -850,23 +851,43 @@ def _project_jvp(settings, primals, tangents):
         return dx, jnp.concatenate(dr)
 
     units = jnp.eye(log_shininess.shape[0], dtype=log_shininess.dtype)
-    jac_x, jac_r = jax.vmap(column)(units)  # (S, 3, U), (S, R)
+    if warm is None:
+        return jax.vmap(lambda u: column(u, None))(units)
+    return jax.vmap(column)(units, warm)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSettings):
+    """The projection at these shininess values and its Jacobians (`_jacobians`): `(x,
+    residual, jac_x, jac_r, cg_steps)`, its solves from `warm = (x, jac_x)` (another
+    point's, or `None`). Differentiable once in the shininess: the tangents of `x` and the
+    residual are the Jacobians' products (a dense product, which the outer solver applies
+    and transposes at no further solve; Levenberg-Marquardt builds `J^T J` from it); the
+    Jacobians' own tangents are zero (they are read, as the next point's warm start and for
+    the standard errors, never differentiated). A CG solve's failure to converge is reported
+    in the result rather than raised, as lineax's own JVP would."""
+    bases = _bases(problem, _shininess(problem, log_shininess))
+    normal = _normal(problem, bases)
+    warm_x, warm_jac = (None, None) if warm is None else warm
+    x, steps = _solve_unknowns(problem, bases, normal, settings, warm_x)
+    jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, settings, warm_jac)
+    return x, _residual_at(problem, bases, x), jac_x, jac_r, steps
+
+
+@_linearized.defjvp
+def _linearized_jvp(settings, primals, tangents):
+    out = _linearized(*primals, settings)
+    _, _, jac_x, jac_r, steps = out
+    direction = tangents[0]
     zero_steps = np.zeros(np.shape(steps), jax.dtypes.float0)
-    tangent = (jnp.tensordot(direction, jac_x, axes=1), direction @ jac_r, zero_steps)
-    return (x, _residual_at(problem, bases, x), steps), tangent
-
-
-def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
-    """The least-squares unknowns `(3, U)` at these shininess values, the weighted residual
-    they leave (and the prior's rows, with a smoothness prior), and the CG steps taken;
-    differentiable in the shininess (`_project_jvp`)."""
-    return _project(log_shininess, problem, settings)
+    return out, (jnp.tensordot(direction, jac_x, axes=1), direction @ jac_r,
+                 jnp.zeros_like(jac_x), jnp.zeros_like(jac_r), zero_steps)
 
 
 def _material_losses(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
     """Each material's share of the projected loss (materials own disjoint pixels), from a
     rougher solve: it only ranks the start candidates."""
-    x, _, _ = project(log_shininess, problem, CGSettings(1e-3, 40))
+    x, _, _ = _project(log_shininess, problem, CGSettings(1e-3, 40))
     bases = _bases(problem, _shininess(problem, log_shininess))
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
     for view, image in zip(problem.views, _apply(problem, bases, x)):
@@ -899,40 +920,84 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     return jnp.where(inner, start + offset * step, start)
 
 
-def _residual(y, problem):
-    x, residual, steps = project(y, problem)
-    return residual, (x, steps)
+def _outer_fn(solver):
+    """The outer solver's function of the log-shininess and `(problem, warm)`: the projected
+    residual (a minimiser's: half its sum of squares), the projection as aux."""
+    def residual(y, args):
+        problem, warm = args
+        x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, CGSettings())
+        return r, (x, jac_x, jac_r, steps)
+
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        return residual
+    return lambda y, args: (lambda r, aux: (0.5 * jnp.sum(r ** 2), aux))(*residual(y, args))
 
 
 @eqx.filter_jit
 def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
-    # `aux` is the projection at the solution: its unknowns, without a solve more.
-    solution = optx.least_squares(_residual, solver, y0, args=problem, has_aux=True,
-                                  max_steps=max_steps, throw=False)
-    return solution.value, solution.result, solution.stats["num_steps"], solution.aux
+    """The outer solve, stepped here with optimistix's `init`, `step` and `terminate` (as
+    `optx.least_squares` steps it) so that each point's projection and Jacobians start from
+    those at the last accepted point (`warm`): near convergence they are nearly the
+    solution, and the last steps take a few CG steps instead of a hundred. The aux a step
+    returns is the one before the last accepted point (optimistix's Gauss-Newton family
+    returns its previous state's), so the warm start is read from the state's `aux` where
+    the solver keeps one. **Returns:** `(y, result, steps, (x, jac_x, jac_r, cg_steps))`,
+    the projection at `y` itself."""
+    fn = _outer_fn(solver)
+    options, tags = {}, frozenset()
+    jac_struct = jax.ShapeDtypeStruct((y0.shape[0], *problem.start.shape), y0.dtype)
+    cold = (problem.start, jnp.zeros(jac_struct.shape, jac_struct.dtype))
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, (problem, cold)))
+    state = solver.init(fn, y0, (problem, cold), options, f_struct, aux_struct, tags)
+    aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[2:]))
+    # The loop carries the state's arrays; the rest (its Jacobian's program) stays fixed.
+    dynamic, static = eqx.partition(state, eqx.is_array)
+
+    def cond(carry):
+        _, steps, _, _, terminate, result = carry
+        return ~terminate & (result == optx.RESULTS.successful) & (steps < max_steps)
+
+    def body(carry):
+        y, steps, dynamic, aux, _, _ = carry
+        args = (problem, aux[:2])
+        new_y, state, returned = solver.step(fn, y, args, options,
+                                             eqx.combine(static, dynamic), tags)
+        terminate, result = solver.terminate(fn, y, args, options, state, tags)
+        result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+        aux = state.aux if hasattr(state, "aux") else returned
+        return new_y, steps + 1, eqx.filter(state, eqx.is_array), aux, terminate, result
+
+    carry = (y0, jnp.array(0), dynamic, aux, jnp.array(False), optx.RESULTS.successful)
+    y, steps, _, aux, terminate, result = jax.lax.while_loop(cond, body, carry)
+    result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
+                                optx.RESULTS.nonlinear_max_steps_reached, result)
+    return y, result, steps, aux
 
 
 @eqx.filter_jit
 def _final(problem: TexturedProblem, y):
-    return project(y, problem)
+    return _project(y, problem)
 
 
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
                    multistart: bool = True):
     """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
     on the projected residual), then the closed-form unknowns there. **Returns:** `(x, y,
-    result, steps, cg_steps, residual)`."""
+    result, steps, cg_steps, residual, jacobians)`, `jacobians` the unknowns' and the
+    residual's by the free log-shininess (`_jacobians`; `None` with no free shininess)."""
     if problem.shininess_free:
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
         y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
-        y, result, steps, (x, cg_steps) = _lm(problem, y0, solver, max_steps)
+        y, result, steps, (x, jac_x, jac_r, cg_steps) = _lm(problem, y0, solver, max_steps)
         residual = _residual_at(problem, _bases(problem, _shininess(problem, y)), x)
+        jacobians = (jac_x, jac_r)
     else:
         y = jnp.zeros((0,), problem.start.dtype)
         result, steps = optx.RESULTS.successful, jnp.array(0)
         x, residual, cg_steps = _final(problem, y)
-    return x, y, result, int(steps), int(cg_steps), residual
+        jacobians = None
+    return x, y, result, int(steps), int(cg_steps), residual, jacobians
 
 
 def _coarse_textures(problem: TexturedProblem) -> tuple[int, ...]:
@@ -1171,19 +1236,12 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
     return np.where(seen, out, 0.0)
 
 
-@eqx.filter_jit
-def _sensitivities(problem: TexturedProblem, y):
-    """The unknowns' Jacobian by log-shininess `(3, U, S)` and the projected residual's `(R,
-    S)` (how the closed form moves with shininess, and the variable-projection Jacobian)."""
-    fn = lambda t: project(t, problem)[:2]
-    return jax.jacfwd(fn)(y)
-
-
-def analyse_textured(problem: TexturedProblem, x, y, residual, *,
+def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
                      spacing: int = PROBE_SPACING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`(observed, std_errors, shininess_std_errors)` at a solution: per channel and unknown
-    `(3, U)` whether a usable pixel reads it (free ones only) and its standard error (NaN
-    where not observed), and the free shininess values' (see the module)."""
+    """`(observed, std_errors, shininess_std_errors)` at a solution (`jacobians` there, as
+    `solve_textured` returns them): per channel and unknown `(3, U)` whether a usable pixel
+    reads it (free ones only) and its standard error (NaN where not observed), and the free
+    shininess values' (see the module)."""
     normal = _normal_at(problem, jnp.asarray(y))
     norms = np.asarray(_diagonal(problem, normal))
     observed = (norms > 0) & (np.asarray(problem.free_mask) > 0)
@@ -1196,12 +1254,12 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, *,
     variance = sigma2 * _inverse_diagonal(problem, normal, spacing)
     shininess_se = np.zeros(0)
     if problem.shininess_free:
-        jac_x, jac_r = _sensitivities(problem, jnp.asarray(y))
-        jac_r, jac_x = np.asarray(jac_r)[:data_rows], np.asarray(jac_x)
+        jac_x, jac_r = (np.asarray(j) for j in jacobians)  # (S, 3, U), (S, R)
+        jac_r = jac_r[:, :data_rows].T
         cov_y = sigma2 * np.linalg.pinv(jac_r.T @ jac_r)
         shininess_se = np.sqrt(np.maximum(np.diag(cov_y), 0.0)) * np.exp(np.asarray(y))
         # The shininess's uncertainty carried into the unknowns: diag(J_x cov_y J_x^T).
-        variance = variance + np.einsum("cus,st,cut->cu", jac_x, cov_y, jac_x)
+        variance = variance + np.einsum("scu,st,tcu->cu", jac_x, cov_y, jac_x)
     std_errors = np.where(observed, np.sqrt(np.maximum(variance, 0.0)), np.nan)
     return observed, std_errors, shininess_se
 
@@ -1231,12 +1289,12 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     staged = clock.time("staging", lambda: stage_textured(scene, problem, user, gbuffers,
                                                           smoothness))
     start = time.perf_counter()
-    x, y, result, steps, cg_steps, residual = solve_textured(
+    x, y, result, steps, cg_steps, residual, jacobians = solve_textured(
         staged, solver, max_steps=max_steps, multistart=multistart is not False)
     seconds = time.perf_counter() - start
     clock.add(solve=seconds)
     observed, std_errors, shininess_se = clock.time(
-        "analysis", lambda: analyse_textured(staged, x, y, residual))
+        "analysis", lambda: analyse_textured(staged, x, y, residual, jacobians))
     x = np.asarray(x)
     residual = np.asarray(residual)
     data_rows = sum(v.target.size for v in staged.views)

@@ -131,6 +131,35 @@ def test_assembled_normal_matrix_is_a_transpose_a(free):
     _check_assembly(staged)
 
 
+def test_projection_jacobians_match_finite_differences():
+    """The projection's Jacobians by log-shininess (variable projection's, the tangents the
+    outer solver gets) against central differences of the projection, away from the truth
+    (the residual's term counts); and solves started from another point's projection and
+    Jacobians (the outer solve's warm start) reach the same values in fewer CG steps."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact)
+        settings = _texfit.CGSettings()
+        linearized = lambda t, warm=None: _texfit._linearized(t, staged, warm, settings)
+        y, h = jnp.log(jnp.array([25.0])), 1e-5
+        (x, r, jac_x, jac_r, steps), (dx, dr, *_) = jax.jvp(linearized, (y,), (jnp.ones(1),))
+        plus, minus = (_texfit._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
+        near = linearized(jnp.log(jnp.array([25.5])))
+        warm = linearized(y, (near[0], near[2]))
+    for got, jac, want in ((dx, jac_x[0], (plus[0] - minus[0]) / (2 * h)),
+                           (dr, jac_r[0], (plus[1] - minus[1]) / (2 * h))):
+        scale = np.abs(np.asarray(want)).max()
+        np.testing.assert_allclose(np.asarray(got), want, atol=1e-6 * scale)
+        np.testing.assert_allclose(np.asarray(jac), want, atol=1e-6 * scale)
+    # The projection's solves stop at 1e-12, the Jacobians' at 1e-8 (of the right-hand side).
+    for cold_value, warm_value, tolerance in zip((x, r, jac_x, jac_r), warm[:4],
+                                                 (1e-9, 1e-9, 1e-6, 1e-6)):
+        scale = np.abs(np.asarray(cold_value)).max()
+        np.testing.assert_allclose(np.asarray(warm_value), cold_value, atol=tolerance * scale)
+    assert int(warm[4]) < int(steps), (int(warm[4]), int(steps))
+
+
 @pytest.mark.parametrize("shape, wrap, filter, kinds", [
     ((16, 16), "repeat", "linear", ["stencil 1x1"] * 4),
     ((16, 16), "clamp", "linear", ["stencil 1x1"] * 4),
