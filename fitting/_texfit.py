@@ -20,7 +20,9 @@ scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` 
 (their blocks of the normal matrix inverted; about half the steps of plain Jacobi).
 Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected
 residual, differentiating through the solves (variable projection, as `fitting._varpro`
-does for untextured materials).
+does for untextured materials). Its steps are taken here (`_lm`), so that each point's
+solves start from the last accepted point's unknowns and Jacobians: near convergence the
+start is nearly the answer, and a step costs a few CG steps instead of about 150.
 
 Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
 unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over
