@@ -702,15 +702,16 @@ def _textured_one(size: int, adam: bool) -> dict:
            "errors": errors, "converged": warm.converged,
            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if adam:
-        row["adam"] = _textured_adam(scene, exact, warm, true)
+        row["adam"] = _textured_adam(scene, exact, warm, true, warm_s)
     if size == 128:
         _texture_picture(warm, true, Path(__file__).parent / "texture_fit.png")
     return row
 
 
-def _textured_adam(scene, exact, result, true) -> dict:
+def _textured_adam(scene, exact, result, true, warm_seconds: float) -> dict:
     """optax Adam on every free unknown (texels and constants) at the fitted shininess, the
-    learning rate the best of a sweep: seconds to every observed texel within 1e-4."""
+    learning rate the best of a sweep (4000 steps each): seconds to every observed texel
+    within 1e-4, the best rate run on to 25x the warm fit's `warm_seconds`."""
     from fitting import _texfit
     from fitting._params import resolve_free
 
@@ -738,12 +739,12 @@ def _textured_adam(scene, exact, result, true) -> dict:
                 worst = jnp.maximum(worst, jnp.max(jnp.where(seen[f][None, :], e, 0.0)))
             return worst
 
-        best = None
+        runs = []
         for rate in (1e-3, 3e-3, 1e-2, 3e-2):
             optimizer = optax.adam(rate)
 
             @jax.jit
-            def run(x, state, rate=rate, optimizer=optimizer):
+            def run(x, state, optimizer=optimizer):
                 def step(carry, _):
                     x, state = carry
                     g = jax.grad(loss)(x) * staged.free_mask
@@ -756,24 +757,34 @@ def _textured_adam(scene, exact, result, true) -> dict:
             x = staged.start
             state = optimizer.init(x)
             run(x, state)  # compile
-            start = time.perf_counter()
-            errs_all, reached = [], None
-            for chunk in range(8):  # at most 4000 steps
-                x, state, errs = jax.block_until_ready(run(x, state))
-                errs_all.extend(np.asarray(errs).tolist())
-                hit = np.flatnonzero(np.asarray(errs) < 1e-4)
-                if hit.size:
-                    reached = chunk * 500 + int(hit[0]) + 1
-                    break
-            seconds = time.perf_counter() - start
-            per_step = seconds / len(errs_all)
-            entry = {"rate": rate, "steps": reached, "final_error": errs_all[-1],
-                     "seconds": None if reached is None else reached * per_step,
-                     "ran_s": seconds, "ran_steps": len(errs_all)}
-            if best is None or (entry["seconds"] or math.inf, entry["final_error"]) < (
-                    best["seconds"] or math.inf, best["final_error"]):
-                best = entry
-    return best
+            entry = {"rate": rate, "run": run, "x": x, "state": state, "errs": [],
+                     "ran_s": 0.0, "steps": None}
+            _adam_chunks(entry, lambda e: len(e["errs"]) < 4000)
+            runs.append(entry)
+        key = lambda e: (e["steps"] or math.inf, e["errs"][-1])
+        best = min(runs, key=key)
+        # The best rate, on until it reaches 1e-4 or has run 25x the warm fit's time: past
+        # that the fit is at least 25x sooner, whatever Adam does later.
+        _adam_chunks(best, lambda e: e["ran_s"] < 25.0 * warm_seconds)
+    per_step = best["ran_s"] / len(best["errs"])
+    return {"rate": best["rate"], "steps": best["steps"], "final_error": best["errs"][-1],
+            "seconds": None if best["steps"] is None else best["steps"] * per_step,
+            "ran_s": best["ran_s"], "ran_steps": len(best["errs"]),
+            "limit_s": 25.0 * warm_seconds}
+
+
+def _adam_chunks(entry: dict, go_on) -> None:
+    """Adam's run of `entry` on, 500 steps at a time, while `go_on(entry)` and 1e-4 is not
+    reached: the first step reaching it in `entry["steps"]`."""
+    while entry["steps"] is None and go_on(entry):
+        start = time.perf_counter()
+        entry["x"], entry["state"], errs = jax.block_until_ready(
+            entry["run"](entry["x"], entry["state"]))
+        entry["ran_s"] += time.perf_counter() - start
+        hit = np.flatnonzero(np.asarray(errs) < 1e-4)
+        if hit.size:
+            entry["steps"] = len(entry["errs"]) + int(hit[0]) + 1
+        entry["errs"].extend(np.asarray(errs).tolist())
 
 
 def _texture_picture(result, true, path: Path) -> None:
@@ -821,10 +832,12 @@ def render_textured(rows: list[dict]) -> str:
         if adam is None:
             adam_text = "not run"
         elif adam["seconds"] is None:
-            adam_text = (f"not reached in {adam['ran_steps']} steps ({adam['ran_s']:.0f} s, "
-                         f"error {adam['final_error']:.1e}; rate {adam['rate']:g})")
+            adam_text = (f"not reached in {adam['ran_steps']} steps ({adam['ran_s']:.0f} s "
+                         f"= {adam['ran_s'] / r['warm_s']:.0f}× the warm fit, error "
+                         f"{adam['final_error']:.1e}; rate {adam['rate']:g})")
         else:
-            adam_text = f"{adam['seconds']:.1f} ({adam['rate']:g})"
+            adam_text = (f"{adam['seconds']:.1f} = {adam['seconds'] / r['warm_s']:.1f}× the "
+                         f"warm fit ({adam['rate']:g})")
         unknowns = 3 * (r["size"] ** 2 + (r["size"] // 8) ** 2 + 1)
         lines.append(
             f"| {r['size']}² | {unknowns} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
