@@ -100,7 +100,9 @@ def identify(
         # A block with fewer rows than columns has k - rows zero singular values as well.
         factor = np.concatenate([factor, np.zeros((max(k - factor.shape[0], 0), k))])
         _, s, vt = np.linalg.svd(factor * scale[columns][None, :], full_matrices=False)
-        with np.errstate(divide="ignore"):
+        # A diverged fit's sigma (~1e18) over a singular value near 1e-300 overflows to inf:
+        # that direction is undetermined, as a zero singular value's is.
+        with np.errstate(divide="ignore", over="ignore"):
             direction_error = np.where(s > 0, sigma / np.maximum(s, 1e-300), np.inf)
         bad = direction_error > threshold
         own = np.sqrt(np.sum(

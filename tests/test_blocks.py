@@ -90,3 +90,14 @@ def test_joint_by_blocks_lands_where_qr_does():
             np.testing.assert_allclose(getattr(material, field),
                                        getattr(qr.materials[name], field), rtol=1e-7, atol=1e-9)
     assert abs(blocks.iterations - qr.iterations) <= 1
+
+
+def test_diverged_fit_with_a_tiny_singular_value_is_undetermined_without_overflow():
+    """A diverged fit's sigma (rss 1e36) over a singular value of 1e-295 overflows the
+    float64 range: every direction is reported undetermined (NaN standard errors; sigma
+    ~1e17 swamps the unit one too), with no floating-point warning (the test suite turns
+    warnings into errors)."""
+    factor = np.diag([1.0, 1e-295])
+    result = identify([(np.arange(2), factor)], 1e36, 0.5, ["a", "b"], np.ones(2),
+                      usable=100)
+    assert np.isnan(result.std_errors).all() and len(result.undetermined) == 2
