@@ -835,7 +835,7 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settin
     """The projection's Jacobians by every free log-shininess, the unknowns' `(S, 3, U)` and
     the residual's `(S, R)` (Golub and Pereyra's): with `N = A^T A (+ lambda L)` and `x`
     optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`; one CG solve per
-    column, from `warm` (`(S, 3, U)`, or `None`), at `settings.derivative_tolerance`."""
+    column, from `warm` (`(S, 3, U)`), at `settings.derivative_tolerance`."""
     bases_of = lambda t: _bases(problem, _shininess(problem, t))
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
 
@@ -853,8 +853,6 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settin
         return dx, jnp.concatenate(dr)
 
     units = jnp.eye(log_shininess.shape[0], dtype=log_shininess.dtype)
-    if warm is None:
-        return jax.vmap(lambda u: column(u, None))(units)
     return jax.vmap(column)(units, warm)
 
 
@@ -862,15 +860,15 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settin
 def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSettings):
     """The projection at these shininess values and its Jacobians (`_jacobians`): `(x,
     residual, jac_x, jac_r, cg_steps)`, its solves from `warm = (x, jac_x)` (another
-    point's, or `None`). Differentiable once in the shininess: the tangents of `x` and the
-    residual are the Jacobians' products (a dense product, which the outer solver applies
-    and transposes at no further solve; Levenberg-Marquardt builds `J^T J` from it); the
-    Jacobians' own tangents are zero (they are read, as the next point's warm start and for
-    the standard errors, never differentiated). A CG solve's failure to converge is reported
-    in the result rather than raised, as lineax's own JVP would."""
+    point's; `(start, 0)` for none). Differentiable once in the shininess: the tangents of
+    `x` and the residual are the Jacobians' products (a dense product, which the outer
+    solver applies and transposes at no further solve; Levenberg-Marquardt builds `J^T J`
+    from it); the Jacobians' own tangents are zero (they are read, as the next point's warm
+    start and for the standard errors, never differentiated). A CG solve's failure to
+    converge is reported in the result rather than raised, as lineax's own JVP would."""
     bases = _bases(problem, _shininess(problem, log_shininess))
     normal = _normal(problem, bases)
-    warm_x, warm_jac = (None, None) if warm is None else warm
+    warm_x, warm_jac = warm
     x, steps = _solve_unknowns(problem, bases, normal, settings, warm_x)
     jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, settings, warm_jac)
     return x, _residual_at(problem, bases, x), jac_x, jac_r, steps
@@ -947,8 +945,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
     the projection at `y` itself."""
     fn = _outer_fn(solver)
     options, tags = {}, frozenset()
-    jac_struct = jax.ShapeDtypeStruct((y0.shape[0], *problem.start.shape), y0.dtype)
-    cold = (problem.start, jnp.zeros(jac_struct.shape, jac_struct.dtype))
+    cold = (problem.start, jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
     f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, (problem, cold)))
     state = solver.init(fn, y0, (problem, cold), options, f_struct, aux_struct, tags)
     aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[2:]))

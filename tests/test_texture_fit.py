@@ -141,7 +141,8 @@ def test_projection_jacobians_match_finite_differences():
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
         settings = _texfit.CGSettings()
-        linearized = lambda t, warm=None: _texfit._linearized(t, staged, warm, settings)
+        cold = (staged.start, jnp.zeros((1, *staged.start.shape)))
+        linearized = lambda t, warm=cold: _texfit._linearized(t, staged, warm, settings)
         y, h = jnp.log(jnp.array([25.0])), 1e-5
         (x, r, jac_x, jac_r, steps), (dx, dr, *_) = jax.jvp(linearized, (y,), (jnp.ones(1),))
         plus, minus = (_texfit._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
