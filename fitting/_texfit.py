@@ -922,11 +922,12 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
 
 def _outer_fn(solver):
     """The outer solver's function of the log-shininess and `(problem, warm)`: the projected
-    residual (a minimiser's: half its sum of squares), the projection as aux."""
+    residual (a minimiser's: half its sum of squares), the projection and the residual as
+    aux."""
     def residual(y, args):
         problem, warm = args
         x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, CGSettings())
-        return r, (x, jac_x, jac_r, steps)
+        return r, (x, jac_x, jac_r, r, steps)
 
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
         return residual
@@ -941,8 +942,8 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
     solution, and the last steps take a few CG steps instead of a hundred. The aux a step
     returns is the one before the last accepted point (optimistix's Gauss-Newton family
     returns its previous state's), so the warm start is read from the state's `aux` where
-    the solver keeps one. **Returns:** `(y, result, steps, (x, jac_x, jac_r, cg_steps))`,
-    the projection at `y` itself."""
+    the solver keeps one. **Returns:** `(y, result, steps, (x, jac_x, jac_r, residual,
+    cg_steps))`, the projection at `y` itself."""
     fn = _outer_fn(solver)
     options, tags = {}, frozenset()
     cold = (problem.start, jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
@@ -988,8 +989,8 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
         y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
-        y, result, steps, (x, jac_x, jac_r, cg_steps) = _lm(problem, y0, solver, max_steps)
-        residual = _residual_at(problem, _bases(problem, _shininess(problem, y)), x)
+        y, result, steps, (x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
+                                                                       max_steps)
         jacobians = (jac_x, jac_r)
     else:
         y = jnp.zeros((0,), problem.start.dtype)
