@@ -1210,12 +1210,13 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
     for c, matrix in enumerate(matrices):
         f = np.flatnonzero(fine & seen[c])
         keep = seen[c, coarse]
-        n_fc = matrix[f][:, coarse].tocsc()
+        fine_rows = matrix[f]
+        n_fc = fine_rows[:, coarse].tocsc()
         place = np.full(problem.size, -1)
         place[f] = np.arange(f.size)
         y_c = scipy.sparse.csc_matrix((f.size, coarse.size))
         if f.size:
-            factor = _factor(matrix[f][:, f])
+            factor = _factor(fine_rows[:, f])
             if len(probes):
                 out[c, f] = np.sum(_solved(factor, probes[:, f].T) * probes[:, f].T, axis=1)
             if coarse.size:
