@@ -21,8 +21,11 @@ scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` 
 Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected
 residual, differentiating through the solves (variable projection, as `fitting._varpro`
 does for untextured materials). Its steps are taken here (`_lm`), so that each point's
-solves start from the last accepted point's unknowns and Jacobians: near convergence the
-start is nearly the answer, and a step costs a few CG steps instead of about 150.
+solves start from the last accepted point's unknowns moved along their Jacobian (and from
+its Jacobians): near convergence the start is nearly the answer, and a step costs a few CG
+steps instead of about 150. A point far from the last accepted one is solved only as
+finely as its distance warrants (`CGSettings.tolerances`): the outer solve's error after a
+step is about the square of that step, and the last points are solved to 1e-12.
 
 Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
 unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over
@@ -88,6 +91,12 @@ TILE = 4
 STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 # The colour fields in the order of a pixel's taps.
 _FIELDS = ("emission", "ambient", "diffuse", "specular")
+# The outer solve's projections: a point `d` (log shininess) from the warm start's is solved
+# to `DISTANCE_TOLERANCE * d^2` (relative), within `CGSettings`' bounds; a cold start counts
+# as COLD_DISTANCE away. On the 256x256 textured preset a projection at 1e-6 is
+# within 1e-2 of the exact one, at 1e-10 within 6e-7 (the normal matrix's condition ~1e4).
+DISTANCE_TOLERANCE = 1e-4
+COLD_DISTANCE = 1.0
 # The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
@@ -635,14 +644,15 @@ def _splat(values: Float[Array, "3 n"], index: Int[Array, "4 n"], weight: Float[
                       for c in range(3)])
 
 
-def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"]) -> list:
-    """`A x` per view `(3, N)`: each pixel's weighted colour from the unknowns."""
+def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -> list:
+    """`A x` per view `(3, N)`: each pixel's weighted colour from the unknowns (from the
+    blocks `only` keeps, a predicate on a `Block`, if given)."""
     out = []
     for view, basis in zip(problem.views, bases):
         image = jnp.zeros_like(view.target)
         for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
                                                   view.weight):
-            if start == end:
+            if start == end or (only is not None and not only(b)):
                 continue
             own = x[:, b.offset:b.offset + b.size]
             value = own if index is None else _lookup(own, index, weight)
@@ -652,13 +662,15 @@ def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"]) -> list:
     return out
 
 
-def _apply_transpose(problem: TexturedProblem, bases, residuals) -> Float[Array, "3 U"]:
-    """`A^T r`: each pixel's weighted residual onto the unknowns it reads."""
+def _apply_transpose(problem: TexturedProblem, bases, residuals, only=None
+                     ) -> Float[Array, "3 U"]:
+    """`A^T r`: each pixel's weighted residual onto the unknowns it reads (those of the
+    blocks `only` keeps, if given; zero elsewhere)."""
     out = jnp.zeros((3, problem.size), problem.start.dtype)
     for view, basis, r in zip(problem.views, bases, residuals):
         for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
                                                   view.weight):
-            if start == end:
+            if start == end or (only is not None and not only(b)):
                 continue
             light = basis[problem.fields.index(b.field), :, start:end]
             values = light * r[:, start:end]
@@ -726,15 +738,25 @@ def _normal_operator(problem: TexturedProblem, normal):
 class CGSettings:
     """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
     largest entry) and step limit; the derivative's solves (`_jacobians`) stop at
-    `derivative_tolerance`: they only steer the outer solve and its standard errors."""
+    `derivative_tolerance`: they only steer the outer solve and its standard errors. With
+    `loosest` above `tolerance`, a point far from the one its solves start from is solved
+    more roughly (`tolerances`)."""
 
     tolerance: float = 1e-12
     max_steps: int = 4000
     derivative_tolerance: float = 1e-8
+    loosest: float = 0.0
 
-    def for_derivative(self) -> "CGSettings":
-        return dataclasses.replace(self, tolerance=max(self.tolerance,
-                                                       self.derivative_tolerance))
+    def tolerances(self, distance: Float[Array, ""]) -> tuple[Float[Array, ""], Float[Array, ""]]:
+        """The projection's and the derivatives' tolerances at a point `distance` (the
+        largest change of a log-shininess) from the warm start's: `DISTANCE_TOLERANCE *
+        distance^2` within `[tolerance, loosest]`. An outer Gauss-Newton step leaves an
+        error of about the square of the one before it, so a point `distance` from the last
+        accepted one is no nearer the answer than that: solving it finer buys nothing, and
+        the last points (steps of 1e-4 and less) are solved at `tolerance`."""
+        tolerance = jnp.clip(DISTANCE_TOLERANCE * distance ** 2, self.tolerance,
+                             max(self.loosest, self.tolerance))
+        return tolerance, jnp.maximum(tolerance, self.derivative_tolerance)
 
 
 def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
@@ -753,12 +775,13 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
     return (diagonal > 0) & (problem.free_mask > 0)
 
 
-def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings, warm=None):
+def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, warm=None):
     """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
     block-Jacobi-preconditioned conjugate gradients on the assembled normal matrix
-    (`_normal`; texel tiles, `_precondition`), from `warm` (zero by default). The tolerance
-    is against `rhs` wherever the solve starts, so a start near the solution saves the
-    steps it is nearer by. **Returns:** `(solution, steps)`."""
+    (`_normal`; texel tiles, `_precondition`), from `warm` (zero by default), to
+    `tolerance` (a number or a traced scalar) against `rhs` wherever the solve starts, so a
+    start near the solution saves the steps it is nearer by. **Returns:** `(solution,
+    steps)`."""
     dtype = problem.start.dtype
     diagonal = _prior_diagonal(problem, normal)
     seen = _seen(problem, diagonal)
@@ -780,8 +803,8 @@ def _solve(problem: TexturedProblem, normal, rhs, settings: CGSettings, warm=Non
     # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
     # absolute floor relative to the largest entry, as entries of b near zero would
     # otherwise never pass.
-    solver = lx.CG(rtol=settings.tolerance, atol=settings.tolerance * scale,
-                   max_steps=settings.max_steps)
+    tolerance = jax.lax.stop_gradient(tolerance)
+    solver = lx.CG(rtol=tolerance, atol=tolerance * scale, max_steps=max_steps)
     solution = lx.linear_solve(operator, rhs, solver, options=options, throw=False)
     return jnp.where(seen, solution.value, 0.0), solution.stats["num_steps"]
 
@@ -800,16 +823,20 @@ def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array
     return (math.sqrt(problem.smoothness) * (free[:, i] - free[:, j])).reshape(-1)
 
 
-def _solve_unknowns(problem: TexturedProblem, bases, normal, settings: CGSettings,
+def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_steps: int,
                     warm=None):
     """The least-squares unknowns `(3, U)` at these bases, from `warm` (the start values by
-    default), and the CG steps taken."""
+    default), to `tolerance` (`_solve`), and the CG steps taken."""
     start = problem.start
-    left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, start))]
-    rhs = _apply_transpose(problem, bases, left)
+    # `A^T (b - A start)` as `A^T (b - A_fixed start) - N start`: the free blocks' share of
+    # `A start` through the assembled normal matrix (a pixel reads only its own material's
+    # blocks, all of whose free pairs are couplings) instead of a pass over the pixels.
+    fixed = _apply(problem, bases, start, lambda b: not b.free)
+    rhs = (_apply_transpose(problem, bases, [v.target - a for v, a in zip(problem.views, fixed)])
+           - _normal_product(problem, normal, start * problem.free_mask))
     if problem.smoothness:
         rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
-    delta, steps = _solve(problem, normal, rhs * problem.free_mask, settings,
+    delta, steps = _solve(problem, normal, rhs * problem.free_mask, tolerance, max_steps,
                           None if warm is None else warm - start)
     return start + delta, steps
 
@@ -826,26 +853,28 @@ def _project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGS
     """The least-squares unknowns `(3, U)` at these shininess values, the weighted residual
     they leave (and the prior's rows, with a smoothness prior), and the CG steps taken."""
     bases = _bases(problem, _shininess(problem, log_shininess))
-    x, steps = _solve_unknowns(problem, bases, _normal(problem, bases), settings)
+    x, steps = _solve_unknowns(problem, bases, _normal(problem, bases), settings.tolerance,
+                               settings.max_steps)
     return x, _residual_at(problem, bases, x), steps
 
 
-def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settings: CGSettings,
-               warm):
+def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, tolerance,
+               max_steps: int, warm):
     """The projection's Jacobians by every free log-shininess, the unknowns' `(S, 3, U)` and
     the residual's `(S, R)` (Golub and Pereyra's): with `N = A^T A (+ lambda L)` and `x`
     optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`; one CG solve per
-    column, from `warm` (`(S, 3, U)`), at `settings.derivative_tolerance`."""
-    bases_of = lambda t: _bases(problem, _shininess(problem, t))
+    column, from `warm` (`(S, 3, U)`), to `tolerance`."""
     left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
+    # Only the specular light moves with the shininess, and `A` is linear in the light.
+    moves = lambda b: b.field == "specular"
 
     def column(unit, start):
-        _, moved = jax.jvp(lambda t: _apply(problem, bases_of(t), x), (log_shininess,),
-                           (unit,))  # dA x
-        _, pulled = jax.jvp(lambda t: _apply_transpose(problem, bases_of(t), left),
-                            (log_shininess,), (unit,))  # dA^T (b - A x)
+        _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)),
+                            (log_shininess,), (unit,))
+        moved = _apply(problem, moving, x, moves)  # dA x
+        pulled = _apply_transpose(problem, moving, left, moves)  # dA^T (b - A x)
         rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
-        dx, _ = _solve(problem, normal, rhs, settings.for_derivative(), start)
+        dx, _ = _solve(problem, normal, rhs, tolerance, max_steps, start)
         image = _apply(problem, bases, dx)
         dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
         if problem.smoothness:
@@ -859,8 +888,10 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, settin
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSettings):
     """The projection at these shininess values and its Jacobians (`_jacobians`): `(x,
-    residual, jac_x, jac_r, cg_steps)`, its solves from `warm = (x, jac_x)` (another
-    point's; `(start, 0)` for none). Differentiable once in the shininess: the tangents of
+    residual, jac_x, jac_r, cg_steps)`, its solves started from `warm = (y, x, jac_x)`,
+    another point's projection moved to this one along its Jacobian (to first order; `(y,
+    start, 0)` for none), to `settings.tolerances` at the distance between the two.
+    Differentiable once in the shininess: the tangents of
     `x` and the residual are the Jacobians' products (a dense product, which the outer
     solver applies and transposes at no further solve; Levenberg-Marquardt builds `J^T J`
     from it); the Jacobians' own tangents are zero (they are read, as the next point's warm
@@ -868,9 +899,13 @@ def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSetti
     converge is reported in the result rather than raised, as lineax's own JVP would."""
     bases = _bases(problem, _shininess(problem, log_shininess))
     normal = _normal(problem, bases)
-    warm_x, warm_jac = warm
-    x, steps = _solve_unknowns(problem, bases, normal, settings, warm_x)
-    jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, settings, warm_jac)
+    warm_y, warm_x, warm_jac = warm
+    shift = log_shininess - warm_y
+    tolerance, derivative_tolerance = settings.tolerances(jnp.max(jnp.abs(shift), initial=0.0))
+    x, steps = _solve_unknowns(problem, bases, normal, tolerance, settings.max_steps,
+                               warm_x + jnp.tensordot(shift, warm_jac, axes=1))
+    jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, derivative_tolerance,
+                              settings.max_steps, warm_jac)
     return x, _residual_at(problem, bases, x), jac_x, jac_r, steps
 
 
@@ -884,17 +919,19 @@ def _linearized_jvp(settings, primals, tangents):
                  jnp.zeros_like(jac_x), jnp.zeros_like(jac_r), zero_steps)
 
 
-def _material_losses(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
+def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, "3 U"]
+                     ) -> tuple[Float[Array, " M"], Float[Array, "3 U"]]:
     """Each material's share of the projected loss (materials own disjoint pixels), from a
-    rougher solve: it only ranks the start candidates."""
-    x, _, _ = _project(log_shininess, problem, CGSettings(1e-3, 40))
+    rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
+    it found."""
     bases = _bases(problem, _shininess(problem, log_shininess))
+    x, _ = _solve_unknowns(problem, bases, _normal(problem, bases), 1e-3, 40, warm)
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
     for view, image in zip(problem.views, _apply(problem, bases, x)):
         material = view.terms.material.reshape(view.blend.shape)[:, 0]
         losses = losses + jax.ops.segment_sum(jnp.sum((image - view.target) ** 2, axis=0),
                                               material, num_segments=losses.shape[0])
-    return losses
+    return losses, x
 
 
 @eqx.filter_jit
@@ -905,7 +942,10 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     grid = jnp.log(jnp.asarray(_START_GRID, given.dtype))
     candidates = jnp.concatenate([given[None], jnp.broadcast_to(
         grid[:, None], (grid.size, given.size))])
-    losses = jax.lax.map(lambda c: _material_losses(problem, c), candidates)
+    # Each candidate's solve starts from the one before's unknowns (the colour texture
+    # hardly moves with the shininess: at 128^2 108 CG steps in all instead of 180).
+    _, losses = jax.lax.scan(lambda x, c: _material_losses(problem, c, x)[::-1],
+                             problem.start, candidates)
     losses = losses[:, jnp.asarray(problem.shininess_free)]
     best = jnp.argmin(losses, axis=0)
     start = candidates[best, jnp.arange(given.size)]
@@ -920,14 +960,14 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     return jnp.where(inner, start + offset * step, start)
 
 
-def _outer_fn(solver):
+def _outer_fn(solver, settings: CGSettings):
     """The outer solver's function of the log-shininess and `(problem, warm)`: the projected
-    residual (a minimiser's: half its sum of squares), the projection and the residual as
-    aux."""
+    residual (a minimiser's: half its sum of squares), the point, the projection and the
+    residual as aux."""
     def residual(y, args):
         problem, warm = args
-        x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, CGSettings())
-        return r, (x, jac_x, jac_r, r, steps)
+        x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, settings)
+        return r, (y, x, jac_x, jac_r, r, steps)
 
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
         return residual
@@ -935,21 +975,23 @@ def _outer_fn(solver):
 
 
 @eqx.filter_jit
-def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
+def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettings):
     """The outer solve, stepped here with optimistix's `init`, `step` and `terminate` (as
     `optx.least_squares` steps it) so that each point's projection and Jacobians start from
     those at the last accepted point (`warm`): near convergence they are nearly the
     solution, and the last steps take a few CG steps instead of a hundred. The aux a step
     returns is the one before the last accepted point (optimistix's Gauss-Newton family
     returns its previous state's), so the warm start is read from the state's `aux` where
-    the solver keeps one. **Returns:** `(y, result, steps, (x, jac_x, jac_r, residual,
+    the solver keeps one. **Returns:** `(y, result, steps, (y, x, jac_x, jac_r, residual,
     cg_steps))`, the projection at `y` itself."""
-    fn = _outer_fn(solver)
+    fn = _outer_fn(solver, settings)
     options, tags = {}, frozenset()
-    cold = (problem.start, jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
+    # The first point starts cold, as if `COLD_DISTANCE` from a warm start: solved roughly.
+    cold = (y0 - COLD_DISTANCE, problem.start,
+            jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
     f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, (problem, cold)))
     state = solver.init(fn, y0, (problem, cold), options, f_struct, aux_struct, tags)
-    aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[2:]))
+    aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[3:]))
     # The loop carries the state's arrays; the rest (its Jacobian's program) stays fixed.
     dynamic, static = eqx.partition(state, eqx.is_array)
 
@@ -959,7 +1001,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int):
 
     def body(carry):
         y, steps, dynamic, aux, _, _ = carry
-        args = (problem, aux[:2])
+        args = (problem, aux[:3])
         new_y, state, returned = solver.step(fn, y, args, options,
                                              eqx.combine(static, dynamic), tags)
         terminate, result = solver.terminate(fn, y, args, options, state, tags)
@@ -980,17 +1022,19 @@ def _final(problem: TexturedProblem, y):
 
 
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
-                   multistart: bool = True):
+                   multistart: bool = True, settings: CGSettings = CGSettings(loosest=1e-6)):
     """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
-    on the projected residual), then the closed-form unknowns there. **Returns:** `(x, y,
+    on the projected residual), then the closed-form unknowns there; the projections' CG
+    solves as `settings` says (by default the points far from the last accepted one to as
+    little as 1e-6: `CGSettings.tolerances`). **Returns:** `(x, y,
     result, steps, cg_steps, residual, jacobians)`, `jacobians` the unknowns' and the
     residual's by the free log-shininess (`_jacobians`; `None` with no free shininess)."""
     if problem.shininess_free:
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
         y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
-        y, result, steps, (x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
-                                                                       max_steps)
+        y, result, steps, (_, x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
+                                                                          max_steps, settings)
         jacobians = (jac_x, jac_r)
     else:
         y = jnp.zeros((0,), problem.start.dtype)

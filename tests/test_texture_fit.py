@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from helpers import dataset
 
@@ -141,13 +142,14 @@ def test_projection_jacobians_match_finite_differences():
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
         settings = _texfit.CGSettings()
-        cold = (staged.start, jnp.zeros((1, *staged.start.shape)))
-        linearized = lambda t, warm=cold: _texfit._linearized(t, staged, warm, settings)
         y, h = jnp.log(jnp.array([25.0])), 1e-5
+        cold = (y, staged.start, jnp.zeros((1, *staged.start.shape)))
+        linearized = lambda t, warm=cold: _texfit._linearized(t, staged, warm, settings)
         (x, r, jac_x, jac_r, steps), (dx, dr, *_) = jax.jvp(linearized, (y,), (jnp.ones(1),))
         plus, minus = (_texfit._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
-        near = linearized(jnp.log(jnp.array([25.5])))
-        warm = linearized(y, (near[0], near[2]))
+        there = jnp.log(jnp.array([25.5]))
+        near = linearized(there, (there, *cold[1:]))
+        warm = linearized(y, (there, near[0], near[2]))
     for got, jac, want in ((dx, jac_x[0], (plus[0] - minus[0]) / (2 * h)),
                            (dr, jac_r[0], (plus[1] - minus[1]) / (2 * h))):
         scale = np.abs(np.asarray(want)).max()
@@ -159,6 +161,62 @@ def test_projection_jacobians_match_finite_differences():
         scale = np.abs(np.asarray(cold_value)).max()
         np.testing.assert_allclose(np.asarray(warm_value), cold_value, atol=tolerance * scale)
     assert int(warm[4]) < int(steps), (int(warm[4]), int(steps))
+
+
+@pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"), ("diffuse",)])
+def test_projection_is_the_dense_least_squares_solution(free):
+    """The projection (CG on the assembled normal matrix, the free blocks' share of `A
+    start` taken through it) against a dense solve built from the pixel-wise `A`, the
+    fixed blocks' light (a fixed specular texture) on the target's side."""
+    folder = dataset("textured", (16, 16))
+    _, exact = _exact(folder)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact, free)
+        y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
+        x = np.asarray(_texfit._project(y, staged)[0])
+        dense = np.asarray(_dense_normal(staged, y))
+        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+        fixed = staged.start * (1.0 - staged.free_mask)
+        left = [v.target - a for v, a in zip(staged.views, _texfit._apply(staged, bases, fixed))]
+        rhs = np.asarray(_texfit._apply_transpose(staged, bases, left) * staged.free_mask)
+    start = np.asarray(staged.start)
+    assert np.any(np.asarray(staged.free_mask) == 0) == (free == ("diffuse",))
+    for c in range(3):
+        normal = dense[:, c, :]
+        seen = np.diag(normal) > 0
+        want = start[c].copy()
+        want[seen] = np.linalg.solve(normal[np.ix_(seen, seen)], rhs[c, seen])
+        np.testing.assert_allclose(x[c], want, atol=1e-8 * np.abs(want).max())
+
+
+def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
+    """The outer solve's points far from the last accepted one solved roughly (the default
+    `CGSettings(loosest=1e-6)`) end where solving every point to 1e-12 ends, in fewer CG
+    steps."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    steps = []
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact)
+        solve = _texfit._solve
+
+        def counted(*args, **kwargs):
+            out = solve(*args, **kwargs)
+            jax.debug.callback(steps[-1].append, out[1])
+            return out
+
+        monkeypatch.setattr(_texfit, "_solve", counted)
+        results = []
+        for settings in ({}, {"settings": _texfit.CGSettings()}):
+            steps.append([])  # each call traces anew (its settings are static)
+            results.append(_texfit.solve_textured(staged, optx.LevenbergMarquardt(1e-10, 1e-10),
+                                                  max_steps=100, multistart=False, **settings))
+    jax.clear_caches()  # no later solve reuses the programs that count
+    (rough, y_rough, *_), (exact_x, y_exact, *_) = results
+    np.testing.assert_allclose(np.asarray(y_rough), y_exact, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(rough), exact_x,
+                               atol=1e-9 * np.abs(np.asarray(exact_x)).max())
+    assert sum(map(int, steps[0])) < 0.8 * sum(map(int, steps[1])), steps
 
 
 @pytest.mark.parametrize("shape, wrap, filter, kinds", [
