@@ -943,7 +943,7 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     candidates = jnp.concatenate([given[None], jnp.broadcast_to(
         grid[:, None], (grid.size, given.size))])
     # Each candidate's solve starts from the one before's unknowns (the colour texture
-    # hardly moves with the shininess: at 128^2 108 CG steps in all instead of 180).
+    # hardly moves with the shininess: at 128^2 145 CG steps in all instead of 180).
     _, losses = jax.lax.scan(lambda x, c: _material_losses(problem, c, x)[::-1],
                              problem.start, candidates)
     losses = losses[:, jnp.asarray(problem.shininess_free)]
