@@ -45,8 +45,10 @@ solves per channel take a third of the time of the same solves by CG). `N_FF^-1`
 diagonal is probed: texels `d` apart in both directions (`PROBE_SPACING`) share one solve of
 the fine unknowns, whose entries at those texels are the diagonal plus the inverse's
 couplings `d` or more texels away, which decay with the distance (at `d = 8` within 0.1% of
-the exact diagonal, median, 7.5% at worst on the 256x256 textured preset). `N_FF^-1 N_FC` is
+the exact diagonal, median, 7.5% at worst on the 256x256 textured preset; 23% at worst on a
+40x40 one under coloured lights, whose weakly lit channels couple farther). `N_FF^-1 N_FC` is
 solved exactly, coarse unknowns whose columns reach disjoint texels sharing a solve.
+Channels with one normal matrix (grey lights) share the factorization and the solves.
 """
 
 import dataclasses
@@ -1138,11 +1140,14 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
 def _factor(matrix: scipy.sparse.spmatrix):
     """A sparse LU factorization of a symmetric positive (semi)definite matrix (SuperLU, a
     minimum-degree order of `A + A^T`: half the fill of COLAMD on a texture's 9-point
-    stencil). A relative ridge of 1e-12 on the diagonal keeps a singular one (texels read
+    stencil; in its symmetric mode, the pivots on the diagonal, as a positive definite
+    matrix needs no others: at 256^2 the factorization 1.4 -> 0.9 s, a solve twice as
+    fast). A relative ridge of 1e-12 on the diagonal keeps a singular one (texels read
     only in a fixed combination) factorable: their variances come out huge, not a crash;
     a well-determined variance moves by about its condition number times 1e-12."""
     ridge = scipy.sparse.diags(1e-12 * matrix.diagonal())
-    return scipy.sparse.linalg.splu((matrix + ridge).tocsc(), permc_spec="MMD_AT_PLUS_A")
+    return scipy.sparse.linalg.splu((matrix + ridge).tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                    diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
 def _solved(factor, rhs: np.ndarray, batch: int = 16) -> np.ndarray:
@@ -1151,6 +1156,12 @@ def _solved(factor, rhs: np.ndarray, batch: int = 16) -> np.ndarray:
     for start in range(0, rhs.shape[1], batch):
         out[:, start:start + batch] = factor.solve(rhs[:, start:start + batch])
     return out
+
+
+def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
+    """Whether two sparse matrices in canonical CSR form (sorted, summed) are equal."""
+    return (np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+            and np.array_equal(a.data, b.data))
 
 
 def _reach(problem: TexturedProblem, blocks: tuple[int, ...], support: np.ndarray
@@ -1252,6 +1263,13 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
     row_of = np.concatenate(reaches) if reaches else np.zeros(0, np.int64)
     out = np.zeros((3, problem.size))
     for c, matrix in enumerate(matrices):
+        # A channel whose matrix (and observed unknowns) another's equals (grey lights)
+        # shares its factorization and solves.
+        twin = next((d for d in range(c) if np.array_equal(seen[c], seen[d])
+                     and _equal(matrix, matrices[d])), None)
+        if twin is not None:
+            out[c] = out[twin]
+            continue
         f = np.flatnonzero(fine & seen[c])
         keep = seen[c, coarse]
         fine_rows = matrix[f]

@@ -249,15 +249,27 @@ def test_texture_couplings_by_stencil_or_ell(tmp_path, shape, wrap, filter, kind
     _check_assembly(staged)
 
 
-@pytest.mark.parametrize("size, smoothness", [((64, 64), 0.0), ((40, 40), 1e-3)])
-def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness):
+@pytest.mark.parametrize("size, smoothness, coloured", [((64, 64), 0.0, False),
+                                                     ((40, 40), 1e-3, False),
+                                                     ((40, 40), 0.0, True)])
+def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, tmp_path):
     """The diagonal of `(A^T A + lambda L)^-1` (the colour texture probed, the ambient colour
     and the 8x coarser specular texture eliminated exactly) against the inverse of the dense
     normal matrix built column by column from the pixel-wise operator: the colour texels
     within 0.5% (median) and 5% at worst, the coarse unknowns within 1e-4. (Probing every
     texture at once was 26% too high at 64x64, median: through the specular texture a colour
-    texel's variance is shared over the specular texel's footprint, 24 texels wide.)"""
+    texel's variance is shared over the specular texel's footprint, 24 texels wide.) The
+    preset's lights are grey, so its channels share one factorization; with coloured
+    lights each channel has its own (and the probing's worst texel is farther off)."""
     folder = dataset("textured", size)
+    if coloured:
+        shutil.copytree(folder, tmp_path, dirs_exist_ok=True)
+        data = json.loads((tmp_path / "scene.json").read_text())
+        for k, view in enumerate(data["views"]):
+            for light in view["lights"]:
+                light["diffuse"] = [0.9, 0.6, 0.3] if k % 2 else [0.3, 0.7, 0.5]
+        (tmp_path / "scene.json").write_text(json.dumps(data))
+        folder = tmp_path
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, smoothness=smoothness)
@@ -278,8 +290,11 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness):
             part = slice(b.offset, b.offset + b.size)
             error = (np.abs(diagonal[c, part] - want[part]) / want[part])[seen[part]]
             if b.field == "diffuse":
-                assert np.median(error) < 0.005 and error.max() < 0.05, np.quantile(error,
-                                                                                     [0.5, 1])
+                # Under the coloured lights the probing's worst texel is 23% off (median
+                # 0.09%): a channel lit weakly in some views couples texels farther apart.
+                worst = 0.3 if coloured else 0.05
+                assert np.median(error) < 0.005 and error.max() < worst, np.quantile(
+                    error, [0.5, 1])
             else:
                 assert error.max() < 1e-4, (b.field, error.max())
 
