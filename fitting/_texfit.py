@@ -192,13 +192,16 @@ class TexturedProblem(eqx.Module):
     """The textured fit's staged problem: views, the unknowns' start `(3, U)` (channel
     major), which are free, and the shininess values (`shininess_free` the materials whose
     shininess the solver moves); the normal matrix's couplings, with the entries of those
-    that do not move with the shininess (`fixed_entries`, `None` for moving ones)."""
+    that do not move with the shininess (`fixed_entries`, `None` for moving ones). The
+    entries and tile inverses hold `channels` channels: 1 where every view's light is one in
+    R, G and B (grey lights, `_grey`), so the normal matrix is one for all three (broadcast
+    against the unknowns' three), else 3."""
 
     views: tuple[TexturedView, ...]
     couplings: tuple[Coupling, ...]
-    fixed_entries: tuple[Float[Array, "3 _PK"] | None, ...]
+    fixed_entries: tuple[Float[Array, "_C _PK"] | None, ...]
     tiles: tuple[Tiles, ...]
-    fixed_tile_inverses: tuple[Float[Array, "3 _S _S _T"] | None, ...]
+    fixed_tile_inverses: tuple[Float[Array, "_C _S _S _T"] | None, ...]
     start: Float[Array, "3 U"]
     free_mask: Float[Array, "1 U"]
     shininess: Float[Array, " M"]
@@ -206,6 +209,7 @@ class TexturedProblem(eqx.Module):
     fields: tuple[str, ...] = eqx.field(static=True)
     shininess_free: tuple[int, ...] = eqx.field(static=True)
     smoothness: float = eqx.field(static=True, default=0.0)
+    channels: int = eqx.field(static=True, default=3)
 
     @property
     def size(self) -> int:
@@ -333,6 +337,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         shininess_free=tuple(m for m in dict(user_free.materials).get("shininess", ())
                              if m in dict(problem.free.materials).get("shininess", ())),
         smoothness=float(smoothness),
+        channels=1 if _grey(views) else 3,
     )
     # The entries that do not move with the shininess, once (the staged bases hold them).
     bases = [v.basis for v in staged.views]
@@ -342,6 +347,17 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                      _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
     return eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
                        is_leaf=lambda x: x is None)
+
+
+def _grey(views) -> bool:
+    """Whether every view's light is one in R, G and B: its bases, weights and (with a
+    moving lobe) specular light colours equal across the channels."""
+    def equal(a):
+        a = np.asarray(a)
+        return np.array_equal(a[..., 0, :], a[..., 1, :]) and np.array_equal(a[..., 0, :],
+                                                                              a[..., 2, :])
+    return all(equal(v.basis) and equal(v.sqrt_weight)
+               and (not v.lobe or equal(np.asarray(v.specular_colors).T)) for v in views)
 
 
 def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
@@ -385,8 +401,8 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
     return tuple(out)
 
 
-def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, "3 PK"]
-                  ) -> Float[Array, "3 S S T"]:
+def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, "C PK"]
+                  ) -> Float[Array, "C S S T"]:
     """The inverses of the tiles' blocks of `A^T A + lambda L` per channel, the tile last
     (an unread texel, or a padding one, its own block of 1; each block shifted by 1e-12 of
     its largest diagonal entry, so the preconditioner stays positive definite)."""
@@ -418,7 +434,7 @@ def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n
     return jax.lax.fori_loop(0, n, eliminate, augmented)[..., n:]
 
 
-def _tile_inverses(problem: TexturedProblem, normal) -> tuple[Float[Array, "3 _S _S _T"], ...]:
+def _tile_inverses(problem: TexturedProblem, normal) -> tuple[Float[Array, "_C _S _S _T"], ...]:
     """Every tile set's block inverses at these entries (the fixed ones as staged)."""
     return tuple(_tile_inverse(problem, tiles, normal[tiles.coupling]) if fixed is None
                  else fixed for tiles, fixed in zip(problem.tiles, problem.fixed_tile_inverses))
@@ -544,14 +560,15 @@ def _stencil_offsets(row: Block, column: Block, rows: np.ndarray, columns: np.nd
     return out, stride
 
 
-def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "3 PK"]:
+def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "C PK"]:
     """A coupling's entries: each pixel's `light_row light_column w_row w_column` summed
-    into its slot (one channel at a time: a 1-D scatter is the fast one on a CPU)."""
+    into its slot (one channel at a time: a 1-D scatter is the fast one on a CPU; only
+    the first with grey lights, `problem.channels`)."""
     row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
     size = row.size * coupling.width
     if coupling.partner is not None:  # applied from its partner's entries
-        return jnp.zeros((3, 0), problem.start.dtype)
-    out = jnp.zeros((3, size), problem.start.dtype)
+        return jnp.zeros((problem.channels, 0), problem.start.dtype)
+    out = jnp.zeros((problem.channels, size), problem.start.dtype)
     for view, basis, slots in zip(problem.views, bases, coupling.slots):
         if slots is None:
             continue
@@ -564,11 +581,11 @@ def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array
                 * weight(coupling.column)[None, :, :]).reshape(-1, end - start)
         out = out + jnp.stack([jax.ops.segment_sum((taps * light[c][None, :]).reshape(-1),
                                                    slots, num_segments=size)
-                               for c in range(3)])
+                               for c in range(problem.channels)])
     return out
 
 
-def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "3 PK"], ...]:
+def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"], ...]:
     """Every coupling's entries at these bases (the fixed ones as staged)."""
     return tuple(_entries(problem, bases, c) if fixed is None else fixed
                  for c, fixed in zip(problem.couplings, problem.fixed_entries))
@@ -577,7 +594,8 @@ def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "3 PK"], ...]
 def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
                     ) -> Float[Array, "3 U"]:
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
-    block sums of a strided stencil's transpose, or an ELL gather of its columns."""
+    block sums of a strided stencil's transpose, or an ELL gather of its columns (entries
+    of one channel broadcast against `v`'s three)."""
     out = jnp.zeros_like(v)
     for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
@@ -586,7 +604,7 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
             (h, w), (hc, wc), (sy, sx) = row.shape, column.shape, coupling.stride
             padded = jnp.pad(own.reshape(3, hc, wc), ((0, 0), (1, 1), (1, 1)), mode="wrap")
             padded = jnp.repeat(jnp.repeat(padded, sy, axis=1), sx, axis=2)
-            entries = entries.reshape(3, len(STENCIL), h, w)
+            entries = entries.reshape(-1, len(STENCIL), h, w)
             part = sum(entries[:, k] * padded[:, sy * (1 + dy):sy * (1 + dy) + h,
                                               sx * (1 + dx):sx * (1 + dx) + w]
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
@@ -596,13 +614,13 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
             (h, w), (sy, sx) = column.shape, problem.couplings[coupling.partner].stride
             hc, wc = row.shape
             # One product and block sum over all nine offsets (half the time of nine).
-            sums = (normal[coupling.partner].reshape(3, len(STENCIL), h, w)
+            sums = (normal[coupling.partner].reshape(-1, len(STENCIL), h, w)
                     * own.reshape(3, 1, h, w)).reshape(3, len(STENCIL), hc, sy, wc, sx).sum((3, 5))
             part = sum(jnp.roll(sums[:, k], (dy, dx), axis=(1, 2))
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
         else:
             values = own[:, coupling.neighbours]
-            part = jnp.sum(entries.reshape(values.shape) * values, axis=-1)
+            part = jnp.sum(entries.reshape(-1, *values.shape[1:]) * values, axis=-1)
         out = out.at[:, row.offset:row.offset + row.size].add(part)
     return out
 
@@ -1094,14 +1112,14 @@ def _probes(problem: TexturedProblem, blocks: tuple[int, ...], spacing: int) -> 
 
 
 @eqx.filter_jit
-def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "3 _PK"], ...]:
+def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "_C _PK"], ...]:
     return _normal(problem, _bases(problem, _shininess(problem, y)))
 
 
 def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:
     """The normal matrix `A^T A + lambda L` over the unknowns, one sparse `(U, U)` matrix per
-    channel, from its assembled entries (`normal`, as `_normal_product` applies them): the
-    standard errors' direct solves."""
+    channel (one matrix three times with grey lights), from its assembled entries
+    (`normal`, as `_normal_product` applies them): the standard errors' direct solves."""
     rows, columns, values = [], [], []
     transposed = {c.partner for c in problem.couplings if c.partner is not None}
     for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
@@ -1117,13 +1135,13 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
         else:
             r = np.repeat(np.arange(row.size), coupling.width)
             c = np.asarray(coupling.neighbours).reshape(-1)
-        r, c, v = r + row.offset, c + column.offset, np.asarray(entries).reshape(3, -1)
+        r, c, v = r + row.offset, c + column.offset, np.asarray(entries).reshape(len(entries), -1)
         rows.append(r), columns.append(c), values.append(v)
         if index in transposed:
             rows.append(c), columns.append(r), values.append(v)
     if problem.smoothness:
         i, j = _neighbours(problem)
-        ones = np.full((3, i.size), problem.smoothness)
+        ones = np.full((problem.channels, i.size), problem.smoothness)
         rows += [i, j, i, j]
         columns += [i, j, j, i]
         values += [ones, ones, -ones, -ones]
@@ -1134,7 +1152,7 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
         matrix = scipy.sparse.coo_matrix((channel, (r, c)), shape).tocsr()
         matrix.eliminate_zeros()
         out.append(matrix)
-    return out
+    return out * (3 // problem.channels)
 
 
 def _factor(matrix: scipy.sparse.spmatrix):

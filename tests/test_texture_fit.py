@@ -82,6 +82,19 @@ def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
         np.testing.assert_allclose(a, b, atol=2e-6)  # float32 EXR texels
 
 
+def _coloured(folder, out):
+    """A copy of a `textured` dataset in `out` with coloured lights (the preset's are grey):
+    diffuse and specular colours differing by channel and by view."""
+    shutil.copytree(folder, out, dirs_exist_ok=True)
+    data = json.loads((out / "scene.json").read_text())
+    for k, view in enumerate(data["views"]):
+        for light in view["lights"]:
+            light["diffuse"] = [0.9, 0.6, 0.3] if k % 2 else [0.3, 0.7, 0.5]
+            light["specular"] = [0.5, 0.8, 0.6]
+    (out / "scene.json").write_text(json.dumps(data))
+    return out
+
+
 def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), smoothness=0.0):
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
@@ -122,13 +135,18 @@ def _check_assembly(staged):
 @pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"),
                                   ("ambient", "diffuse", "specular", "emission", "shininess"),
                                   ("diffuse",)])
-def test_assembled_normal_matrix_is_a_transpose_a(free):
+@pytest.mark.parametrize("coloured", [False, True])
+def test_assembled_normal_matrix_is_a_transpose_a(free, coloured, tmp_path):
     """The assembled entries (moving lobe or not, constants and textures coupled) against
-    the pixel-wise operator (`_check_assembly`)."""
+    the pixel-wise operator (`_check_assembly`): one channel's under the preset's grey
+    lights, each channel's own under coloured ones."""
     folder = dataset("textured", SIZE)
+    if coloured:
+        folder = _coloured(folder, tmp_path)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, free)
+    assert staged.channels == (3 if coloured else 1)
     _check_assembly(staged)
 
 
@@ -260,16 +278,11 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
     texture at once was 26% too high at 64x64, median: through the specular texture a colour
     texel's variance is shared over the specular texel's footprint, 24 texels wide.) The
     preset's lights are grey, so its channels share one factorization; with coloured
-    lights each channel has its own (and the probing's worst texel is farther off)."""
-    folder = dataset("textured", size)
-    if coloured:
-        shutil.copytree(folder, tmp_path, dirs_exist_ok=True)
-        data = json.loads((tmp_path / "scene.json").read_text())
-        for k, view in enumerate(data["views"]):
-            for light in view["lights"]:
-                light["diffuse"] = [0.9, 0.6, 0.3] if k % 2 else [0.3, 0.7, 0.5]
-        (tmp_path / "scene.json").write_text(json.dumps(data))
-        folder = tmp_path
+    lights each channel has its own, and the approximations are coarser there (weakly lit
+    channels couple texels farther apart): the worst colour texel within 30%, the coarse
+    unknowns within 1e-3."""
+    folder = _coloured(dataset("textured", size), tmp_path) if coloured else dataset(
+        "textured", size)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, smoothness=smoothness)
@@ -295,8 +308,8 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
                 worst = 0.3 if coloured else 0.05
                 assert np.median(error) < 0.005 and error.max() < worst, np.quantile(
                     error, [0.5, 1])
-            else:
-                assert error.max() < 1e-4, (b.field, error.max())
+            else:  # (under the coloured lights the coarse texels' worst is 1.8e-4)
+                assert error.max() < (1e-3 if coloured else 1e-4), (b.field, error.max())
 
 
 def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
