@@ -91,6 +91,8 @@ REACH_MARGIN = 4
 TILE = 4
 # A stencil coupling's texel offsets `(dy, dx)`, in the order of its entries.
 STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+# A lookup's taps: offsets `(down, right)` from its corner texel, in texels.
+CORNER = ((0, 0), (0, 1), (1, 0), (1, 1))
 # The colour fields in the order of a pixel's taps.
 _FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The outer solve's projections: a point `d` (log shininess) from the warm start's is solved
@@ -127,13 +129,14 @@ class TexturedView(eqx.Module):
     by material, `F` fields, `K` samples per pixel): the weighted light per field (zero for
     specular while its lobe moves), the weighted target less the fixed fields' light, and per
     unknown block the pixels of its material (`ranges`, a stretch of the sorted pixels) and
-    a textured block's taps there (`index` into the block's texels, `weight`; `None` for a
+    a textured block's taps there (`corner`, the texel at the top left of the 2 x 2 square
+    its lookup reads, and `weight` per tap at the `CORNER` offsets from it; `None` for a
     constant)."""
 
     basis: Float[Array, "F 3 N"]
     target: Float[Array, "3 N"]
     sqrt_weight: Float[Array, "3 N"]
-    index: tuple[Int[Array, "4 n"] | None, ...]
+    corner: tuple[Int[Array, " n"] | None, ...]
     weight: tuple[Float[Array, "4 n"] | None, ...]
     terms: dl.LightTerms
     blend: Float[Array, "N K"]
@@ -280,18 +283,19 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         assert np.array_equal(pixel_material, np.asarray(view.pixel_material))
         uv = np.zeros((n, 2)) if g.uv is None else g.uv[g.mask][order]
         dtype = view.target.dtype
-        ranges, index, weight = [], [], []
+        ranges, corner, weight = [], [], []
         for b in blocks:
             start = int(np.searchsorted(pixel_material, b.material, side="left"))
             end = int(np.searchsorted(pixel_material, b.material, side="right"))
             ranges.append((start, end))
             if b.shape is None:
-                index.append(None)
+                corner.append(None)
                 weight.append(None)
             else:
                 taps, w = dl.texture_taps(b.shape, uv[start:end], wrap=b.wrap, filter=b.filter)
-                index.append(jnp.asarray(np.asarray(taps).T, jnp.int32))
-                weight.append(jnp.asarray(np.asarray(w).T, dtype))
+                texel, w = _corner_taps(b.shape, np.asarray(taps), np.asarray(w))
+                corner.append(jnp.asarray(texel, jnp.int32))
+                weight.append(jnp.asarray(w, dtype))
         lobe = "specular" in fields and view.plan.lobe
         basis = []
         for field in fields:
@@ -306,7 +310,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
             basis=jnp.stack(basis),
             target=((view.target - fixed_light) * view.sqrt_weight).T,
             sqrt_weight=view.sqrt_weight.T,
-            index=tuple(index),
+            corner=tuple(corner),
             weight=tuple(weight),
             terms=view.terms,
             blend=view.blend,
@@ -445,7 +449,8 @@ def _precondition(problem: TexturedProblem, tile_inverses, inverse: Float[Array,
     """Block-Jacobi: each free texture's tiles solved with their own block of the normal
     matrix (`tile_inverses`), every other unknown scaled by its inverse diagonal
     (`inverse`)."""
-    out = v * inverse
+    scaled = v * inverse
+    parts = {}
     for tiles, blocks in zip(problem.tiles, tile_inverses):
         b = problem.blocks[tiles.block]
         (h, w), rows, columns = b.shape, -(-b.shape[0] // TILE), -(-b.shape[1] // TILE)
@@ -456,17 +461,41 @@ def _precondition(problem: TexturedProblem, tile_inverses, inverse: Float[Array,
         solved = jnp.sum(blocks * local[:, None], axis=2).reshape(
             3, TILE, TILE, rows, columns).transpose(0, 3, 1, 4, 2).reshape(
             3, rows * TILE, columns * TILE)[:, :h, :w]
-        out = out.at[:, b.offset:b.offset + b.size].set(solved.reshape(3, -1))
-    return out
+        parts[tiles.block] = solved.reshape(3, -1)
+    return _joined(problem, parts, lambda b: scaled[:, b.offset:b.offset + b.size])
 
 
-def _taps(view: TexturedView, k: int) -> np.ndarray:
+def _corner_taps(shape: tuple[int, int], taps: np.ndarray, weights: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """`texture_taps`' taps `(n, 4)` as `_lookup` reads them: the corner texel (the top left
+    of the lookup's 2 x 2 square; its flat index) and the weights `(4, n)` at the `CORNER`
+    offsets from it, across the edge as a repeating texture wraps (a tap a clamped or nearest
+    lookup reads twice has its weights summed, the offset it does not read a weight of 0)."""
+    h, w = shape
+    rows, columns = np.divmod(taps, w)
+    # The top row is the lookup's second (rows count down from the top, v up), the left
+    # column its first.
+    corner = (rows[:, 2], columns[:, 0])
+    dy, dx = (rows - corner[0][:, None]) % h, (columns - corner[1][:, None]) % w
+    assert np.all((dy <= 1) & (dx <= 1)), "a lookup's taps within a 2 x 2 square"
+    out = np.zeros((len(CORNER), len(taps)), weights.dtype)
+    pixels = np.arange(len(taps))
+    for k in range(taps.shape[1]):  # each pixel once per tap: no repeated index
+        out[2 * dy[:, k] + dx[:, k], pixels] += weights[:, k]
+    return corner[0] * w + corner[1], out
+
+
+def _taps(view: TexturedView, k: int, block: Block) -> np.ndarray:
     """Block `k`'s texel indices `(taps, n)` over its pixels in `view` (a constant: one
-    tap, index 0)."""
+    tap, index 0); a tap of weight 0 at the corner's texel (a nearest lookup's taps are then
+    its one texel, as are a clamped lookup's past the edge)."""
     start, end = view.ranges[k]
-    if view.index[k] is None:
+    if view.corner[k] is None:
         return np.zeros((1, end - start), np.int64)
-    return np.asarray(view.index[k], np.int64)
+    h, w = block.shape
+    rows, columns = np.divmod(np.asarray(view.corner[k], np.int64), w)
+    taps = np.stack([((rows + dy) % h) * w + (columns + dx) % w for dy, dx in CORNER])
+    return np.where(np.asarray(view.weight[k]) != 0, taps, taps[0])
 
 
 def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], list]:
@@ -484,7 +513,7 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
                 if start == end:
                     keys.append(None)
                     continue
-                a, b = _taps(view, p), _taps(view, q)
+                a, b = _taps(view, p, row), _taps(view, q, column)
                 keys.append((a[:, None, :] * column.size + b[None, :, :]).reshape(-1))
             if all(k is None for k in keys):
                 continue
@@ -591,12 +620,26 @@ def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"], ...]
                  for c, fixed in zip(problem.couplings, problem.fixed_entries))
 
 
+def _joined(problem: TexturedProblem, parts: dict, rest=None) -> Float[Array, "3 U"]:
+    """A vector over the unknowns from per-block parts (`parts[k]`, `(1 or 3, size)`, for
+    block `k`), `rest(block)` (zero by default) for the blocks without one: one
+    concatenation (updating a slice of the whole vector per block copies it each time)."""
+    dtype = problem.start.dtype
+    out = []
+    for k, b in enumerate(problem.blocks):
+        part = parts.get(k)
+        if part is None:
+            part = jnp.zeros((3, b.size), dtype) if rest is None else rest(b)
+        out.append(jnp.broadcast_to(part, (3, b.size)))
+    return jnp.concatenate(out, axis=1)
+
+
 def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
                     ) -> Float[Array, "3 U"]:
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns (entries
     of one channel broadcast against `v`'s three)."""
-    out = jnp.zeros_like(v)
+    parts = {}
     for coupling, entries in zip(problem.couplings, normal):
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
         own = v[:, column.offset:column.offset + column.size]
@@ -621,19 +664,15 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
         else:
             values = own[:, coupling.neighbours]
             part = jnp.sum(entries.reshape(-1, *values.shape[1:]) * values, axis=-1)
-        out = out.at[:, row.offset:row.offset + row.size].add(part)
-    return out
+        parts[coupling.row] = parts[coupling.row] + part if coupling.row in parts else part
+    return _joined(problem, parts)
 
 
 def _diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
     """The normal matrix's diagonal (the squared column norms of `A`; zero for an unknown
     no pixel reads, or a fixed one)."""
-    out = jnp.zeros((3, problem.size), problem.start.dtype)
-    for coupling, entries in zip(problem.couplings, normal):
-        if coupling.diagonal is not None:
-            b = problem.blocks[coupling.row]
-            out = out.at[:, b.offset:b.offset + b.size].set(entries[:, coupling.diagonal])
-    return out
+    return _joined(problem, {c.row: entries[:, c.diagonal] for c, entries in
+                             zip(problem.couplings, normal) if c.diagonal is not None})
 
 
 def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
@@ -650,18 +689,32 @@ def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
     return out
 
 
-# The products below gather and scatter one channel at a time: on a CPU a 1-D gather is
-# ~6x faster per element than one of 3-vectors, and the channels never mix.
-def _lookup(x: Float[Array, "3 B"], index: Int[Array, "4 n"], weight: Float[Array, "4 n"]
-            ) -> Float[Array, "3 n"]:
-    return jnp.stack([jnp.sum(x[c][index] * weight, axis=0) for c in range(3)])
+def _shifted(texels: Float[Array, "3 B"], shape: tuple[int, int]) -> Float[Array, "B 12"]:
+    """Per texel its `CORNER` neighbours' colours `(channel, tap)` (across the edge as a
+    repeating texture wraps), so that a lookup reads one row of 12 per pixel: on a CPU a
+    third of the time of four gathers of single values."""
+    h, w = shape
+    grid = texels.reshape(3, h, w)
+    shifted = jnp.stack([jnp.roll(grid, (-dy, -dx), axis=(1, 2)) for dy, dx in CORNER], axis=-1)
+    return shifted.transpose(1, 2, 0, 3).reshape(h * w, 3 * len(CORNER))
 
 
-def _splat(values: Float[Array, "3 n"], index: Int[Array, "4 n"], weight: Float[Array, "4 n"],
-           size: int) -> Float[Array, "3 B"]:
-    return jnp.stack([jax.ops.segment_sum((weight * values[c][None, :]).reshape(-1),
-                                          index.reshape(-1), num_segments=size)
-                      for c in range(3)])
+def _lookup(x: Float[Array, "3 B"], corner: Int[Array, " n"], weight: Float[Array, "4 n"],
+            shape: tuple[int, int]) -> Float[Array, "3 n"]:
+    rows = _shifted(x, shape).at[corner].get(mode="promise_in_bounds")
+    return jnp.sum(rows.reshape(-1, 3, len(CORNER)) * weight.T[:, None, :], axis=-1).T
+
+
+def _splat(values: Float[Array, "3 n"], corner: Int[Array, " n"], weight: Float[Array, "4 n"],
+           shape: tuple[int, int]) -> Float[Array, "3 B"]:
+    """`_lookup`'s transpose: each pixel's taps scattered as one row, then moved back from
+    the corner to the texel each tap reads."""
+    h, w = shape
+    taps = (values.T[:, :, None] * weight.T[:, None, :]).reshape(-1, 3 * len(CORNER))
+    rows = jnp.zeros((h * w, taps.shape[1]), values.dtype).at[corner].add(
+        taps, mode="promise_in_bounds").reshape(h, w, 3, len(CORNER))
+    out = sum(jnp.roll(rows[..., k], (dy, dx), axis=(0, 1)) for k, (dy, dx) in enumerate(CORNER))
+    return out.reshape(h * w, 3).T
 
 
 def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -> list:
@@ -669,16 +722,22 @@ def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -
     blocks `only` keeps, a predicate on a `Block`, if given)."""
     out = []
     for view, basis in zip(problem.views, bases):
-        image = jnp.zeros_like(view.target)
-        for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
-                                                  view.weight):
+        parts = {}  # per stretch of pixels (a material's), the blocks' sum there
+        for b, (start, end), corner, weight in zip(problem.blocks, view.ranges, view.corner,
+                                                   view.weight):
             if start == end or (only is not None and not only(b)):
                 continue
             own = x[:, b.offset:b.offset + b.size]
-            value = own if index is None else _lookup(own, index, weight)
-            light = basis[problem.fields.index(b.field), :, start:end]
-            image = image.at[:, start:end].add(light * value)
-        out.append(image)
+            value = own if corner is None else _lookup(own, corner, weight, b.shape)
+            part = basis[problem.fields.index(b.field), :, start:end] * value
+            parts[start, end] = parts[start, end] + part if (start, end) in parts else part
+        # One concatenation, zeros between the stretches (as `_joined`).
+        pieces, done = [], 0
+        for (start, end), part in sorted(parts.items()):
+            pieces += [jnp.zeros((3, start - done), x.dtype), part]
+            done = end
+        pieces.append(jnp.zeros((3, view.target.shape[1] - done), x.dtype))
+        out.append(jnp.concatenate(pieces, axis=1))
     return out
 
 
@@ -686,20 +745,20 @@ def _apply_transpose(problem: TexturedProblem, bases, residuals, only=None
                      ) -> Float[Array, "3 U"]:
     """`A^T r`: each pixel's weighted residual onto the unknowns it reads (those of the
     blocks `only` keeps, if given; zero elsewhere)."""
-    out = jnp.zeros((3, problem.size), problem.start.dtype)
+    parts = {}
     for view, basis, r in zip(problem.views, bases, residuals):
-        for b, (start, end), index, weight in zip(problem.blocks, view.ranges, view.index,
-                                                  view.weight):
+        for k, (b, (start, end), corner, weight) in enumerate(zip(
+                problem.blocks, view.ranges, view.corner, view.weight)):
             if start == end or (only is not None and not only(b)):
                 continue
             light = basis[problem.fields.index(b.field), :, start:end]
             values = light * r[:, start:end]
-            if index is None:
+            if corner is None:
                 part = jnp.sum(values, axis=1, keepdims=True)
             else:
-                part = _splat(values, index, weight, b.size)
-            out = out.at[:, b.offset:b.offset + b.size].add(part)
-    return out
+                part = _splat(values, corner, weight, b.shape)
+            parts[k] = parts[k] + part if k in parts else part
+    return _joined(problem, parts)
 
 
 def _neighbours(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
