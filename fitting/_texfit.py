@@ -920,9 +920,11 @@ def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_step
     return start + delta, steps
 
 
-def _residual_at(problem: TexturedProblem, bases, x) -> Float[Array, " R"]:
-    residual = [(a - v.target).reshape(-1) for v, a in
-                zip(problem.views, _apply(problem, bases, x))]
+def _residual_at(problem: TexturedProblem, bases, x, images=None) -> Float[Array, " R"]:
+    """The weighted residual at the unknowns `x` (`A x - b` per view and the prior's rows;
+    `images`: `A x` where known)."""
+    images = _apply(problem, bases, x) if images is None else images
+    residual = [(a - v.target).reshape(-1) for v, a in zip(problem.views, images)]
     if problem.smoothness:  # the prior's rows, so LM minimises the same objective
         residual.append(_prior_rows(problem, x))
     return jnp.concatenate(residual)
@@ -937,13 +939,13 @@ def _project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGS
     return x, _residual_at(problem, bases, x), steps
 
 
-def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, tolerance,
+def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, images, tolerance,
                max_steps: int, warm):
     """The projection's Jacobians by every free log-shininess, the unknowns' `(S, 3, U)` and
     the residual's `(S, R)` (Golub and Pereyra's): with `N = A^T A (+ lambda L)` and `x`
     optimal, `N dx = dA^T (b - A x) - A^T dA x`, and `dr = dA x + A dx`; one CG solve per
-    column, from `warm` (`(S, 3, U)`), to `tolerance`."""
-    left = [v.target - a for v, a in zip(problem.views, _apply(problem, bases, x))]
+    column, from `warm` (`(S, 3, U)`), to `tolerance`; `images` is `A x`."""
+    left = [v.target - a for v, a in zip(problem.views, images)]
     # Only the specular light moves with the shininess, and `A` is linear in the light.
     moves = lambda b: b.field == "specular"
 
@@ -983,9 +985,10 @@ def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSetti
     tolerance, derivative_tolerance = settings.tolerances(jnp.max(jnp.abs(shift), initial=0.0))
     x, steps = _solve_unknowns(problem, bases, normal, tolerance, settings.max_steps,
                                warm_x + jnp.tensordot(shift, warm_jac, axes=1))
-    jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, derivative_tolerance,
-                              settings.max_steps, warm_jac)
-    return x, _residual_at(problem, bases, x), jac_x, jac_r, steps
+    images = _apply(problem, bases, x)
+    jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, images,
+                              derivative_tolerance, settings.max_steps, warm_jac)
+    return x, _residual_at(problem, bases, x, images), jac_x, jac_r, steps
 
 
 @_linearized.defjvp
