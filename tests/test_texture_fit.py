@@ -267,6 +267,40 @@ def test_texture_couplings_by_stencil_or_ell(tmp_path, shape, wrap, filter, kind
     _check_assembly(staged)
 
 
+@pytest.mark.parametrize("shape, wrap", [((5, 3), "repeat"), ((5, 3), "clamp"),
+                                         ((1, 4), "repeat"), ((2, 1), "clamp")])
+def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
+    """The smoothness prior's Laplacian product, residual rows and diagonal (computed from
+    rolls and slices of each texture) against the same from the list of 4-neighbour pairs
+    (`_neighbours`, as the standard errors' sparse matrix takes them): the 16x16 colour
+    texture repeats, the specular one is odd-sized, one texel wide or high, either wrap."""
+    shutil.copytree(dataset("textured", (16, 16)), tmp_path, dirs_exist_ok=True)
+    dl.write_image(tmp_path / "gloss.exr", np.random.default_rng(1).uniform(0.2, 0.8, (*shape, 3)))
+    data = json.loads((tmp_path / "scene.json").read_text())
+    data["materials"]["print"]["specular"] = {"texture": "gloss.exr", "wrap": wrap}
+    (tmp_path / "scene.json").write_text(json.dumps(data))
+    _, exact = _exact(tmp_path)
+    smoothness = 0.5
+    with jax.enable_x64(True):
+        staged = _small_problem(tmp_path, exact, smoothness=smoothness)
+        v = np.random.default_rng(2).normal(size=(3, staged.size)) * np.asarray(staged.free_mask)
+        normal = _texfit._normal_at(staged, jnp.log(jnp.array([40.0])))
+        laplacian = np.asarray(_texfit._laplacian(staged, jnp.asarray(v)))
+        rows = np.asarray(_texfit._prior_rows(staged, jnp.asarray(v)))
+        prior_diagonal = np.asarray(_texfit._prior_diagonal(staged, normal)
+                                    - _texfit._diagonal(staged, normal))
+    i, j = _texfit._neighbours(staged)
+    d = v[:, i] - v[:, j]
+    want = np.zeros_like(v)
+    np.add.at(want, (slice(None), i), d)
+    np.add.at(want, (slice(None), j), -d)
+    np.testing.assert_allclose(laplacian, want, atol=1e-14)
+    np.testing.assert_allclose(rows, np.sqrt(smoothness) * d.reshape(-1), atol=1e-14)
+    count = np.bincount(i, minlength=staged.size) + np.bincount(j, minlength=staged.size)
+    np.testing.assert_allclose(prior_diagonal, np.broadcast_to(smoothness * count, v.shape),
+                               atol=1e-14)
+
+
 @pytest.mark.parametrize("size, smoothness, coloured", [((64, 64), 0.0, False),
                                                      ((40, 40), 1e-3, False),
                                                      ((40, 40), 0.0, True)])
