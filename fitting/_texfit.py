@@ -53,8 +53,10 @@ Channels with one normal matrix (grey lights) share the factorization and the so
 
 import dataclasses
 import functools
+import itertools
 import math
 import time
+import weakref
 
 import equinox as eqx
 import jax
@@ -89,6 +91,9 @@ REACH_MARGIN = 4
 # The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
 # Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
 TILE = 4
+# The textures whose entries do not move with the shininess are factored from this many
+# texels (in all) up (`_factored_blocks`).
+FACTOR_TEXELS = 512 * 512
 # A stencil coupling's texel offsets `(dy, dx)`, in the order of its entries.
 STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 # A lookup's taps: offsets `(down, right)` from its corner texel, in texels.
@@ -205,6 +210,7 @@ class TexturedProblem(eqx.Module):
     fixed_entries: tuple[Float[Array, "_C _PK"] | None, ...]
     tiles: tuple[Tiles, ...]
     fixed_tile_inverses: tuple[Float[Array, "_C _S _S _T"] | None, ...]
+    factor_key: Int[Array, ""]
     start: Float[Array, "3 U"]
     free_mask: Float[Array, "1 U"]
     shininess: Float[Array, " M"]
@@ -213,10 +219,54 @@ class TexturedProblem(eqx.Module):
     shininess_free: tuple[int, ...] = eqx.field(static=True)
     smoothness: float = eqx.field(static=True, default=0.0)
     channels: int = eqx.field(static=True, default=3)
+    factored: tuple[int, ...] = eqx.field(static=True, default=())
+    factors: "FixedFactors | None" = eqx.field(static=True, default=None)
 
     @property
     def size(self) -> int:
         return int(self.start.shape[1])
+
+
+class FixedFactors:
+    """The sparse LU factorizations (`_factor`) of the normal matrix's block over the
+    factored unknowns (`TexturedProblem.factored`: the free textures whose entries do not
+    move with the shininess), per channel (one for all three with grey lights), over the
+    unknowns of that block a pixel reads (`index[c]`), held on the host: a solve with them
+    is a callback from the compiled solve (`_solve_factored`), which finds them by the
+    problem's `factor_key` (`FACTORS`). A static field of the problem that keeps them alive:
+    every one compares equal, so a problem staged anew reuses the compiled solves (the
+    compilation cache keeps the first one's factorizations until it is cleared)."""
+
+    def __init__(self, key: int, index: list[np.ndarray], factors: list):
+        self.key, self.index, self.factors = key, index, factors
+        FACTORS[key] = self
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, FixedFactors)
+
+    def __hash__(self) -> int:
+        return hash(FixedFactors)
+
+    def solve(self, v: np.ndarray) -> np.ndarray:
+        """`N_FF^-1 v` over the factored unknowns of `v` `(..., 3, U)`, zero elsewhere; a
+        single factorization solves all channels (and batch entries) at once."""
+        out = np.zeros(v.shape, np.float64)
+        flat, out_flat = v.reshape(-1, 3, v.shape[-1]), out.reshape(-1, 3, v.shape[-1])
+        if len(self.factors) == 1:
+            index = self.index[0]
+            rhs = flat[:, :, index].reshape(-1, index.size).T
+            out_flat[:, :, index] = self.factors[0].solve(np.asarray(rhs, np.float64)).T.reshape(
+                flat.shape[0], 3, index.size)
+        else:
+            for c, (index, factor) in enumerate(zip(self.index, self.factors)):
+                out_flat[:, c, index] = factor.solve(
+                    np.asarray(flat[:, c, index].T, np.float64)).T
+        return out.astype(v.dtype)
+
+
+# The live staged problems' factorizations by key (their problems hold them).
+FACTORS: "weakref.WeakValueDictionary[int, FixedFactors]" = weakref.WeakValueDictionary()
+_FACTOR_KEYS = itertools.count()
 
 
 def textured_free(scene: dl.Scene, free) -> dict[str, tuple[str, ...]]:
@@ -265,9 +315,12 @@ def _blend(blend: Float[Array, "N K"], per_sample: Float[Array, "NK 3"]) -> Floa
 
 
 def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
-                   smoothness: float = 0.0) -> TexturedProblem:
+                   smoothness: float = 0.0, factor_texels: int = FACTOR_TEXELS
+                   ) -> TexturedProblem:
     """Stage a textured fit from `build_problem`'s `problem` (built with `textured_free`'s
-    fields, so no textured field is folded into the fixed light) and the user's free set."""
+    fields, so no textured field is folded into the fixed light) and the user's free set;
+    the textures whose entries do not move are factored if they hold at least
+    `factor_texels` texels (`_factored_blocks`)."""
     blocks = _blocks(scene, problem, user_free)
     fields = tuple(f for f in _FIELDS if any(b.field == f for b in blocks))
     views = []
@@ -324,13 +377,15 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         free_mask[0, b.offset:b.offset + b.size] = float(b.free)
     dtype = problem.fixed.shininess.dtype
     couplings, layouts = _couplings(blocks, views)
-    tiles = _tiles(blocks, couplings, layouts, float(smoothness))
+    factored = _factored_blocks(blocks, couplings, factor_texels)
+    tiles = _tiles(blocks, couplings, layouts, float(smoothness), factored)
     staged = TexturedProblem(
         views=tuple(views),
         couplings=couplings,
         fixed_entries=(None,) * len(couplings),
         tiles=tiles,
         fixed_tile_inverses=(None,) * len(tiles),
+        factor_key=jnp.asarray(-1, jnp.int32),
         start=jnp.asarray(start.T, dtype),
         free_mask=jnp.asarray(free_mask, dtype),
         shininess=problem.fixed.shininess,
@@ -342,6 +397,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                              if m in dict(problem.free.materials).get("shininess", ())),
         smoothness=float(smoothness),
         channels=1 if _grey(views) else 3,
+        factored=factored,
     )
     # The entries that do not move with the shininess, once (the staged bases hold them).
     bases = [v.basis for v in staged.views]
@@ -349,8 +405,45 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
     staged = eqx.tree_at(lambda p: p.fixed_entries, staged, fixed, is_leaf=lambda x: x is None)
     inverses = tuple(None if couplings[t.coupling].moving else
                      _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
-    return eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
-                       is_leaf=lambda x: x is None)
+    staged = eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
+                         is_leaf=lambda x: x is None)
+    return _with_factors(staged) if factored else staged
+
+
+def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
+                     min_texels: int) -> tuple[int, ...]:
+    """The free textures whose entries do not move with the shininess (their self-coupling
+    fixed; they couple to each other only by fixed entries), if they hold at least
+    `min_texels` texels in all: factored once, and eliminated exactly in every solve
+    (`_solve`). Constants stay out (their dense rows make the minimum-degree order slow).
+    Small textures are solved by CG instead, as a factored solve's triangular solves cost
+    more than the CG steps it saves (at 128^2 on the textured preset the solve took 3.0 s
+    instead of 0.9 s), while at 1024^2 from 8 views at 512^2 (two pixels per texel) CG
+    needed over 600 steps of 0.55 s to 1e-6."""
+    candidates = tuple(c.row for c in couplings if c.row == c.column and not c.moving
+                       and blocks[c.row].shape is not None)
+    return candidates if sum(blocks[k].size for k in candidates) >= max(min_texels, 1) else ()
+
+
+def _with_factors(problem: TexturedProblem) -> TexturedProblem:
+    """The problem with its factored textures' block of the normal matrix factored
+    (`FixedFactors`)."""
+    couplings, factored = problem.couplings, problem.factored
+    mask = np.zeros(problem.size, bool)
+    for k in factored:
+        b = problem.blocks[k]
+        mask[b.offset:b.offset + b.size] = True
+    # The moving couplings' entries do not reach the factored block's rows and columns.
+    normal = tuple(jnp.zeros((problem.channels, problem.blocks[c.row].size * c.width))
+                   if entries is None else entries
+                   for c, entries in zip(couplings, problem.fixed_entries))
+    matrices = _sparse_normal(problem, normal)[:problem.channels]
+    index = [np.flatnonzero(mask & (m.diagonal() > 0)) for m in matrices]
+    factors = [_factor(m[i][:, i]) for m, i in zip(matrices, index)]
+    key = next(_FACTOR_KEYS)
+    holder = FixedFactors(key, index, factors)
+    problem = eqx.tree_at(lambda p: p.factor_key, problem, jnp.asarray(key, jnp.int32))
+    return dataclasses.replace(problem, factors=holder)
 
 
 def _grey(views) -> bool:
@@ -365,13 +458,14 @@ def _grey(views) -> bool:
 
 
 def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
-           smoothness: float) -> tuple[Tiles, ...]:
-    """The preconditioner's tiles of every free texture read by some pixel (`layouts`: per
-    coupling its entries' sorted keys `row * columns + column` and their ELL slots)."""
+           smoothness: float, factored: tuple[int, ...]) -> tuple[Tiles, ...]:
+    """The preconditioner's tiles of every free texture read by some pixel but those
+    `factored` (`layouts`: per coupling its entries' sorted keys `row * columns + column`
+    and their ELL slots)."""
     out = []
     for k, coupling in enumerate(couplings):
         b = blocks[coupling.row]
-        if coupling.row != coupling.column or b.shape is None:
+        if coupling.row != coupling.column or b.shape is None or coupling.row in factored:
             continue
         h, w = b.shape
         rows, columns = -(-h // TILE), -(-w // TILE)
@@ -634,13 +728,16 @@ def _joined(problem: TexturedProblem, parts: dict, rest=None) -> Float[Array, "3
     return jnp.concatenate(out, axis=1)
 
 
-def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"]
+def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], only=None
                     ) -> Float[Array, "3 U"]:
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns (entries
-    of one channel broadcast against `v`'s three)."""
+    of one channel broadcast against `v`'s three); `only(row, column)`: the couplings
+    between those blocks alone (all by default)."""
     parts = {}
     for coupling, entries in zip(problem.couplings, normal):
+        if only is not None and not only(coupling.row, coupling.column):
+            continue
         row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
         own = v[:, column.offset:column.offset + column.size]
         if coupling.stencil:  # shifted copies of the (upsampled) texture: no gather
@@ -827,21 +924,6 @@ def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array,
     return _joined(problem, parts)
 
 
-def _normal_operator(problem: TexturedProblem, normal):
-    """`v -> M (A^T A + lambda L) M v` (`M` the free mask, `L` the prior's graph
-    Laplacian, `A^T A` assembled: `_normal`), positive semidefinite."""
-    mask = problem.free_mask
-
-    def mv(v):
-        v = v * mask
-        out = _normal_product(problem, normal, v)
-        if problem.smoothness:
-            out = out + problem.smoothness * _laplacian(problem, v)
-        return out * mask
-
-    return mv
-
-
 @dataclasses.dataclass(frozen=True)
 class CGSettings:
     """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
@@ -890,38 +972,82 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
     return (diagonal > 0) & (problem.free_mask > 0)
 
 
+def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
+                    ) -> Float[Array, "*batch 3 U"]:
+    """`N_FF^-1 v` over the factored unknowns (`FixedFactors.solve`), zero elsewhere: a
+    callback to the host's factorizations (batched under `vmap` into one call)."""
+    # The vector goes and comes back as bytes: JAX converts a callback's operands and result
+    # to the dtypes the thread running it canonicalizes them to, and that thread does not
+    # see a `jax.enable_x64` context of the caller's (float64 would arrive as float32).
+    dtype = np.dtype(v.dtype)
+    host = lambda k, a: FACTORS[int(np.ravel(k)[0])].solve(
+        np.ascontiguousarray(a).view(dtype)[..., 0]).view(np.uint8).reshape(a.shape)
+    solved = jax.pure_callback(host, jax.ShapeDtypeStruct((*v.shape, dtype.itemsize), jnp.uint8),
+                               problem.factor_key, jax.lax.bitcast_convert_type(v, jnp.uint8),
+                               vmap_method="expand_dims")
+    return jax.lax.bitcast_convert_type(solved, v.dtype)
+
+
 def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, warm=None):
-    """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere), by
-    block-Jacobi-preconditioned conjugate gradients on the assembled normal matrix
-    (`_normal`; texel tiles, `_precondition`), from `warm` (zero by default), to
-    `tolerance` (a number or a traced scalar) against `rhs` wherever the solve starts, so a
-    start near the solution saves the steps it is nearer by. **Returns:** `(solution,
-    steps)`."""
+    """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere): the
+    factored textures `F` (`_with_factors`) eliminated exactly, the others `M` (the moving
+    ones, constants) by conjugate gradients on the Schur complement
+    `S = N_MM - N_MF N_FF^-1 N_FM` (a product: two coupling products and a factored solve),
+    block-Jacobi preconditioned (texel tiles of `N_MM`, `_precondition`), from `warm` (zero
+    by default), to `tolerance` (a number or a traced scalar) against `rhs` wherever the
+    solve starts, so a start near the solution saves the steps it is nearer by; then
+    `x_F = N_FF^-1 (rhs_F - N_FM x_M)`. **Returns:** `(solution, steps)`."""
     dtype = problem.start.dtype
     diagonal = _prior_diagonal(problem, normal)
     seen = _seen(problem, diagonal)
+    rhs = jnp.where(seen, rhs, 0.0)
+    factored = set(problem.factored)
+    iterated = seen & (_joined(problem, {k: jnp.zeros((1, problem.blocks[k].size), dtype)
+                                         for k in factored},
+                               lambda b: jnp.ones((1, b.size), dtype)) > 0)
+    solve_factored = ((lambda v: _solve_factored(problem, v)) if factored
+                      else jnp.zeros_like)
+    base = solve_factored(rhs)  # N_FF^-1 rhs_F
+    if not any(b.free and k not in factored for k, b in enumerate(problem.blocks)):
+        return jnp.where(seen, base, 0.0), jnp.array(0)
+    into_iterated = lambda row, column: column not in factored  # N_FM and N_MM
+    from_factored = lambda row, column: row not in factored and column in factored  # N_MF
+
+    def schur(v):
+        v = jnp.where(iterated, v, 0.0)
+        out = _normal_product(problem, normal, v, into_iterated)
+        if factored:
+            out = out - _normal_product(problem, normal, solve_factored(out), from_factored)
+        if problem.smoothness:  # the prior couples texels of one texture only
+            out = out + problem.smoothness * _laplacian(problem, v)
+        return jnp.where(iterated, out, 0.0)
+
     struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
-    operator = lx.FunctionLinearOperator(_normal_operator(problem, normal), struct,
-                                         tags=lx.positive_semidefinite_tag)
+    operator = lx.FunctionLinearOperator(schur, struct, tags=lx.positive_semidefinite_tag)
     # The preconditioner, the start and the tolerance only steer the iteration: no
     # derivative flows through them (lineax refuses a tangent in `options`).
-    inverse = jnp.where(seen, 1.0 / jnp.where(seen, diagonal, 1.0), 1.0)
+    inverse = jnp.where(iterated, 1.0 / jnp.where(iterated, diagonal, 1.0), 0.0)
     steer = jax.lax.stop_gradient((_tile_inverses(problem, normal), inverse))
     preconditioner = lx.FunctionLinearOperator(
-        lambda v: _precondition(problem, steer[0], steer[1], v), struct,
-        tags=lx.positive_semidefinite_tag)
+        lambda v: jnp.where(iterated, _precondition(problem, steer[0], steer[1], v), 0.0),
+        struct, tags=lx.positive_semidefinite_tag)
     options = {"preconditioner": preconditioner}
     if warm is not None:
-        options["y0"] = jax.lax.stop_gradient(jnp.where(seen, warm, 0.0))
-    rhs = jnp.where(seen, rhs, 0.0)
+        options["y0"] = jax.lax.stop_gradient(jnp.where(iterated, warm, 0.0))
+    reduced = jnp.where(iterated, rhs - _normal_product(problem, normal, base, from_factored)
+                        if factored else rhs, 0.0)
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
     # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
     # absolute floor relative to the largest entry, as entries of b near zero would
-    # otherwise never pass.
+    # otherwise never pass. The residual of `S` is the whole system's: its factored rows
+    # are solved exactly.
     tolerance = jax.lax.stop_gradient(tolerance)
     solver = lx.CG(rtol=tolerance, atol=tolerance * scale, max_steps=max_steps)
-    solution = lx.linear_solve(operator, rhs, solver, options=options, throw=False)
-    return jnp.where(seen, solution.value, 0.0), solution.stats["num_steps"]
+    solution = lx.linear_solve(operator, reduced, solver, options=options, throw=False)
+    moving = jnp.where(iterated, solution.value, 0.0)
+    if factored:
+        base = base - solve_factored(_normal_product(problem, normal, moving, into_iterated))
+    return jnp.where(seen, base + moving, 0.0), solution.stats["num_steps"]
 
 
 def _shininess(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:

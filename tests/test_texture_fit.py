@@ -95,11 +95,15 @@ def _coloured(folder, out):
     return out
 
 
-def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), smoothness=0.0):
+def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), smoothness=0.0,
+                   factored=False):
+    """The staged problem; `factored`: its fixed textures factored however small (by default
+    these small ones are solved by CG, as the library does below `FACTOR_TEXELS`)."""
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
     problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free))
-    return _texfit.stage_textured(scene, problem, user, scene.gbuffers(), smoothness)
+    return _texfit.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
+                                  factor_texels=0 if factored else _texfit.FACTOR_TEXELS)
 
 
 def _dense_normal(staged, y):
@@ -122,7 +126,8 @@ def _check_assembly(staged):
         dense = np.asarray(_dense_normal(staged, y))
         normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
         v = jnp.asarray(np.random.default_rng(0).normal(size=(3, staged.size)))
-        got = np.asarray(_texfit._normal_operator(staged, normal)(v))
+        got = np.asarray(_texfit._normal_product(staged, normal, v * staged.free_mask)
+                         * staged.free_mask)
         diagonal = np.asarray(_texfit._diagonal(staged, normal)) * np.asarray(staged.free_mask)
         sparse = [m @ np.asarray(v * staged.free_mask)[c]
                   for c, m in enumerate(_texfit._sparse_normal(staged, normal))]
@@ -150,15 +155,19 @@ def test_assembled_normal_matrix_is_a_transpose_a(free, coloured, tmp_path):
     _check_assembly(staged)
 
 
-def test_projection_jacobians_match_finite_differences():
+@pytest.mark.parametrize("factored", [False, True])
+def test_projection_jacobians_match_finite_differences(factored):
     """The projection's Jacobians by log-shininess (variable projection's, the tangents the
     outer solver gets) against central differences of the projection, away from the truth
     (the residual's term counts); and solves started from another point's projection and
-    Jacobians (the outer solve's warm start) reach the same values in fewer CG steps."""
+    Jacobians (the outer solve's warm start) reach the same values in fewer CG steps; with
+    the colour texture by CG or factored (the Jacobians' solves batched into one host
+    call)."""
     folder = dataset("textured", SIZE)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
-        staged = _small_problem(folder, exact)
+        staged = _small_problem(folder, exact, factored=factored)
+        assert bool(staged.factored) == factored
         settings = _texfit.CGSettings()
         y, h = jnp.log(jnp.array([25.0])), 1e-5
         cold = (y, staged.start, jnp.zeros((1, *staged.start.shape)))
@@ -181,24 +190,45 @@ def test_projection_jacobians_match_finite_differences():
     assert int(warm[4]) < int(steps), (int(warm[4]), int(steps))
 
 
-@pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"), ("diffuse",)])
-def test_projection_is_the_dense_least_squares_solution(free):
+@pytest.mark.parametrize("free, factored, coloured, smoothness", [
+    (("diffuse", "specular", "shininess"), False, False, 0.0),
+    (("diffuse", "specular", "shininess"), True, False, 0.0),
+    (("diffuse", "specular", "shininess"), True, True, 0.0),
+    (("diffuse", "specular", "shininess"), True, False, 1e-3),
+    (("diffuse",), False, False, 0.0),
+    (("diffuse",), True, False, 0.0),
+])
+def test_projection_is_the_dense_least_squares_solution(free, factored, coloured, smoothness,
+                                                        tmp_path):
     """The projection (CG on the assembled normal matrix, the free blocks' share of `A
     start` taken through it) against a dense solve built from the pixel-wise `A`, the
-    fixed blocks' light (a fixed specular texture) on the target's side."""
+    fixed blocks' light (a fixed specular texture) on the target's side; with the colour
+    texture factored and the rest by CG on the Schur complement (with no free unknown
+    left to iterate: one factored solve), under grey lights (one factorization) and
+    coloured ones (one per channel), with a smoothness prior."""
     folder = dataset("textured", (16, 16))
+    folder = _coloured(folder, tmp_path) if coloured else folder
     _, exact = _exact(folder)
     with jax.enable_x64(True):
-        staged = _small_problem(folder, exact, free)
+        staged = _small_problem(folder, exact, free, smoothness, factored)
+        assert (staged.channels, bool(staged.factored)) == (3 if coloured else 1, factored)
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
-        x = np.asarray(_texfit._project(y, staged)[0])
+        x, _, steps = _texfit._project(y, staged)
+        x = np.asarray(x)
         dense = np.asarray(_dense_normal(staged, y))
+        if smoothness:
+            prior = lambda e: smoothness * _texfit._laplacian(staged, e * staged.free_mask)
+            dense = dense + np.asarray(jax.lax.map(
+                lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
+                jnp.eye(staged.size), batch_size=256))
         bases = _texfit._bases(staged, _texfit._shininess(staged, y))
         fixed = staged.start * (1.0 - staged.free_mask)
         left = [v.target - a for v, a in zip(staged.views, _texfit._apply(staged, bases, fixed))]
         rhs = np.asarray(_texfit._apply_transpose(staged, bases, left) * staged.free_mask)
     start = np.asarray(staged.start)
     assert np.any(np.asarray(staged.free_mask) == 0) == (free == ("diffuse",))
+    # With the colour texture the only free block, factored, no CG step is taken.
+    assert (int(steps) == 0) == (factored and free == ("diffuse",))
     for c in range(3):
         normal = dense[:, c, :]
         seen = np.diag(normal) > 0
