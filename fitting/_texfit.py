@@ -17,7 +17,11 @@ nine shifted copies of the texture; any other pair in ELL form, applied by a gat
 entries that do not depend on the shininess (all but a moving lobe's specular) are assembled
 once at staging, so a CG step is a few products per coupling instead of a gather and a
 scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles
-(their blocks of the normal matrix inverted; about half the steps of plain Jacobi).
+(their blocks of the normal matrix inverted; about half the steps of plain Jacobi). Large
+textures whose entries do not move (`FACTOR_TEXELS`; colour textures, not a moving
+specular one) are factored once instead (SuperLU, on the host: `FixedFactors`) and
+eliminated exactly, CG running on the Schur complement over the other unknowns (`_solve`):
+with two pixels per texel the tiles leave CG hundreds of steps.
 Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected
 residual, differentiating through the solves (variable projection, as `fitting._varpro`
 does for untextured materials). Its steps are taken here (`_lm`), so that each point's
@@ -714,18 +718,27 @@ def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"], ...]
                  for c, fixed in zip(problem.couplings, problem.fixed_entries))
 
 
+def _stretched(parts: dict, length: int, dtype) -> Float[Array, "3 L"]:
+    """A `(3, length)` vector from parts over disjoint stretches (`parts[start, end]`, `(1 or
+    3, end - start)`), zero between them: one concatenation (updating a slice of the whole
+    vector per part copies it each time)."""
+    pieces, done = [], 0
+    for (start, end), part in sorted(parts.items()):
+        pieces += [jnp.zeros((3, start - done), dtype), jnp.broadcast_to(part, (3, end - start))]
+        done = end
+    pieces.append(jnp.zeros((3, length - done), dtype))
+    return jnp.concatenate(pieces, axis=1)
+
+
 def _joined(problem: TexturedProblem, parts: dict, rest=None) -> Float[Array, "3 U"]:
     """A vector over the unknowns from per-block parts (`parts[k]`, `(1 or 3, size)`, for
-    block `k`), `rest(block)` (zero by default) for the blocks without one: one
-    concatenation (updating a slice of the whole vector per block copies it each time)."""
-    dtype = problem.start.dtype
-    out = []
+    block `k`), `rest(block)` (zero by default) for the blocks without one."""
+    stretches = {}
     for k, b in enumerate(problem.blocks):
-        part = parts.get(k)
-        if part is None:
-            part = jnp.zeros((3, b.size), dtype) if rest is None else rest(b)
-        out.append(jnp.broadcast_to(part, (3, b.size)))
-    return jnp.concatenate(out, axis=1)
+        part = parts[k] if k in parts else None if rest is None else rest(b)
+        if part is not None:
+            stretches[b.offset, b.offset + b.size] = part
+    return _stretched(stretches, problem.size, problem.start.dtype)
 
 
 def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], only=None
@@ -796,9 +809,10 @@ def _shifted(texels: Float[Array, "3 B"], shape: tuple[int, int]) -> Float[Array
     return shifted.transpose(1, 2, 0, 3).reshape(h * w, 3 * len(CORNER))
 
 
-def _lookup(x: Float[Array, "3 B"], corner: Int[Array, " n"], weight: Float[Array, "4 n"],
-            shape: tuple[int, int]) -> Float[Array, "3 n"]:
-    rows = _shifted(x, shape).at[corner].get(mode="promise_in_bounds")
+def _lookup(shifted: Float[Array, "B 12"], corner: Int[Array, " n"], weight: Float[Array, "4 n"]
+            ) -> Float[Array, "3 n"]:
+    """Each pixel's bilinear lookup from its texture's `_shifted` rows."""
+    rows = shifted.at[corner].get(mode="promise_in_bounds")
     return jnp.sum(rows.reshape(-1, 3, len(CORNER)) * weight.T[:, None, :], axis=-1).T
 
 
@@ -817,24 +831,22 @@ def _splat(values: Float[Array, "3 n"], corner: Int[Array, " n"], weight: Float[
 def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -> list:
     """`A x` per view `(3, N)`: each pixel's weighted colour from the unknowns (from the
     blocks `only` keeps, a predicate on a `Block`, if given)."""
+    used = [k for k, b in enumerate(problem.blocks) if only is None or only(b)]
+    # Each texture's shifted rows once, for every view's lookups.
+    shifted = {k: _shifted(x[:, b.offset:b.offset + b.size], b.shape)
+               for k, b in enumerate(problem.blocks) if k in used and b.shape is not None}
     out = []
     for view, basis in zip(problem.views, bases):
         parts = {}  # per stretch of pixels (a material's), the blocks' sum there
-        for b, (start, end), corner, weight in zip(problem.blocks, view.ranges, view.corner,
-                                                   view.weight):
-            if start == end or (only is not None and not only(b)):
+        for k in used:
+            b, (start, end) = problem.blocks[k], view.ranges[k]
+            if start == end:
                 continue
-            own = x[:, b.offset:b.offset + b.size]
-            value = own if corner is None else _lookup(own, corner, weight, b.shape)
+            value = (x[:, b.offset:b.offset + b.size] if b.shape is None
+                     else _lookup(shifted[k], view.corner[k], view.weight[k]))
             part = basis[problem.fields.index(b.field), :, start:end] * value
             parts[start, end] = parts[start, end] + part if (start, end) in parts else part
-        # One concatenation, zeros between the stretches (as `_joined`).
-        pieces, done = [], 0
-        for (start, end), part in sorted(parts.items()):
-            pieces += [jnp.zeros((3, start - done), x.dtype), part]
-            done = end
-        pieces.append(jnp.zeros((3, view.target.shape[1] - done), x.dtype))
-        out.append(jnp.concatenate(pieces, axis=1))
+        out.append(_stretched(parts, view.target.shape[1], x.dtype))
     return out
 
 
