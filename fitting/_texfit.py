@@ -1262,7 +1262,11 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
                                              eqx.combine(static, dynamic), tags)
         terminate, result = solver.terminate(fn, y, args, options, state, tags)
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
-        aux = state.aux if hasattr(state, "aux") else returned
+        if hasattr(state, "aux"):  # the last accepted point's, from the first step on
+            aux = state.aux
+            terminate = terminate | _newton_converged(solver, aux)
+        else:
+            aux = returned
         return new_y, steps + 1, eqx.filter(state, eqx.is_array), aux, terminate, result
 
     carry = (y0, jnp.array(0), dynamic, aux, jnp.array(False), optx.RESULTS.successful)
@@ -1270,6 +1274,22 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
                                 optx.RESULTS.nonlinear_max_steps_reached, result)
     return y, result, steps, aux
+
+
+def _newton_converged(solver, aux) -> Bool[Array, ""]:
+    """Whether the Gauss-Newton step from the last accepted point (`aux`: its log-shininess,
+    Jacobian and residual) is within the solver's tolerance (`atol + rtol |y|`, each
+    component). Under variable projection the residual is a function of the shininess
+    alone, so a point the step would not move has converged, whatever noise the
+    projections leave in the residual; optimistix's own test also wants every entry of the
+    residual to change by less than `atol`, which that noise can exceed at every point (at
+    512^2 the outer solve went on and on, each point's solves one CG step long)."""
+    y, jac_r, residual = aux[0], aux[3], aux[4]
+    normal = jac_r @ jac_r.T
+    ridge = 1e-12 * jnp.trace(normal) + jnp.finfo(normal.dtype).tiny
+    step = _spd_inverse(normal + ridge * jnp.eye(normal.shape[0], dtype=normal.dtype)) @ (
+        jac_r @ residual)
+    return jnp.all(jnp.abs(step) < solver.atol + solver.rtol * jnp.abs(y))
 
 
 @eqx.filter_jit

@@ -237,6 +237,24 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
         np.testing.assert_allclose(x[c], want, atol=1e-8 * np.abs(want).max())
 
 
+@pytest.mark.parametrize("shift, converged", [(1e-12, True), (1e-11, True), (1e-8, False)])
+def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, converged):
+    """The outer solve's own stopping test: the Gauss-Newton step from the last accepted
+    point (its Jacobian and residual), against `atol + rtol |y|`, whatever the residual's
+    noise orthogonal to the Jacobian (the projections' solves leave such noise: each
+    residual entry moves by more than `atol` from point to point)."""
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        jac_r = rng.normal(size=(2, 500))
+        noise = rng.normal(size=500) * 1e-6
+        noise -= jac_r.T @ np.linalg.lstsq(jac_r.T, noise, rcond=None)[0]  # orthogonal to J
+        residual = jac_r.T @ np.array([shift, -shift]) + noise
+        y = jnp.log(jnp.array([40.0, 200.0]))
+        solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
+        aux = (y, None, None, jnp.asarray(jac_r), jnp.asarray(residual), None)
+        assert bool(_texfit._newton_converged(solver, aux)) == converged
+
+
 def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
     """The outer solve's points far from the last accepted one solved roughly (the default
     `CGSettings(loosest=1e-6)`) end where solving every point to 1e-12 ends, in fewer CG
