@@ -111,6 +111,11 @@ _FIELDS = ("emission", "ambient", "diffuse", "specular")
 DISTANCE_TOLERANCE = 1e-4
 COLD_DISTANCE = 1.0
 # The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
+# Its candidates' rough solves: to this tolerance, in at most this many CG steps (the
+# glossiest candidates, far from the truth on the textured preset, stop at the limit: at
+# 128^2 the start 42.90 from 20 steps as from 40, the grid's CG steps 145 -> 90).
+START_TOLERANCE = 1e-3
+START_STEPS = 20
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
 
@@ -940,7 +945,9 @@ def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array,
 class CGSettings:
     """The conjugate-gradient solves' tolerance (relative, against the right-hand side's
     largest entry) and step limit; the derivative's solves (`_jacobians`) stop at
-    `derivative_tolerance`: they only steer the outer solve and its standard errors. With
+    `derivative_tolerance`: they only steer the outer solve and its standard errors (at an
+    exact projection the gradient `J^T r` does not depend on their error, as `A^T r = 0`;
+    `J^T J` is off by about `(75 t)^2` relative at a tolerance `t`, measured at 128^2). With
     `loosest` above `tolerance`, a point far from the one its solves start from is solved
     more roughly (`tolerances`)."""
 
@@ -1181,7 +1188,8 @@ def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array,
     rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
     it found."""
     bases = _bases(problem, _shininess(problem, log_shininess))
-    x, _ = _solve_unknowns(problem, bases, _normal(problem, bases), 1e-3, 40, warm)
+    x, _ = _solve_unknowns(problem, bases, _normal(problem, bases), START_TOLERANCE,
+                           START_STEPS, warm)
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
     for view, image in zip(problem.views, _apply(problem, bases, x)):
         material = view.terms.material.reshape(view.blend.shape)[:, 0]
@@ -1298,13 +1306,16 @@ def _final(problem: TexturedProblem, y):
 
 
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
-                   multistart: bool = True, settings: CGSettings = CGSettings(loosest=1e-6)):
+                   multistart: bool = True,
+                   settings: CGSettings = CGSettings(loosest=1e-6, derivative_tolerance=1e-4)):
     """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
     on the projected residual), then the closed-form unknowns there; the projections' CG
     solves as `settings` says (by default the points far from the last accepted one to as
-    little as 1e-6: `CGSettings.tolerances`). **Returns:** `(x, y,
-    result, steps, cg_steps, residual, jacobians)`, `jacobians` the unknowns' and the
-    residual's by the free log-shininess (`_jacobians`; `None` with no free shininess)."""
+    little as 1e-6: `CGSettings.tolerances`; the derivatives to 1e-4, where `J^T J` is
+    within 6e-5: at 128^2 the outer solve's CG steps 236 -> 162, its points as many).
+    **Returns:** `(x, y, result, steps, cg_steps, residual, jacobians)`, `jacobians` the
+    unknowns' and the residual's by the free log-shininess (`_jacobians`; `None` with no
+    free shininess)."""
     if problem.shininess_free:
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
