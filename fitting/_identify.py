@@ -19,6 +19,12 @@ from collections.abc import Sequence
 import numpy as np
 
 
+# A direction is undetermined when its standard error exceeds this (colour units; relative
+# for a shininess), with the noise level floored at `NOISE_FLOOR` of the target's RMS.
+THRESHOLD = 0.5
+NOISE_FLOOR = 1e-6
+
+
 @dataclasses.dataclass(frozen=True)
 class Identifiability:
     """`std_errors[j]` is NaN for a parameter involved in an undetermined combination."""
@@ -70,8 +76,8 @@ def identify(
     scale: np.ndarray,
     *,
     usable: int,
-    threshold: float = 0.5,
-    noise_floor: float = 1e-6,
+    threshold: float = THRESHOLD,
+    noise_floor: float = NOISE_FLOOR,
 ) -> Identifiability:
     """Analyse the Jacobian at the solution, given as independent column blocks.
 

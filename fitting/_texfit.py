@@ -76,8 +76,10 @@ from jaxtyping import Array, Bool, Float, Int
 import difflight as dl
 
 from ._analysis import FitResult
+from ._identify import NOISE_FLOOR, THRESHOLD
 from ._params import LOG_SHININESS_LIMIT, MATERIAL_FIELDS, resolve_free, shininess_of
 from ._problem import Problem, _light_of_field, build_problem
+from ._solvers import use_block_normal
 
 
 # Texels this far apart in both directions share one probing solve of the standard errors.
@@ -95,6 +97,16 @@ REACH_MARGIN = 4
 # The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
 # Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
 TILE = 4
+# Each tile's block is shifted by this much of its own diagonal before it is inverted. A
+# block can be singular where the whole matrix is not (texels only their sum is seen of,
+# at a pole of a UV sphere): with a shift of 1e-12 of its largest entry the preconditioner
+# then amplified those directions 1e12-fold, and CG on a random textured scene ran its
+# 4000 steps without reaching 1e-6 (with this one, 49-81 steps to 1e-12; the textured
+# preset's as many as before).
+TILE_SHIFT = 1e-3
+# An unknown whose normal-matrix diagonal is below this much of its material's largest is
+# not solved for (`_seen`).
+FAINT = 1e-12
 # The textures whose entries do not move with the shininess are factored from this many
 # texels (in all) up (`_factored_blocks`).
 FACTOR_TEXELS = 512 * 512
@@ -150,8 +162,9 @@ class TexturedView(eqx.Module):
     basis: Float[Array, "F 3 N"]
     target: Float[Array, "3 N"]
     sqrt_weight: Float[Array, "3 N"]
-    corner: tuple[Int[Array, " n"] | None, ...]
-    weight: tuple[Float[Array, "4 n"] | None, ...]
+    # Each block's taps are over its own material's pixels: as many as those (`_n`).
+    corner: tuple[Int[Array, " _n"] | None, ...]
+    weight: tuple[Float[Array, "4 _n"] | None, ...]
     terms: dl.LightTerms
     blend: Float[Array, "N K"]
     specular_colors: Float[Array, "L 3"]
@@ -511,15 +524,16 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
 def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, "C PK"]
                   ) -> Float[Array, "C S S T"]:
     """The inverses of the tiles' blocks of `A^T A + lambda L` per channel, the tile last
-    (an unread texel, or a padding one, its own block of 1; each block shifted by 1e-12 of
-    its largest diagonal entry, so the preconditioner stays positive definite)."""
+    (an unread texel, or a padding one, its own block of 1; each block shifted by
+    `TILE_SHIFT` of its diagonal, so the preconditioner stays positive definite and
+    amplifies no direction more than 1/`TILE_SHIFT` times Jacobi's)."""
     slots = tiles.slots
     block = jnp.where(slots[None] >= 0, entries[:, jnp.maximum(slots, 0)], 0.0)
     if tiles.prior is not None:
         block = block + tiles.prior[None]
     size = slots.shape[-1]
     diagonal = jnp.diagonal(block, axis1=-2, axis2=-1)
-    shift = jnp.where(diagonal > 0, 1e-12 * jnp.max(diagonal, axis=-1, keepdims=True), 1.0)
+    shift = jnp.where(diagonal > 0, TILE_SHIFT * diagonal, 1.0)
     inverse = _spd_inverse(block + shift[..., None] * jnp.eye(size)[None, None])
     # The tile last: the preconditioner's products then run along it (a fifth faster).
     return jnp.moveaxis(inverse, 1, -1)
@@ -986,9 +1000,20 @@ def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
 
 
 def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array, "3 U"]:
-    """The unknowns a solve determines: free, with a positive diagonal of the normal matrix
-    (with the prior's, `diagonal`)."""
-    return (diagonal > 0) & (problem.free_mask > 0)
+    """The unknowns a solve determines: free, with a diagonal of the normal matrix (with the
+    prior's, `diagonal`) above `FAINT` times the largest of its material's in its channel.
+    An unknown read that faintly is below what float64 solves resolve (a highlight a few
+    pixels barely catch: at 1e-15 of the material's other unknowns, least squares set a
+    specular colour of 9e5, and the ambient colour beside it moved to make up for it), so
+    it is left at its start, as one no pixel reads."""
+    strongest = {}
+    for b in problem.blocks:
+        if b.free:
+            largest = jnp.max(diagonal[:, b.offset:b.offset + b.size], axis=1, keepdims=True)
+            strongest[b.material] = jnp.maximum(strongest.get(b.material, 0.0), largest)
+    floor = _joined(problem, {k: FAINT * strongest[b.material]
+                              for k, b in enumerate(problem.blocks) if b.free})
+    return (diagonal > floor) & (diagonal > 0) & (problem.free_mask > 0)
 
 
 def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
@@ -1316,6 +1341,13 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
     **Returns:** `(x, y, result, steps, cg_steps, residual, jacobians)`, `jacobians` the
     unknowns' and the residual's by the free log-shininess (`_jacobians`; `None` with no
     free shininess)."""
+    # Levenberg-Marquardt's steps solve its normal equations as a diagonal: materials own
+    # disjoint pixels and unknowns, so each shininess's column of the projected residual's
+    # Jacobian has its own rows and `J^T J` is diagonal. optimistix's default QR of the
+    # whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on this machine's CPU it
+    # gave different steps for the same Jacobian: at 256^2, in one run of four, a first
+    # step 17x too long (to shininess 1.5 from 49.6, truth 40), which cost 250 CG steps.
+    solver = use_block_normal(solver, range(len(problem.shininess_free)))
     if problem.shininess_free:
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
             problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
@@ -1585,31 +1617,61 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
 
 
 def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
-                     spacing: int = PROBE_SPACING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`(observed, std_errors, shininess_std_errors)` at a solution (`jacobians` there, as
-    `solve_textured` returns them): per channel and unknown `(3, U)` whether a usable pixel
-    reads it (free ones only) and its standard error (NaN where not observed), and the free
-    shininess values' (see the module)."""
+                     spacing: int = PROBE_SPACING):
+    """`(observed, std_errors, shininess_std_errors, undetermined, shininess_undetermined)`
+    at a solution (`jacobians` there, as `solve_textured` returns them): per channel and
+    unknown `(3, U)` whether a usable pixel reads it (free ones only, `_seen`), its standard
+    error (NaN where not observed or undetermined) and whether the targets leave it
+    undetermined; the free shininess values' standard errors and whether each is
+    undetermined (see the module). An unknown or a shininess is undetermined, as
+    `identify` calls a combination, where its standard error exceeds `THRESHOLD` (colour
+    units; log shininess) with the noise level floored at `NOISE_FLOOR` of the targets'
+    RMS, so that noise-free data still tell a combination they never see apart (texels
+    only their sum is read of, an ambient colour the textures can make up for, a shininess
+    whose highlight no pixel shows)."""
     normal = _normal_at(problem, jnp.asarray(y))
-    norms = np.asarray(_diagonal(problem, normal))
-    observed = (norms > 0) & (np.asarray(problem.free_mask) > 0)
+    observed = np.asarray(_seen(problem, _diagonal(problem, normal)))
     residual = np.asarray(residual)
     data_rows = sum(v.target.size for v in problem.views)
-    used = int(np.count_nonzero(np.concatenate(
-        [np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])))
+    usable = np.concatenate([np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])
+    targets = np.concatenate([np.asarray(v.target).reshape(-1) for v in problem.views])
     unknowns = int(observed.sum()) + len(problem.shininess_free)
-    sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(used - unknowns, 1)
-    variance = sigma2 * _inverse_diagonal(problem, normal, spacing)
+    sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(int(usable.sum()) - unknowns, 1)
+    floored = max(sigma2, (NOISE_FLOOR * float(np.sqrt(np.mean(targets[usable] ** 2)))) ** 2)
+    inverse = _inverse_diagonal(problem, normal, spacing)
+    undetermined = observed & (floored * inverse > THRESHOLD ** 2)
+    variance = sigma2 * inverse
     shininess_se = np.zeros(0)
+    shininess_undetermined = np.zeros(0, bool)
     if problem.shininess_free:
         jac_x, jac_r = (np.asarray(j) for j in jacobians)  # (S, 3, U), (S, R)
         jac_r = jac_r[:, :data_rows].T
-        cov_y = sigma2 * np.linalg.pinv(jac_r.T @ jac_r)
-        shininess_se = np.sqrt(np.maximum(np.diag(cov_y), 0.0)) * np.exp(np.asarray(y))
+        # Materials own disjoint pixels, so `J^T J` is diagonal (`solve_textured`): a
+        # shininess whose column is zero is undetermined, not the others' pseudo-inverse.
+        curvature = np.sum(jac_r ** 2, axis=0)
+        cov_y = np.diag(sigma2 / np.where(curvature > 0, curvature, np.inf))
+        shininess_undetermined = floored > THRESHOLD ** 2 * curvature
+        shininess_se = np.sqrt(np.diag(cov_y)) * np.exp(np.asarray(y))
         # The shininess's uncertainty carried into the unknowns: diag(J_x cov_y J_x^T).
         variance = variance + np.einsum("scu,st,tcu->cu", jac_x, cov_y, jac_x)
-    std_errors = np.where(observed, np.sqrt(np.maximum(variance, 0.0)), np.nan)
-    return observed, std_errors, shininess_se
+        shininess_se = np.where(shininess_undetermined, np.nan, shininess_se)
+    std_errors = np.where(observed & ~undetermined, np.sqrt(np.maximum(variance, 0.0)), np.nan)
+    return observed, std_errors, shininess_se, undetermined, shininess_undetermined
+
+
+def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray,
+                        shape: tuple[int, int] | None) -> dict:
+    """`FitResult.undetermined`'s entry for a field some of whose unknowns `unsure` (`(3,
+    size)`) the targets do not determine (`analyse_textured`)."""
+    channels = "".join(c for c, bad in zip("rgb", unsure.any(axis=1)) if bad)
+    if shape is None:
+        what = f"its colour (channel{'s' if len(channels) > 1 else ''} {channels})"
+    else:
+        what = (f"{int(unsure.any(axis=0).sum())} of its {int(observed.any(axis=0).sum())} "
+                "observed texels (read only in combinations with others)")
+    return {"parameters": [parameter], "combination": None,
+            "description": f"the targets do not determine {what}: its standard error at the "
+                           f"noise floor is over {THRESHOLD:g}"}
 
 
 def _step_reason(result, steps: int) -> str:
@@ -1641,7 +1703,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         staged, solver, max_steps=max_steps, multistart=multistart is not False)
     seconds = time.perf_counter() - start
     clock.add(solve=seconds)
-    observed, std_errors, shininess_se = clock.time(
+    observed, std_errors, shininess_se, unsure, shininess_unsure = clock.time(
         "analysis", lambda: analyse_textured(staged, x, y, residual, jacobians))
     x = np.asarray(x)
     residual = np.asarray(residual)
@@ -1655,14 +1717,29 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     shininess = np.array(fixed.shininess, np.float64)
     shininess[list(staged.shininess_free)] = np.exp(np.asarray(y))
     textures, texture_se, observed_texels, std = {}, {}, {}, {}
-    undetermined = []
+    undetermined, notes = [], list(report.notes)
     for b in staged.blocks:
         rows = slice(b.offset, b.offset + b.size)
         name = names[b.material]
+        if b.free and unsure[:, rows].any():
+            undetermined.append(_undetermined_entry(f"{name}.{b.field}", unsure[:, rows],
+                                                    observed[:, rows], b.shape))
         if b.shape is None:
-            values[b.field][b.material] = x[:, rows][:, 0]
+            value = x[:, rows][:, 0]
+            if np.any(value < 0):
+                # A Material's colours are >= 0 (GL's are not clamped, but difflight's
+                # scene format takes none below 0): noise on a colour near 0, or one the
+                # targets do not determine (then listed as undetermined).
+                notes.append(f"{name}.{b.field} came out below 0 "
+                             f"({', '.join(f'{v:.3g}' for v in value)}): reported at 0")
+            values[b.field][b.material] = np.maximum(value, 0.0)
             if b.free:
                 std.setdefault(name, {})[b.field] = std_errors[:, rows][:, 0].tolist()
+                if not observed[:, rows].all():
+                    undetermined.append({
+                        "parameters": [f"{name}.{b.field}"], "combination": None,
+                        "description": f"read by no usable pixel (or below {FAINT:g} of the "
+                                       "material's strongest): left at its start value"})
             continue
         h, w = b.shape
         texels = x[:, rows].T.reshape(h, w, 3)
@@ -1679,10 +1756,16 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                 undetermined.append({
                     "parameters": [f"{name}.{b.field}"], "combination": None,
                     "description": f"{int((~seen).sum())} of {h * w} texels of {name}'s "
-                                   f"{b.field} texture are read by no usable pixel: left at "
-                                   "their start values"})
+                                   f"{b.field} texture are read by no usable pixel (or below "
+                                   f"{FAINT:g} of the material's strongest): left at their "
+                                   "start values"})
     for k, m in enumerate(staged.shininess_free):
         std.setdefault(names[m], {})["shininess"] = float(shininess_se[k])
+        if shininess_unsure[k]:
+            undetermined.append({
+                "parameters": [f"{names[m]}.shininess"], "combination": None,
+                "description": "no pixel's highlight tells it (its standard error at the "
+                               f"noise floor is over {THRESHOLD:g} in log shininess)"})
     materials = dl.unstack_materials(dl.Material(
         **{f: jnp.asarray(v) for f, v in values.items()}, shininess=jnp.asarray(shininess)))
     reason = _step_reason(result, steps)
@@ -1694,7 +1777,6 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         reason = (f"the texels' conjugate-gradient solve did not converge in {cg_steps} steps "
                   "(texels seen too little to be determined: add views, or a "
                   "texture_smoothness prior)")
-    notes = list(report.notes)
     probed = sorted(set(_coarse_textures(staged)) & set(_fine_blocks(staged)))
     if probed:
         fields = ", ".join(f"{names[staged.blocks[k].material]}.{staged.blocks[k].field}"

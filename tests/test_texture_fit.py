@@ -255,6 +255,56 @@ def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, conv
         assert bool(_texfit._newton_converged(solver, aux)) == converged
 
 
+def _random_textured(tmp_path):
+    """`--random`'s scene 5 with textures: one 32x32 view of three UV spheres, m0 under a 4x8
+    colour texture whose highlight tells nothing (the targets fit exactly at a shininess
+    of 508 as at the true 389), m1 under 4x8 colour and 1x2 specular textures, m2 out of
+    view."""
+    (path,) = data_synth.write_random(1, tmp_path, seed=5, size=(32, 32), textures=True)
+    return path
+
+
+def test_each_shininess_moves_its_own_pixels_and_the_solves_converge(tmp_path):
+    """Levenberg-Marquardt's steps take `J^T J` as diagonal (`solve_textured`): with two
+    free shininess values, no row of the projected residual's Jacobian moves with both. And
+    the projection's CG solve converges on this scene, where tile blocks are singular
+    (texels read only in sums at the spheres' poles): with the tiles shifted by 1e-12 of
+    their largest entry it ran 4000 steps without reaching 1e-6."""
+    path = _random_textured(tmp_path)
+    _, exact = _exact(path)
+    with jax.enable_x64(True):
+        staged = _small_problem(path, exact, free=fitting.DEFAULT_FREE)
+        assert len(staged.shininess_free) == 2
+        y = jnp.log(jnp.array([30.0, 300.0]))
+        cold = (y, staged.start, jnp.zeros((2, *staged.start.shape)))
+        *_, jac_r, steps = _texfit._linearized(y, staged, cold, _texfit.CGSettings())
+    moves = np.abs(np.asarray(jac_r)) > 0
+    assert moves[0].any() and moves[1].any() and not (moves[0] & moves[1]).any()
+    assert int(steps) < 300, int(steps)
+
+
+def test_a_random_textured_scene_fits_what_it_shows_and_names_what_it_cannot(tmp_path):
+    """On `_random_textured`: the fit converges; m1's ambient colour and shininess are the
+    truth; m0's ambient colour and shininess, which the targets do not determine, are
+    listed as undetermined with NaN standard errors (noise-free data: the floor of
+    `identify` tells them), every reported colour at least 0 (the fit raised on m0's
+    negative ambient colour before)."""
+    path = _random_textured(tmp_path)
+    truth, exact = _exact(path)
+    result = fitting.fit(data_synth.neutral_scene(path / "scene.json"), exact)
+    assert result.converged, result.reason
+    true = dict(zip(truth.material_names, dl.unstack_materials(truth.materials)))
+    np.testing.assert_allclose(result.materials["m1"].ambient, true["m1"].ambient, rtol=1e-6)
+    np.testing.assert_allclose(result.materials["m1"].shininess, true["m1"].shininess,
+                               rtol=1e-6)
+    unsure = {p for entry in result.undetermined for p in entry["parameters"]}
+    assert {"m0.ambient", "m0.shininess"} <= unsure
+    assert not {"m1.ambient", "m1.shininess"} & unsure
+    assert np.isnan(result.std_errors["m0"]["shininess"])
+    assert np.all(np.isnan(result.std_errors["m0"]["ambient"]))
+    assert np.isfinite(result.std_errors["m1"]["shininess"])
+
+
 def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
     """The outer solve's points far from the last accepted one solved roughly (the default
     `CGSettings(loosest=1e-6)`) end where solving every point to 1e-12 ends, in fewer CG
