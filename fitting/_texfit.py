@@ -105,8 +105,11 @@ TILE = 4
 # preset's as many as before).
 TILE_SHIFT = 1e-3
 # An unknown whose normal-matrix diagonal is below this much of its material's largest is
-# not solved for (`_seen`).
-FAINT = 1e-12
+# not solved for (`_seen`). On a random textured scene at 256^2 with 1e-12 the projections'
+# CG could not reach 1e-12 (4000 steps a point) and the outer solve never settled (256
+# steps, 9 minutes); with 1e-10, 12 steps, the shininess within 3e-9 (1e-8: within 1e-6,
+# the texels left at their start biasing it).
+FAINT = 1e-10
 # The textures whose entries do not move with the shininess are factored from this many
 # texels (in all) up (`_factored_blocks`).
 FACTOR_TEXELS = 512 * 512
@@ -123,11 +126,14 @@ _FIELDS = ("emission", "ambient", "diffuse", "specular")
 DISTANCE_TOLERANCE = 1e-4
 COLD_DISTANCE = 1.0
 # The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
-# Its candidates' rough solves: to this tolerance, in at most this many CG steps (the
-# glossiest candidates, far from the truth on the textured preset, stop at the limit: at
-# 128^2 the start 42.90 from 20 steps as from 40, the grid's CG steps 145 -> 90).
+# Its candidates' rough solves: to this tolerance, in at most this many CG steps. A limit
+# the solves stop at ranks the candidates by unconverged losses: on a random textured
+# scene at 256^2 the start was 4096 with a limit of 20, 40 or 80 (truth 11.3; the outer
+# solve settled at 187, a local minimum, RMSE 4e-4 on exact targets), 114 with 200, from
+# which it reached the truth. On the textured preset at 128^2 the grid's solves take 2-32
+# steps (109 in all; 90 with a limit of 20).
 START_TOLERANCE = 1e-3
-START_STEPS = 20
+START_STEPS = 200
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
 
