@@ -1303,7 +1303,11 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
         if hasattr(state, "aux"):  # the last accepted point's, from the first step on
             aux = state.aux
-            terminate = terminate | _newton_converged(solver, aux)
+            # A projection whose CG ran out of steps leaves noise no further point removes
+            # (on random textured scenes near the solution, every point's 4000 steps): the
+            # result then says the CG solve did not converge, at once.
+            terminate = (terminate | _newton_converged(solver, aux)
+                         | (aux[5] >= settings.max_steps))
         else:
             aux = returned
         return new_y, steps + 1, eqx.filter(state, eqx.is_array), aux, terminate, result
