@@ -335,6 +335,23 @@ def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
     assert sum(map(int, steps[0])) < 0.8 * sum(map(int, steps[1])), steps
 
 
+def test_outer_solve_stops_where_a_projection_runs_out_of_cg_steps():
+    """A projection whose CG solve stops at its step limit ends the outer solve at that
+    point (its noise no further point removes; `fit` then reports that the CG solve did not
+    converge); with the limit raised, the same solve takes several points."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    solver = optx.LevenbergMarquardt(1e-10, 1e-10)
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact)
+        outs = [_texfit.solve_textured(staged, solver, max_steps=100, multistart=False,
+                                       settings=_texfit.CGSettings(max_steps=limit))
+                for limit in (3, 4000)]
+    (_, _, _, steps, cg_steps, *_), (_, _, _, free_steps, free_cg, *_) = outs
+    assert steps == 1 and cg_steps == 3, (steps, cg_steps)
+    assert free_steps > 2 and free_cg < 4000, (free_steps, free_cg)
+
+
 @pytest.mark.parametrize("shape, wrap, filter, kinds", [
     ((16, 16), "repeat", "linear", ["stencil 1x1"] * 4),
     ((16, 16), "clamp", "linear", ["stencil 1x1"] * 4),
