@@ -1019,7 +1019,7 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
             strongest[b.material] = jnp.maximum(strongest.get(b.material, 0.0), largest)
     floor = _joined(problem, {k: FAINT * strongest[b.material]
                               for k, b in enumerate(problem.blocks) if b.free})
-    return (diagonal > floor) & (diagonal > 0) & (problem.free_mask > 0)
+    return (diagonal > floor) & (problem.free_mask > 0)
 
 
 def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
@@ -1656,15 +1656,17 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     if problem.shininess_free:
         jac_x, jac_r = (np.asarray(j) for j in jacobians)  # (S, 3, U), (S, R)
         jac_r = jac_r[:, :data_rows].T
-        # Materials own disjoint pixels, so `J^T J` is diagonal (`solve_textured`): a
-        # shininess whose column is zero is undetermined, not the others' pseudo-inverse.
+        # Materials own disjoint pixels, so `J^T J` is diagonal (`solve_textured`): its
+        # pseudo-inverse is each column's own, and a shininess that moves no pixel
+        # undetermined, not the others' business.
         curvature = np.sum(jac_r ** 2, axis=0)
-        cov_y = np.diag(sigma2 / np.where(curvature > 0, curvature, np.inf))
+        variance_y = np.where(curvature > 0, sigma2 / np.where(curvature > 0, curvature, 1.0),
+                              0.0)
         shininess_undetermined = floored > THRESHOLD ** 2 * curvature
-        shininess_se = np.sqrt(np.diag(cov_y)) * np.exp(np.asarray(y))
+        shininess_se = np.where(shininess_undetermined, np.nan,
+                                np.sqrt(variance_y) * np.exp(np.asarray(y)))
         # The shininess's uncertainty carried into the unknowns: diag(J_x cov_y J_x^T).
-        variance = variance + np.einsum("scu,st,tcu->cu", jac_x, cov_y, jac_x)
-        shininess_se = np.where(shininess_undetermined, np.nan, shininess_se)
+        variance = variance + np.einsum("scu,s,scu->cu", jac_x, variance_y, jac_x)
     std_errors = np.where(observed & ~undetermined, np.sqrt(np.maximum(variance, 0.0)), np.nan)
     return observed, std_errors, shininess_se, undetermined, shininess_undetermined
 
@@ -1677,8 +1679,10 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
     if shape is None:
         what = f"its colour (channel{'s' if len(channels) > 1 else ''} {channels})"
     else:
-        what = (f"{int(unsure.any(axis=0).sum())} of its {int(observed.any(axis=0).sum())} "
-                "observed texels (read only in combinations with others)")
+        # Texels as `FitResult.observed_texels` counts them: observed in every channel.
+        what = (f"{int((unsure.any(axis=0) & observed.all(axis=0)).sum())} of its "
+                f"{int(observed.all(axis=0).sum())} observed texels (read only in "
+                "combinations with others)")
     return {"parameters": [parameter], "combination": None,
             "description": f"the targets do not determine {what}: its standard error at the "
                            f"noise floor is over {THRESHOLD:g}"}
