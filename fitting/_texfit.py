@@ -187,7 +187,9 @@ class Coupling(eqx.Module):
     `(i, j)` and column texel `(i // sy + dy, j // sx + dx)`); the coarse one's rows are
     then this coupling's transpose, applied from its entries (`partner`, no entries of its
     own). Any other pair in ELL form: row `a` holds the entries at columns
-    `neighbours[a, :]` (padded with zero entries), flattened `(P, K)`. `slots[v]` places
+    `neighbours[a, :]` (padded with zero entries), flattened `(P, K)`; `whole`: every row
+    holds every column in order (a constant and the texture it covers, either way round),
+    so a product needs no gather. `slots[v]` places
     each of view `v`'s pixel contributions `(taps of row, taps of column, pixels)` among
     the flattened entries; `diagonal` (for `row == column`) is each row's own entry there
     (a zero where no pixel reads the row). `moving`: the entries change with the shininess
@@ -202,6 +204,7 @@ class Coupling(eqx.Module):
     stencil: bool = eqx.field(static=True, default=False)
     stride: tuple[int, int] = eqx.field(static=True, default=(1, 1))
     partner: int | None = eqx.field(static=True, default=None)
+    whole: bool = eqx.field(static=True, default=False)
 
     @property
     def width(self) -> int:
@@ -679,8 +682,9 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], 
                 own = rows == columns
                 own_slot[rows[own]] = slot_of_unique[own]
                 diagonal = jnp.asarray(own_slot, jnp.int32)
+            whole = offset is None and len(unique) == row.size * column.size
             out.append(Coupling(neighbours, tuple(slots), diagonal, p, q, moving,
-                                offset is not None, stride))
+                                offset is not None, stride, whole=whole))
             layouts.append((unique, slot_of_unique))
     where = {(c.row, c.column): k for k, c in enumerate(out)}
     out = [c if c.partner is None else Coupling(
@@ -791,14 +795,17 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], on
             # the coarse texel it lies in, then moved by the entry's offset.
             (h, w), (sy, sx) = column.shape, problem.couplings[coupling.partner].stride
             hc, wc = row.shape
-            # One product and block sum over all nine offsets (half the time of nine).
-            sums = (normal[coupling.partner].reshape(-1, len(STENCIL), h, w)
-                    * own.reshape(3, 1, h, w)).reshape(3, len(STENCIL), hc, sy, wc, sx).sum((3, 5))
+            # One product and block sum over all nine offsets (half the time of nine; the
+            # sum as a window reduction: on a CPU two thirds of the time of a reshaped sum).
+            products = (normal[coupling.partner].reshape(-1, len(STENCIL), h, w)
+                        * own.reshape(3, 1, h, w))
+            sums = jax.lax.reduce_window(products, 0.0, jax.lax.add, (1, 1, sy, sx),
+                                         (1, 1, sy, sx))
             part = sum(jnp.roll(sums[:, k], (dy, dx), axis=(1, 2))
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
-        else:
-            values = own[:, coupling.neighbours]
-            part = jnp.sum(entries.reshape(-1, *values.shape[1:]) * values, axis=-1)
+        else:  # at 256^2 the gather of a constant's row took 0.6 ms of a 4.8 ms product
+            values = own[:, None, :] if coupling.whole else own[:, coupling.neighbours]
+            part = jnp.sum(entries.reshape(-1, row.size, coupling.width) * values, axis=-1)
         parts[coupling.row] = parts[coupling.row] + part if coupling.row in parts else part
     return _joined(problem, parts)
 
