@@ -134,6 +134,14 @@ COLD_DISTANCE = 1.0
 # steps (109 in all; 90 with a limit of 20).
 START_TOLERANCE = 1e-3
 START_STEPS = 200
+# The outer solve stops at an accepted point whose Gauss-Newton step `d` is within
+# `max(t, NEWTON_FINISH sqrt(t))`, `t = atol + rtol |y|`, and takes that step to first
+# order (the point, its unknowns and residual along their Jacobians), at no further
+# projection: what that neglects is the next step, about `C d^2 <= C NEWTON_FINISH^2 t`,
+# within the tolerance for a curvature `C` below 1e4 (about 30 at the textured preset's
+# last points). On the 256^2 preset the outer solve then stops one point sooner (the last
+# one's step was 1.3e-8, against a tolerance of 4.7e-10).
+NEWTON_FINISH = 1e-2
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
 
@@ -252,6 +260,9 @@ class TexturedProblem(eqx.Module):
     channels: int = eqx.field(static=True, default=3)
     factored: tuple[int, ...] = eqx.field(static=True, default=())
     factors: "FixedFactors | None" = eqx.field(static=True, default=None)
+    # `A^T (b - A_fixed start)` over the blocks whose light does not move (`_moves`), once;
+    # `None` where a fixed block's light moves (and with it this).
+    still_pulled: Float[Array, "3 U"] | None = None
 
     @property
     def size(self) -> int:
@@ -438,7 +449,18 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                      _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
     staged = eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
                          is_leaf=lambda x: x is None)
+    if not any(_moves(staged, b) for b in blocks if not b.free):
+        left = [v.target - a for v, a in zip(staged.views, _apply(
+            staged, bases, staged.start, lambda b: not b.free))]
+        pulled = _apply_transpose(staged, bases, left, lambda b: not _moves(staged, b))
+        staged = eqx.tree_at(lambda p: p.still_pulled, staged, pulled,
+                             is_leaf=lambda x: x is None)
     return _with_factors(staged) if factored else staged
+
+
+def _moves(problem: TexturedProblem, block: Block) -> bool:
+    """Whether a block's light moves with the shininess (a moving lobe's specular)."""
+    return block.field == "specular" and any(v.lobe for v in problem.views)
 
 
 def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
@@ -1121,17 +1143,29 @@ def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array
     return (math.sqrt(problem.smoothness) * jnp.concatenate(rows, axis=1)).reshape(-1)
 
 
+def _pulled(problem: TexturedProblem, bases) -> tuple[list, Float[Array, "3 U"]]:
+    """The targets less the fixed blocks' light, `b - A_fixed start` per view, and `A^T` of
+    them."""
+    fixed = _apply(problem, bases, problem.start, lambda b: not b.free)
+    left = [v.target - a for v, a in zip(problem.views, fixed)]
+    if problem.still_pulled is None:
+        return left, _apply_transpose(problem, bases, left)
+    # The still blocks' share as staged (at 256^2 ~15 ms of a pass's ~23).
+    return left, problem.still_pulled + _apply_transpose(problem, bases, left,
+                                                         lambda b: _moves(problem, b))
+
+
 def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_steps: int,
-                    warm=None):
+                    warm=None, pulled=None):
     """The least-squares unknowns `(3, U)` at these bases, from `warm` (the start values by
-    default), to `tolerance` (`_solve`), and the CG steps taken."""
+    default), to `tolerance` (`_solve`), and the CG steps taken (`pulled`: `_pulled`'s
+    second, where known)."""
     start = problem.start
     # `A^T (b - A start)` as `A^T (b - A_fixed start) - N start`: the free blocks' share of
     # `A start` through the assembled normal matrix (a pixel reads only its own material's
     # blocks, all of whose free pairs are couplings) instead of a pass over the pixels.
-    fixed = _apply(problem, bases, start, lambda b: not b.free)
-    rhs = (_apply_transpose(problem, bases, [v.target - a for v, a in zip(problem.views, fixed)])
-           - _normal_product(problem, normal, start * problem.free_mask))
+    pulled = _pulled(problem, bases)[1] if pulled is None else pulled
+    rhs = pulled - _normal_product(problem, normal, start * problem.free_mask)
     if problem.smoothness:
         rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
     delta, steps = _solve(problem, normal, rhs * problem.free_mask, tolerance, max_steps,
@@ -1166,7 +1200,7 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, images
     column, from `warm` (`(S, 3, U)`), to `tolerance`; `images` is `A x`."""
     left = [v.target - a for v, a in zip(problem.views, images)]
     # Only the specular light moves with the shininess, and `A` is linear in the light.
-    moves = lambda b: b.field == "specular"
+    moves = lambda b: _moves(problem, b)
 
     def column(unit, start):
         _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)),
@@ -1226,13 +1260,21 @@ def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array,
     rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
     it found."""
     bases = _bases(problem, _shininess(problem, log_shininess))
-    x, _ = _solve_unknowns(problem, bases, _normal(problem, bases), START_TOLERANCE,
-                           START_STEPS, warm)
+    normal = _normal(problem, bases)
+    left, pulled = _pulled(problem, bases)
+    x, _ = _solve_unknowns(problem, bases, normal, START_TOLERANCE, START_STEPS, warm, pulled)
+    # `|A_free x - left|^2 = x^T N x - 2 x^T A^T left + |left|^2` per material, through the
+    # normal matrix (a product, against a pass over the pixels: at 256^2 ~4 against ~24 ms);
+    # the unknowns of a block are its material's.
+    free = x * problem.free_mask
+    share = jnp.sum(free * (_normal_product(problem, normal, free) - 2.0 * pulled), axis=0)
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
-    for view, image in zip(problem.views, _apply(problem, bases, x)):
+    for b in problem.blocks:
+        losses = losses.at[b.material].add(jnp.sum(share[b.offset:b.offset + b.size]))
+    for view, rest in zip(problem.views, left):
         material = view.terms.material.reshape(view.blend.shape)[:, 0]
-        losses = losses + jax.ops.segment_sum(jnp.sum((image - view.target) ** 2, axis=0),
-                                              material, num_segments=losses.shape[0])
+        losses = losses + jax.ops.segment_sum(jnp.sum(rest ** 2, axis=0), material,
+                                              num_segments=losses.shape[0])
     return losses, x
 
 
@@ -1285,7 +1327,8 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     returns is the one before the last accepted point (optimistix's Gauss-Newton family
     returns its previous state's), so the warm start is read from the state's `aux` where
     the solver keeps one. **Returns:** `(y, result, steps, (y, x, jac_x, jac_r, residual,
-    cg_steps))`, the projection at `y` itself."""
+    cg_steps))`: the last accepted point (its Gauss-Newton step taken to first order where
+    `_newton_finished`) and the projection at `y` itself."""
     fn = _outer_fn(solver, settings)
     options, tags = {}, frozenset()
     # The first point starts cold, as if `COLD_DISTANCE` from a warm start: solved roughly.
@@ -1313,7 +1356,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
             # A projection whose CG ran out of steps leaves noise no further point removes
             # (on random textured scenes near the solution, every point's 4000 steps): the
             # result then says the CG solve did not converge, at once.
-            terminate = (terminate | _newton_converged(solver, aux)
+            terminate = (terminate | _newton_finished(solver, aux)[0]
                          | (aux[5] >= settings.max_steps))
         else:
             aux = returned
@@ -1323,23 +1366,32 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     y, steps, _, aux, terminate, result = jax.lax.while_loop(cond, body, carry)
     result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
                                 optx.RESULTS.nonlinear_max_steps_reached, result)
+    finished, step = _newton_finished(solver, aux)
+    if hasattr(state, "aux"):  # the returned point is the last accepted one, or its step
+        step = jnp.where(finished & (aux[5] < settings.max_steps) & (steps > 0), step, 0.0)
+        y = jnp.where(steps > 0, aux[0] + step, y)
+        aux = (y, aux[1] + jnp.tensordot(step, aux[2], axes=1), aux[2], aux[3],
+               aux[4] + step @ aux[3], aux[5])
     return y, result, steps, aux
 
 
-def _newton_converged(solver, aux) -> Bool[Array, ""]:
+def _newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
     """Whether the Gauss-Newton step from the last accepted point (`aux`: its log-shininess,
-    Jacobian and residual) is within the solver's tolerance (`atol + rtol |y|`, each
-    component). Under variable projection the residual is a function of the shininess
-    alone, so a point the step would not move has converged, whatever noise the
-    projections leave in the residual; optimistix's own test also wants every entry of the
-    residual to change by less than `atol`, which that noise can exceed at every point (at
-    512^2 the outer solve went on and on, each point's solves one CG step long)."""
+    Jacobian and residual) is small enough to take to first order and stop
+    (`NEWTON_FINISH`, each component), and the step. Under variable projection the
+    residual is a function of the shininess alone, so a point the step would hardly move
+    has converged, whatever noise the projections leave in the residual; optimistix's own
+    test also wants every entry of the residual to change by less than `atol`, which that
+    noise can exceed at every point (at 512^2 the outer solve went on and on, each point's
+    solves one CG step long)."""
     y, jac_r, residual = aux[0], aux[3], aux[4]
     normal = jac_r @ jac_r.T
     ridge = 1e-12 * jnp.trace(normal) + jnp.finfo(normal.dtype).tiny
-    step = _spd_inverse(normal + ridge * jnp.eye(normal.shape[0], dtype=normal.dtype)) @ (
+    step = -_spd_inverse(normal + ridge * jnp.eye(normal.shape[0], dtype=normal.dtype)) @ (
         jac_r @ residual)
-    return jnp.all(jnp.abs(step) < solver.atol + solver.rtol * jnp.abs(y))
+    tolerance = solver.atol + solver.rtol * jnp.abs(y)
+    bound = jnp.maximum(tolerance, NEWTON_FINISH * jnp.sqrt(tolerance))
+    return jnp.all(jnp.abs(step) <= bound), step
 
 
 @eqx.filter_jit

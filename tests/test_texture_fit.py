@@ -237,12 +237,13 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
         np.testing.assert_allclose(x[c], want, atol=1e-8 * np.abs(want).max())
 
 
-@pytest.mark.parametrize("shift, converged", [(1e-12, True), (1e-11, True), (1e-8, False)])
+@pytest.mark.parametrize("shift, converged", [(1e-12, True), (1e-8, True), (1e-6, False)])
 def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, converged):
     """The outer solve's own stopping test: the Gauss-Newton step from the last accepted
-    point (its Jacobian and residual), against `atol + rtol |y|`, whatever the residual's
-    noise orthogonal to the Jacobian (the projections' solves leave such noise: each
-    residual entry moves by more than `atol` from point to point)."""
+    point (its Jacobian and residual), against `max(t, NEWTON_FINISH sqrt(t))` for `t =
+    atol + rtol |y|` (about 2e-7 here), whatever the residual's noise orthogonal to the
+    Jacobian (the projections' solves leave such noise: each residual entry moves by more
+    than `atol` from point to point); the step it would take, exactly."""
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
         jac_r = rng.normal(size=(2, 500))
@@ -252,7 +253,9 @@ def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, conv
         y = jnp.log(jnp.array([40.0, 200.0]))
         solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
         aux = (y, None, None, jnp.asarray(jac_r), jnp.asarray(residual), None)
-        assert bool(_texfit._newton_converged(solver, aux)) == converged
+        finished, step = _texfit._newton_finished(solver, aux)
+    assert bool(finished) == converged
+    np.testing.assert_allclose(step, [-shift, shift], rtol=1e-6)
 
 
 def _random_textured(tmp_path):
