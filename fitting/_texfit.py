@@ -418,9 +418,9 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
     for b in blocks:
         free_mask[0, b.offset:b.offset + b.size] = float(b.free)
     dtype = problem.fixed.shininess.dtype
-    couplings, layouts = _couplings(blocks, views)
+    couplings = _couplings(blocks, views)
     factored = _factored_blocks(blocks, couplings, factor_texels)
-    tiles = _tiles(blocks, couplings, layouts, float(smoothness), factored)
+    tiles = _tiles(blocks, couplings, float(smoothness), factored)
     staged = TexturedProblem(
         views=tuple(views),
         couplings=couplings,
@@ -510,11 +510,11 @@ def _grey(views) -> bool:
                and (not v.lobe or equal(np.asarray(v.specular_colors).T)) for v in views)
 
 
-def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
-           smoothness: float, factored: tuple[int, ...]) -> tuple[Tiles, ...]:
+def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], smoothness: float,
+           factored: tuple[int, ...]) -> tuple[Tiles, ...]:
     """The preconditioner's tiles of every free texture read by some pixel but those
-    `factored` (`layouts`: per coupling its entries' sorted keys `row * columns + column`
-    and their ELL slots)."""
+    `factored` (a texture's coupling to itself is a stencil: a tile's pairs one apart are
+    at their stencil slots, an entry of zero where no pixel reads both)."""
     out = []
     for k, coupling in enumerate(couplings):
         b = blocks[coupling.row]
@@ -528,11 +528,12 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], layouts,
             rows * columns, TILE * TILE)
         valid = texels >= 0
         texels = np.where(valid, texels, 0)
-        keys, slot_of_key = layouts[k]
-        wanted = texels[:, :, None] * b.size + texels[:, None, :]
-        found = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
-        pair = valid[:, :, None] & valid[:, None, :]
-        slots = np.where(pair & (keys[found] == wanted), slot_of_key[found], -1)
+        assert coupling.stencil, "a texture couples to itself by a stencil"
+        i = np.broadcast_to(texels[:, :, None], (len(texels), TILE * TILE, TILE * TILE))
+        j = np.broadcast_to(texels[:, None, :], i.shape)
+        places = _stencil_places(b, b, i.reshape(-1), j.reshape(-1), far=-1)[0].reshape(i.shape)
+        pair = valid[:, :, None] & valid[:, None, :] & (places >= 0)
+        slots = np.where(pair, places * b.size + i, -1)
         prior = None
         if smoothness:
             prior = np.zeros(slots.shape)
@@ -646,96 +647,102 @@ def _taps(view: TexturedView, k: int, block: Block) -> np.ndarray:
     return np.where(np.asarray(view.weight[k]) != 0, taps, taps[0])
 
 
-def _couplings(blocks: tuple[Block, ...], views) -> tuple[tuple[Coupling, ...], list]:
+def _couplings(blocks: tuple[Block, ...], views) -> tuple[Coupling, ...]:
     """The normal matrix's structure: per ordered pair of free blocks of one material read by
-    some pixel, the ELL columns of every row and where each pixel contribution lands; and
-    per coupling its entries' sorted keys `row * columns + column` with their slots."""
-    out, layouts = [], []
+    some pixel, the ELL columns of every row (or its stencil) and where each pixel
+    contribution lands."""
+    out = []
     for p, row in enumerate(blocks):
         for q, column in enumerate(blocks):
             if not (row.free and column.free and row.material == column.material):
                 continue
-            keys = []
+            pairs = []  # per view, each contribution's row and column texels
             for view in views:
                 start, end = view.ranges[p]
                 if start == end:
-                    keys.append(None)
+                    pairs.append(None)
                     continue
                 a, b = _taps(view, p, row), _taps(view, q, column)
-                keys.append((a[:, None, :] * column.size + b[None, :, :]).reshape(-1))
-            if all(k is None for k in keys):
+                shape = (len(a), len(b), end - start)
+                pairs.append((np.broadcast_to(a[:, None, :], shape).reshape(-1),
+                              np.broadcast_to(b[None, :, :], shape).reshape(-1)))
+            if all(pair is None for pair in pairs):
                 continue
-            unique, inverse = np.unique(np.concatenate([k for k in keys if k is not None]),
-                                        return_inverse=True)
-            rows, columns = unique // column.size, unique % column.size
+            rows = np.concatenate([pair[0] for pair in pairs if pair is not None])
+            columns = np.concatenate([pair[1] for pair in pairs if pair is not None])
             moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
             # Against a finer texture it couples to by a strided stencil, this block's rows
             # are that stencil's transpose (the normal matrix is symmetric; its pairs are
             # these, transposed): no entries of their own (the partner is found below).
-            if _stencil_offsets(column, row, columns, rows)[1] != (1, 1):
+            if (row.shape != column.shape
+                    and _stencil_places(column, row, columns, rows)[1] != (1, 1)):
                 out.append(Coupling(None, (None,) * len(views), None, p, q, moving, partner=-1))
-                layouts.append(None)
                 continue
-            offset, stride = _stencil_offsets(row, column, rows, columns)
-            if offset is not None:
+            places, stride = _stencil_places(row, column, rows, columns)
+            whole = False
+            if places is not None:  # each contribution's slot from its place: no sort
                 neighbours, width = None, len(STENCIL)
-                slot_of_unique = offset * row.size + rows
+                slot = places * row.size + rows
                 own_slot = STENCIL.index((0, 0)) * row.size + np.arange(row.size)
             else:
-                counts = np.bincount(rows, minlength=row.size)
+                unique, inverse = np.unique(rows * column.size + columns, return_inverse=True)
+                unique_rows, unique_columns = unique // column.size, unique % column.size
+                counts = np.bincount(unique_rows, minlength=row.size)
                 width = max(int(counts.max()), 1)
                 first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-                position = np.arange(len(unique)) - first[rows]
+                position = np.arange(len(unique)) - first[unique_rows]
                 neighbours = np.zeros((row.size, width), np.int64)
-                neighbours[rows, position] = columns
+                neighbours[unique_rows, position] = unique_columns
                 neighbours = jnp.asarray(neighbours, jnp.int32)
-                slot_of_unique = rows * width + position
+                slot_of_unique = unique_rows * width + position
+                slot = slot_of_unique[inverse.reshape(-1)]
                 own_slot = np.arange(row.size) * width  # a pad (zero) where no pixel reads
-            slots, used = [], 0
-            for k in keys:
-                if k is None:
-                    slots.append(None)
-                else:
-                    slots.append(jnp.asarray(slot_of_unique[inverse[used:used + len(k)]],
-                                             jnp.int32))
-                    used += len(k)
-            diagonal = None
-            if p == q:
-                own = rows == columns
-                own_slot[rows[own]] = slot_of_unique[own]
-                diagonal = jnp.asarray(own_slot, jnp.int32)
-            whole = offset is None and len(unique) == row.size * column.size
-            out.append(Coupling(neighbours, tuple(slots), diagonal, p, q, moving,
-                                offset is not None, stride, whole=whole))
-            layouts.append((unique, slot_of_unique))
+                own = unique_rows == unique_columns
+                own_slot[unique_rows[own]] = slot_of_unique[own]
+                whole = len(unique) == row.size * column.size
+            ends = np.cumsum([0] + [0 if pair is None else len(pair[0]) for pair in pairs])
+            slots = tuple(None if pair is None else jnp.asarray(slot[ends[v]:ends[v + 1]],
+                                                                jnp.int32)
+                          for v, pair in enumerate(pairs))
+            diagonal = jnp.asarray(own_slot, jnp.int32) if p == q else None
+            out.append(Coupling(neighbours, slots, diagonal, p, q, moving, places is not None,
+                                stride, whole=whole))
     where = {(c.row, c.column): k for k, c in enumerate(out)}
-    out = [c if c.partner is None else Coupling(
+    return tuple(c if c.partner is None else Coupling(
         None, c.slots, None, c.row, c.column, c.moving, partner=where[(c.column, c.row)])
-        for c in out]
-    return tuple(out), layouts
+        for c in out)
 
 
-def _stencil_offsets(row: Block, column: Block, rows: np.ndarray, columns: np.ndarray
-                     ) -> tuple[np.ndarray | None, tuple[int, int]]:
-    """`(places, stride)`: each entry's place in `STENCIL` and the stride, when both blocks
+def _stencil_places(row: Block, column: Block, rows: np.ndarray, columns: np.ndarray,
+                    far: int | None = None) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """`(places, stride)`: each pair's place in `STENCIL` and the stride, when both blocks
     are textures, the row one `stride` times the column one's size (`(1, 1)`: one shape),
-    and every entry couples row texel `(i, j)` to column texels at most one from
-    `(i // sy, j // sx)` (across the edge too: the modular difference); else `None`."""
+    and every pair couples row texel `(i, j)` to a column texel at most one from
+    `(i // sy, j // sx)` (across the edge too: the modular difference); else `(None, (1,
+    1))`. With `far` given, pairs farther apart are at place `far` instead."""
     if row.shape is None or column.shape is None:
         return None, (1, 1)
     (h, w), (hc, wc) = row.shape, column.shape
     if h % hc or w % wc:
         return None, (1, 1)
     stride = (h // hc, w // wc)
-    out = np.zeros(len(rows), np.int64)
+    out = np.zeros(len(rows), np.int32)
+    rows, columns = rows.astype(np.int32), columns.astype(np.int32)
     for a, b, size, step, place in ((rows // w, columns // wc, hc, stride[0], 3),
                                     (rows % w, columns % wc, wc, stride[1], 1)):
-        gap = (b - a // step) % size
-        delta = np.where(gap == 0, 0, np.where(gap == 1, 1, np.where(gap == size - 1, -1, 2)))
-        if np.any(delta == 2):
-            return None, (1, 1)
-        out += (delta + 1) * place
-    return out, stride
+        # Each difference's place along the axis, from a table over `(-size, size)` (the
+        # gap modulo `size`: 0, 1, 2 for -1, 0, +1, in this order of precedence where the
+        # texture is 1 or 2 texels wide; beyond the stencil's range for a pair farther
+        # apart): at 256^2 half the time of comparisons and a modulo.
+        table = np.full(2 * size, len(STENCIL) ** 2, np.int32)
+        table[[size - 1, -1]] = 0
+        table[[(size + 1) % (2 * size), 1 % (2 * size)]] = 2
+        table[size] = 1
+        out += np.take(table, b - (a if step == 1 else a // step) + size) * place
+    apart = out >= len(STENCIL)
+    if far is not None:
+        return np.where(apart, far, out), stride
+    return (None, (1, 1)) if np.any(apart) else (out.astype(np.int64), stride)
 
 
 def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "C PK"]:
