@@ -1557,20 +1557,32 @@ def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
             and np.array_equal(a.data, b.data))
 
 
-def _reach(problem: TexturedProblem, blocks: tuple[int, ...], support: np.ndarray
-           ) -> np.ndarray:
+def _reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
     """`support` (a mask over the unknowns) widened by `REACH_MARGIN` texels within each of
     these texture blocks (across the edge where it repeats)."""
     out = support.copy()
     size = 2 * REACH_MARGIN + 1
-    for k in blocks:
-        b = problem.blocks[k]
+    for b in textures:
         part = support[b.offset:b.offset + b.size]
-        if part.any():
+        (h, w), count = b.shape, int(part.sum())
+        if count == 0:
+            continue
+        if count * size * size >= part.size:
             grown = scipy.ndimage.maximum_filter(
                 part.reshape(b.shape).astype(np.uint8), size=size,
-                mode="wrap" if b.wrap == "repeat" else "constant")
-            out[b.offset:b.offset + b.size] = grown.reshape(-1) > 0
+                mode="wrap" if b.wrap == "repeat" else "constant").reshape(-1) > 0
+        else:  # a few texels (a coarse texel's footprint): their windows, not a filter
+            # over the whole texture (at 256^2, 1025 filters took 0.5 s)
+            rows, columns = np.divmod(np.flatnonzero(part), w)
+            offsets = np.arange(-REACH_MARGIN, REACH_MARGIN + 1)
+            rows = (rows[:, None, None] + offsets[None, :, None]).repeat(size, axis=2)
+            columns = (columns[:, None, None] + offsets[None, None, :]).repeat(size, axis=1)
+            if b.wrap == "repeat":
+                rows, columns = rows % h, columns % w
+            inside = (rows >= 0) & (rows < h) & (columns >= 0) & (columns < w)
+            grown = np.zeros(part.size, bool)
+            grown[rows[inside] * w + columns[inside]] = True
+        out[b.offset:b.offset + b.size] = grown
     return out
 
 
@@ -1647,7 +1659,8 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         for k in range(coarse.size):
             support = np.zeros(problem.size, bool)
             support[pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]]] = True
-            reaches.append(np.flatnonzero(_reach(problem, fine_blocks, support & fine)))
+            reaches.append(np.flatnonzero(_reach([problem.blocks[k] for k in fine_blocks],
+                                                 support & fine)))
         groups = _colour(reaches, problem.size)
     group_of = np.zeros(coarse.size, np.int64)
     for g, group in enumerate(groups):

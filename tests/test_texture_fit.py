@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+import scipy.ndimage
 from helpers import dataset
 
 import data_synth
@@ -586,3 +587,23 @@ def test_init_file_gives_the_start_textures(tmp_path):
     with pytest.raises(dl.InputError, match=r"materials\.print\.ambient is a texture, but the "
                                             r"scene's print\.ambient is one colour"):
         init_with(ambient={"texture": "albedo.exr"})
+
+
+@pytest.mark.parametrize("wrap", ["repeat", "clamp"])
+@pytest.mark.parametrize("count", [1, 4, 12, 40])
+def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, count):
+    """`_reach` (the texels a coarse unknown's column couples to, widened by
+    `REACH_MARGIN`): a few texels' windows, or a maximum filter for a wide support, as the
+    filter over the whole texture gives (across the edge where it repeats, to the border
+    where it clamps)."""
+    rng = np.random.default_rng(count)
+    shape = (41, 37)  # windows up to 18 texels, a filter from 19
+    texture = _texfit.Block(0, "diffuse", shape, 1, True, wrap=wrap)
+    support = np.zeros(1 + texture.size, bool)
+    support[0] = True
+    support[1 + rng.choice(texture.size, count, replace=False)] = True
+    want = support.copy()
+    want[1:] = scipy.ndimage.maximum_filter(
+        support[1:].reshape(shape).astype(np.uint8), size=2 * _texfit.REACH_MARGIN + 1,
+        mode="wrap" if wrap == "repeat" else "constant").reshape(-1) > 0
+    np.testing.assert_array_equal(_texfit._reach([texture], support), want)
