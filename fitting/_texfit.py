@@ -1558,32 +1558,35 @@ def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
 
 
 def _reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
-    """`support` (a mask over the unknowns) widened by `REACH_MARGIN` texels within each of
-    these texture blocks (across the edge where it repeats)."""
-    out = support.copy()
-    size = 2 * REACH_MARGIN + 1
+    """The unknowns `support` (sorted indices) and those within `REACH_MARGIN` texels of them
+    in each of these texture blocks (across the edge where it repeats), sorted. A maximum
+    filter over the box the support spans, not the whole texture: at 256^2 one over the
+    whole texture for each of 1025 coarse unknowns took 0.5 s."""
+    out = [support]
     for b in textures:
-        part = support[b.offset:b.offset + b.size]
-        (h, w), count = b.shape, int(part.sum())
-        if count == 0:
+        low, high = np.searchsorted(support, [b.offset, b.offset + b.size])
+        if low == high:
             continue
-        if count * size * size >= part.size:
-            grown = scipy.ndimage.maximum_filter(
-                part.reshape(b.shape).astype(np.uint8), size=size,
-                mode="wrap" if b.wrap == "repeat" else "constant").reshape(-1) > 0
-        else:  # a few texels (a coarse texel's footprint): their windows, not a filter
-            # over the whole texture (at 256^2, 1025 filters took 0.5 s)
-            rows, columns = np.divmod(np.flatnonzero(part), w)
-            offsets = np.arange(-REACH_MARGIN, REACH_MARGIN + 1)
-            rows = (rows[:, None, None] + offsets[None, :, None]).repeat(size, axis=2)
-            columns = (columns[:, None, None] + offsets[None, None, :]).repeat(size, axis=1)
-            if b.wrap == "repeat":
-                rows, columns = rows % h, columns % w
-            inside = (rows >= 0) & (rows < h) & (columns >= 0) & (columns < w)
-            grown = np.zeros(part.size, bool)
-            grown[rows[inside] * w + columns[inside]] = True
-        out[b.offset:b.offset + b.size] = grown
-    return out
+        (h, w), margin = b.shape, REACH_MARGIN
+        rows, columns = np.divmod(support[low:high] - b.offset, w)
+        if b.wrap == "repeat":  # from the first texel the short way round (a smaller box)
+            rows = rows[0] + (rows - rows[0] + h // 2) % h - h // 2
+            columns = columns[0] + (columns - columns[0] + w // 2) % w - w // 2
+        top, left = rows.min() - margin, columns.min() - margin
+        box = np.zeros((rows.max() + margin + 1 - top, columns.max() + margin + 1 - left),
+                       np.uint8)
+        box[rows - top, columns - left] = 1
+        rows, columns = np.nonzero(scipy.ndimage.maximum_filter(box, size=2 * margin + 1,
+                                                                mode="constant"))
+        rows, columns = rows + top, columns + left
+        if b.wrap == "repeat":
+            rows, columns = rows % h, columns % w
+        inside = (rows >= 0) & (rows < h) & (columns >= 0) & (columns < w)
+        out.append(rows[inside] * w + columns[inside] + b.offset)
+    # Sorted and deduplicated by a sort (a box wider than a repeating texture covers some
+    # texels twice): numpy's `unique` hashes, 5 times slower on these.
+    out = np.sort(np.concatenate(out))
+    return out[np.concatenate([[True], out[1:] != out[:-1]])] if out.size else out
 
 
 def _colour(reaches: list[np.ndarray], size: int) -> list[list[int]]:
@@ -1656,11 +1659,10 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
     if coarse.size:
         # The coarse unknowns' reaches among the fine texels (in any channel), coloured.
         pattern = sum(abs(m[:, coarse]) for m in matrices).tocsc()
+        textures = [problem.blocks[k] for k in fine_blocks]
         for k in range(coarse.size):
-            support = np.zeros(problem.size, bool)
-            support[pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]]] = True
-            reaches.append(np.flatnonzero(_reach([problem.blocks[k] for k in fine_blocks],
-                                                 support & fine)))
+            support = np.sort(pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]])
+            reaches.append(_reach(textures, support[fine[support]]))
         groups = _colour(reaches, problem.size)
     group_of = np.zeros(coarse.size, np.int64)
     for g, group in enumerate(groups):

@@ -590,20 +590,26 @@ def test_init_file_gives_the_start_textures(tmp_path):
 
 
 @pytest.mark.parametrize("wrap", ["repeat", "clamp"])
-@pytest.mark.parametrize("count", [1, 4, 12, 40])
-def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, count):
+@pytest.mark.parametrize("shape, count", [((41, 37), 1), ((41, 37), 4), ((41, 37), 40),
+                                          ((5, 3), 2), ((1, 7), 3)])
+@pytest.mark.parametrize("seam", [False, True])
+def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, seam):
     """`_reach` (the texels a coarse unknown's column couples to, widened by
-    `REACH_MARGIN`): a few texels' windows, or a maximum filter for a wide support, as the
-    filter over the whole texture gives (across the edge where it repeats, to the border
-    where it clamps)."""
+    `REACH_MARGIN`) as a maximum filter over the whole texture gives (across the edge where
+    it repeats, to the border where it clamps): for random texels, and for a footprint
+    across the corner where the edges meet."""
     rng = np.random.default_rng(count)
-    shape = (41, 37)  # windows up to 18 texels, a filter from 19
     texture = _texfit.Block(0, "diffuse", shape, 1, True, wrap=wrap)
     support = np.zeros(1 + texture.size, bool)
     support[0] = True
-    support[1 + rng.choice(texture.size, count, replace=False)] = True
+    if seam:  # a 3 x 3 footprint around the top left texel
+        rows, columns = np.meshgrid(np.arange(-1, 2) % shape[0], np.arange(-1, 2) % shape[1])
+        support[1 + rows.ravel() * shape[1] + columns.ravel()] = True
+    else:
+        support[1 + rng.choice(texture.size, count, replace=False)] = True
     want = support.copy()
     want[1:] = scipy.ndimage.maximum_filter(
         support[1:].reshape(shape).astype(np.uint8), size=2 * _texfit.REACH_MARGIN + 1,
         mode="wrap" if wrap == "repeat" else "constant").reshape(-1) > 0
-    np.testing.assert_array_equal(_texfit._reach([texture], support), want)
+    np.testing.assert_array_equal(_texfit._reach([texture], np.flatnonzero(support)),
+                                  np.flatnonzero(want))
