@@ -718,8 +718,8 @@ def _stencil_places(row: Block, column: Block, rows: np.ndarray, columns: np.nda
     """`(places, stride)`: each pair's place in `STENCIL` and the stride, when both blocks
     are textures, the row one `stride` times the column one's size (`(1, 1)`: one shape),
     and every pair couples row texel `(i, j)` to a column texel at most one from
-    `(i // sy, j // sx)` (across the edge too: the modular difference); else `(None, (1,
-    1))`. With `far` given, pairs farther apart are at place `far` instead."""
+    `(i // sy, j // sx)` (across the edge too: the modular difference); else no places and
+    the stride `(1, 1)`. With `far` given, pairs farther apart are at place `far` instead."""
     if row.shape is None or column.shape is None:
         return None, (1, 1)
     (h, w), (hc, wc) = row.shape, column.shape

@@ -287,6 +287,30 @@ def test_each_shininess_moves_its_own_pixels_and_the_solves_converge(tmp_path):
     assert int(steps) < 300, int(steps)
 
 
+@pytest.mark.parametrize("free", [fitting.DEFAULT_FREE, ("diffuse", "shininess")])
+def test_start_grid_losses_are_the_pixels_sums_of_squares(tmp_path, free):
+    """The start grid ranks each material's projected loss, computed through the normal
+    matrix (`x^T N x - 2 x^T A^T b' + |b'|^2`): the per-material sums of squares of the
+    pixels' residuals `A x - b`, at a rough projection (any `x`: an identity), on
+    `_random_textured` (three materials, one out of view), with every colour free and with
+    fixed (moving) specular textures."""
+    path = _random_textured(tmp_path)
+    _, exact = _exact(path)
+    with jax.enable_x64(True):
+        staged = _small_problem(path, exact, free=free)
+        for value in (3.0, 6.0):
+            y = jnp.full((len(staged.shininess_free),), value)
+            losses, x = _texfit._material_losses(staged, y, staged.start)
+            bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+            want = np.zeros(staged.shininess.shape)
+            for view, image in zip(staged.views, _texfit._apply(staged, bases, x)):
+                material = np.asarray(view.terms.material.reshape(view.blend.shape)[:, 0])
+                np.add.at(want, material, np.sum(np.asarray(image - view.target) ** 2, axis=0))
+            # The identity's cancellation leaves ~1e-15 of the targets' squares.
+            floor = 1e-13 * sum(float(np.sum(np.asarray(v.target) ** 2)) for v in staged.views)
+            np.testing.assert_allclose(losses, want, rtol=1e-9, atol=floor)
+            assert want.max() > 1e3 * floor
+
 def test_a_random_textured_scene_fits_what_it_shows_and_names_what_it_cannot(tmp_path):
     """On `_random_textured`: the fit converges; m1's ambient colour and shininess are the
     truth; m0's ambient colour and shininess, which the targets do not determine, are
