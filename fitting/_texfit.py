@@ -449,18 +449,18 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                      _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
     staged = eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
                          is_leaf=lambda x: x is None)
-    if not any(_moves(staged, b) for b in blocks if not b.free):
-        left = [v.target - a for v, a in zip(staged.views, _apply(
-            staged, bases, staged.start, lambda b: not b.free))]
-        pulled = _apply_transpose(staged, bases, left, lambda b: not _moves(staged, b))
+    if not any(_moves(views, b) for b in blocks if not b.free):
+        pulled = _apply_transpose(staged, bases, _left(staged, bases),
+                                  lambda b: not _moves(views, b))
         staged = eqx.tree_at(lambda p: p.still_pulled, staged, pulled,
                              is_leaf=lambda x: x is None)
     return _with_factors(staged) if factored else staged
 
 
-def _moves(problem: TexturedProblem, block: Block) -> bool:
-    """Whether a block's light moves with the shininess (a moving lobe's specular)."""
-    return block.field == "specular" and any(v.lobe for v in problem.views)
+def _moves(views, block: Block) -> bool:
+    """Whether a block's light moves with the shininess in these views (a moving lobe's
+    specular)."""
+    return block.field == "specular" and any(v.lobe for v in views)
 
 
 def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
@@ -670,7 +670,7 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[Coupling, ...]:
                 continue
             rows = np.concatenate([pair[0] for pair in pairs if pair is not None])
             columns = np.concatenate([pair[1] for pair in pairs if pair is not None])
-            moving = any(v.lobe for v in views) and "specular" in (row.field, column.field)
+            moving = _moves(views, row) or _moves(views, column)
             # Against a finer texture it couples to by a strided stencil, this block's rows
             # are that stencil's transpose (the normal matrix is symmetric; its pairs are
             # these, transposed): no entries of their own (the partner is found below).
@@ -1150,16 +1150,20 @@ def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array
     return (math.sqrt(problem.smoothness) * jnp.concatenate(rows, axis=1)).reshape(-1)
 
 
-def _pulled(problem: TexturedProblem, bases) -> tuple[list, Float[Array, "3 U"]]:
-    """The targets less the fixed blocks' light, `b - A_fixed start` per view, and `A^T` of
-    them."""
+def _left(problem: TexturedProblem, bases) -> list:
+    """The targets less the fixed blocks' light, `b - A_fixed start`, per view."""
     fixed = _apply(problem, bases, problem.start, lambda b: not b.free)
-    left = [v.target - a for v, a in zip(problem.views, fixed)]
+    return [v.target - a for v, a in zip(problem.views, fixed)]
+
+
+def _pulled(problem: TexturedProblem, bases) -> tuple[list, Float[Array, "3 U"]]:
+    """`_left`'s and `A^T` of it."""
+    left = _left(problem, bases)
     if problem.still_pulled is None:
         return left, _apply_transpose(problem, bases, left)
     # The still blocks' share as staged (at 256^2 ~15 ms of a pass's ~23).
-    return left, problem.still_pulled + _apply_transpose(problem, bases, left,
-                                                         lambda b: _moves(problem, b))
+    return left, problem.still_pulled + _apply_transpose(
+        problem, bases, left, lambda b: _moves(problem.views, b))
 
 
 def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_steps: int,
@@ -1207,7 +1211,7 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, images
     column, from `warm` (`(S, 3, U)`), to `tolerance`; `images` is `A x`."""
     left = [v.target - a for v, a in zip(problem.views, images)]
     # Only the specular light moves with the shininess, and `A` is linear in the light.
-    moves = lambda b: _moves(problem, b)
+    moves = lambda b: _moves(problem.views, b)
 
     def column(unit, start):
         _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)),
@@ -1373,8 +1377,8 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     y, steps, _, aux, terminate, result = jax.lax.while_loop(cond, body, carry)
     result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
                                 optx.RESULTS.nonlinear_max_steps_reached, result)
-    finished, step = _newton_finished(solver, aux)
     if hasattr(state, "aux"):  # the returned point is the last accepted one, or its step
+        finished, step = _newton_finished(solver, aux)
         step = jnp.where(finished & (aux[5] < settings.max_steps) & (steps > 0), step, 0.0)
         y = jnp.where(steps > 0, aux[0] + step, y)
         aux = (y, aux[1] + jnp.tensordot(step, aux[2], axes=1), aux[2], aux[3],
@@ -1752,6 +1756,11 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     return observed, std_errors, shininess_se, undetermined, shininess_undetermined
 
 
+def _undetermined(parameter: str, description: str) -> dict:
+    """A `FitResult.undetermined` entry for one parameter on its own."""
+    return {"parameters": [parameter], "combination": None, "description": description}
+
+
 def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray,
                         shape: tuple[int, int] | None) -> dict:
     """`FitResult.undetermined`'s entry for a field some of whose unknowns `unsure` (`(3,
@@ -1764,9 +1773,8 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
         what = (f"{int((unsure.any(axis=0) & observed.all(axis=0)).sum())} of its "
                 f"{int(observed.all(axis=0).sum())} observed texels (read only in "
                 "combinations with others)")
-    return {"parameters": [parameter], "combination": None,
-            "description": f"the targets do not determine {what}: its standard error at the "
-                           f"noise floor is over {THRESHOLD:g}"}
+    return _undetermined(parameter, f"the targets do not determine {what}: its standard "
+                                    f"error at the noise floor is over {THRESHOLD:g}")
 
 
 def _step_reason(result, steps: int) -> str:
@@ -1831,10 +1839,10 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
             if b.free:
                 std.setdefault(name, {})[b.field] = std_errors[:, rows][:, 0].tolist()
                 if not observed[:, rows].all():
-                    undetermined.append({
-                        "parameters": [f"{name}.{b.field}"], "combination": None,
-                        "description": f"read by no usable pixel (or below {FAINT:g} of the "
-                                       "material's strongest): left at its start value"})
+                    undetermined.append(_undetermined(
+                        f"{name}.{b.field}", f"read by no usable pixel (or below {FAINT:g} "
+                                             "of the material's strongest): left at its "
+                                             "start value"))
             continue
         h, w = b.shape
         texels = x[:, rows].T.reshape(h, w, 3)
@@ -1848,19 +1856,18 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
             observed_texels.setdefault(name, {})[b.field] = seen
             texture_se.setdefault(name, {})[b.field] = std_errors[:, rows].T.reshape(h, w, 3)
             if not seen.all():
-                undetermined.append({
-                    "parameters": [f"{name}.{b.field}"], "combination": None,
-                    "description": f"{int((~seen).sum())} of {h * w} texels of {name}'s "
-                                   f"{b.field} texture are read by no usable pixel (or below "
-                                   f"{FAINT:g} of the material's strongest): left at their "
-                                   "start values"})
+                undetermined.append(_undetermined(
+                    f"{name}.{b.field}", f"{int((~seen).sum())} of {h * w} texels of "
+                                         f"{name}'s {b.field} texture are read by no usable "
+                                         f"pixel (or below {FAINT:g} of the material's "
+                                         "strongest): left at their start values"))
     for k, m in enumerate(staged.shininess_free):
         std.setdefault(names[m], {})["shininess"] = float(shininess_se[k])
         if shininess_unsure[k]:
-            undetermined.append({
-                "parameters": [f"{names[m]}.shininess"], "combination": None,
-                "description": "no pixel's highlight tells it (its standard error at the "
-                               f"noise floor is over {THRESHOLD:g} in log shininess)"})
+            undetermined.append(_undetermined(
+                f"{names[m]}.shininess", "no pixel's highlight tells it (its standard error "
+                                         f"at the noise floor is over {THRESHOLD:g} in log "
+                                         "shininess)"))
     materials = dl.unstack_materials(dl.Material(
         **{f: jnp.asarray(v) for f, v in values.items()}, shininess=jnp.asarray(shininess)))
     reason = _step_reason(result, steps)
