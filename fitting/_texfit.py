@@ -76,6 +76,7 @@ from jaxtyping import Array, Bool, Float, Int
 import difflight as dl
 
 from ._analysis import FitResult
+from ._cache import Program
 from ._identify import NOISE_FLOOR, THRESHOLD
 from ._params import LOG_SHININESS_LIMIT, MATERIAL_FIELDS, resolve_free, shininess_of
 from ._problem import Problem, _light_of_field, build_problem
@@ -387,23 +388,15 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                 corner.append(None)
                 weight.append(None)
             else:
-                taps, w = dl.texture_taps(b.shape, uv[start:end], wrap=b.wrap, filter=b.filter)
+                taps, w = _texture_taps(b.shape, jnp.asarray(uv[start:end]), b.wrap, b.filter)
                 texel, w = _corner_taps(b.shape, np.asarray(taps), np.asarray(w))
                 corner.append(jnp.asarray(texel, jnp.int32))
                 weight.append(jnp.asarray(w, dtype))
         lobe = "specular" in fields and view.plan.lobe
-        basis = []
-        for field in fields:
-            if field == "specular" and lobe:
-                light = jnp.zeros_like(view.light_in[0])
-            else:
-                light = _light_of_field(field, view.light_in, view.specular_in)
-            basis.append((_blend(view.blend, light) * view.sqrt_weight).T)
-        fixed_light = (_blend(view.blend, view.constant) if view.plan.constant
-                       else jnp.zeros_like(view.target))
+        basis, target = _view_arrays(view, fields, lobe)
         views.append(TexturedView(
-            basis=jnp.stack(basis),
-            target=((view.target - fixed_light) * view.sqrt_weight).T,
+            basis=basis,
+            target=target,
             sqrt_weight=view.sqrt_weight.T,
             corner=tuple(corner),
             weight=tuple(weight),
@@ -441,20 +434,56 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         channels=1 if _grey(views) else 3,
         factored=factored,
     )
-    # The entries that do not move with the shininess, once (the staged bases hold them).
-    bases = [v.basis for v in staged.views]
-    fixed = tuple(None if c.moving else _entries(staged, bases, c) for c in couplings)
-    staged = eqx.tree_at(lambda p: p.fixed_entries, staged, fixed, is_leaf=lambda x: x is None)
-    inverses = tuple(None if couplings[t.coupling].moving else
-                     _tile_inverse(staged, t, fixed[t.coupling]) for t in tiles)
-    staged = eqx.tree_at(lambda p: p.fixed_tile_inverses, staged, inverses,
-                         is_leaf=lambda x: x is None)
-    if not any(_moves(views, b) for b in blocks if not b.free):
-        pulled = _apply_transpose(staged, bases, _left(staged, bases),
-                                  lambda b: not _moves(views, b))
-        staged = eqx.tree_at(lambda p: p.still_pulled, staged, pulled,
-                             is_leaf=lambda x: x is None)
+    staged = _with_still_arrays(staged)
     return _with_factors(staged) if factored else staged
+
+
+@Program
+def _texture_taps(shape: tuple[int, int], uv: Float[Array, "N 2"], wrap: str, filter: str):
+    """`dl.texture_taps`, compiled (and kept on disk: staging calls it per view and texture,
+    where its two dozen operations one by one cost a fresh process ~0.5 s at 256^2)."""
+    return dl.texture_taps(shape, uv, wrap=wrap, filter=filter)
+
+
+@Program
+def _view_arrays(view, fields: tuple[str, ...], lobe: bool
+                 ) -> tuple[Float[Array, "F 3 N"], Float[Array, "3 N"]]:
+    """A staged view's weighted light per field (zero for specular while its lobe moves)
+    and its weighted target less the fixed fields' light, channel-major."""
+    basis = []
+    for field in fields:
+        if field == "specular" and lobe:
+            light = jnp.zeros_like(view.light_in[0])
+        else:
+            light = _light_of_field(field, view.light_in, view.specular_in)
+        basis.append((_blend(view.blend, light) * view.sqrt_weight).T)
+    fixed_light = (_blend(view.blend, view.constant) if view.plan.constant
+                   else jnp.zeros_like(view.target))
+    return jnp.stack(basis), ((view.target - fixed_light) * view.sqrt_weight).T
+
+
+@Program
+def _still_arrays(problem: TexturedProblem):
+    """What does not move with the shininess, staged once: the couplings' entries and the
+    tiles' inverses (`None` for moving ones) and, where no fixed block's light moves,
+    `still_pulled`. One compiled program (kept on disk), not a few hundred operations one
+    by one: those cost a fresh process ~2.5 s at 256^2."""
+    bases = [v.basis for v in problem.views]  # the staged bases hold the still light
+    fixed = tuple(None if c.moving else _entries(problem, bases, c) for c in problem.couplings)
+    inverses = tuple(None if problem.couplings[t.coupling].moving else
+                     _tile_inverse(problem, t, fixed[t.coupling]) for t in problem.tiles)
+    pulled = None
+    if not any(_moves(problem.views, b) for b in problem.blocks if not b.free):
+        pulled = _apply_transpose(problem, bases, _left(problem, bases),
+                                  lambda b: not _moves(problem.views, b))
+    return fixed, inverses, pulled
+
+
+def _with_still_arrays(problem: TexturedProblem) -> TexturedProblem:
+    """The problem with `_still_arrays` staged into it."""
+    fixed, inverses, pulled = _still_arrays(problem)
+    return dataclasses.replace(problem, fixed_entries=fixed, fixed_tile_inverses=inverses,
+                               still_pulled=pulled)
 
 
 def _moves(views, block: Block) -> bool:
@@ -1289,7 +1318,7 @@ def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array,
     return losses, x
 
 
-@eqx.filter_jit
+@Program
 def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     """Per material with a free shininess, the start (its given value or one of a log grid)
     whose projected loss is least: a lobe that starts on no pixel would not move."""
@@ -1329,7 +1358,7 @@ def _outer_fn(solver, settings: CGSettings):
     return lambda y, args: (lambda r, aux: (0.5 * jnp.sum(r ** 2), aux))(*residual(y, args))
 
 
-@eqx.filter_jit
+@Program
 def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettings):
     """The outer solve, stepped here with optimistix's `init`, `step` and `terminate` (as
     `optx.least_squares` steps it) so that each point's projection and Jacobians start from
@@ -1405,7 +1434,7 @@ def _newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
     return jnp.all(jnp.abs(step) <= bound), step
 
 
-@eqx.filter_jit
+@Program
 def _final(problem: TexturedProblem, y):
     return _project(y, problem)
 
@@ -1490,7 +1519,7 @@ def _probes(problem: TexturedProblem, blocks: tuple[int, ...], spacing: int) -> 
     return np.stack(probes) if probes else np.zeros((0, problem.size))
 
 
-@eqx.filter_jit
+@Program
 def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "_C _PK"], ...]:
     return _normal(problem, _bases(problem, _shininess(problem, y)))
 

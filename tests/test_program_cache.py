@@ -1,13 +1,19 @@
 """`fitting._cache.Program`: traced programs kept on disk under a key of everything the trace
 depends on, loaded instead of traced again, and never shared between different traces."""
 
+import sys
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import dataset
 
-from fitting import _cache
+import data_synth
+import difflight as dl
+import fitting
+from fitting import _cache, _texfit
 from fitting._cache import Program, _key
 
 
@@ -92,3 +98,44 @@ def test_inside_another_trace_it_is_part_of_that_trace(programs):
     outer = jax.jit(lambda v: program(Scaled(v, 2), 1.0)[0].values)
     np.testing.assert_allclose(outer(jnp.arange(3.0)), np.arange(3.0) ** 2 + 1)
     assert not list(programs.glob("*.bin"))
+
+
+def _fit_programs() -> list[Program]:
+    """Every `Program` of the fitting package (module-level, as a process holds them)."""
+    return [obj for name, module in list(sys.modules.items())
+            if name.startswith("fitting.") for obj in vars(module).values()
+            if isinstance(obj, Program)]
+
+
+def test_a_textured_fit_loads_its_programs_and_gives_the_traced_result(programs, monkeypatch):
+    """A textured fit's programs (staging, the start grid, the outer solve, the analysis)
+    are kept on disk; a process that has them (each `Program`'s memory cleared) traces
+    nothing and fits exactly what the traced programs fit."""
+    folder = dataset("textured", (16, 16))
+    with jax.enable_x64(True):
+        exact = [np.asarray(t) for t in dl.load_scene(folder / "scene.json").render()]
+    scene = data_synth.neutral_scene(folder / "scene.json")
+
+    def fit():
+        for program in _fit_programs():
+            program._compiled.clear()
+        result = fitting.fit(scene, exact)
+        return [np.asarray(t.texels) for t in jax.tree.leaves(
+            result.textures, is_leaf=lambda t: isinstance(t, dl.Texture))] + [
+            np.asarray(result.materials["print"].shininess), result.std_errors["print"]]
+
+    traced = fit()
+    kept = sorted(programs.glob("*.bin"))
+    for program in (_texfit._texture_taps, _texfit._view_arrays, _texfit._still_arrays,
+                    _texfit.best_start, _texfit._lm, _texfit._normal_at):
+        assert program._compiled and None not in program._compiled.values(), program.fn
+
+    def no_export(*args, **kwargs):
+        raise AssertionError("a kept program was traced again")
+
+    monkeypatch.setattr(jax.export, "export", no_export)
+    loaded = fit()
+    assert sorted(programs.glob("*.bin")) == kept
+    for a, b in zip(traced[:-1], loaded[:-1]):
+        np.testing.assert_array_equal(a, b)
+    assert traced[-1] == loaded[-1]
