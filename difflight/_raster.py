@@ -169,6 +169,15 @@ def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
     return mesh, groups
 
 
+def _libraries(folder: Path, names: str) -> list[Path]:
+    """The MTL files an `mtllib` line names: several, space-separated, or one whose name
+    holds spaces (as Blender writes it, unquoted) where the whole line names a file."""
+    whole = folder / names.strip().replace("\\", "/")
+    if " " in names.strip() and whole.is_file():
+        return [whole]
+    return [folder / n.replace("\\", "/") for n in names.split()]
+
+
 def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
     """An OBJ file as one mesh, with its `usemtl` groups.
 
@@ -194,7 +203,7 @@ def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
             stretch.append(names.index(name))
             out.append(b"o __stretch%d" % (len(stretch) - 1))
         elif statement(text, b"mtllib"):
-            libraries.extend(path.parent / n for n in text[6:].decode("utf-8", "replace").split())
+            libraries.extend(_libraries(path.parent, text[6:].decode("utf-8", "replace")))
             out.append(b"#")
         elif statement(text, b"o") or statement(text, b"g"):
             out.append(b"#")

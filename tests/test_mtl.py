@@ -151,6 +151,28 @@ def test_obj_groups_keep_the_files_uvs(tmp_path):
         assert sorted(map(tuple, np.round(g, 9))) == sorted(map(tuple, np.round(e, 9)))
 
 
+def test_mtllib_names_with_spaces_or_several_libraries(tmp_path):
+    """`mtllib` lists several files, space-separated; a name holding spaces (Blender writes
+    it unquoted) is one file where the whole line names one."""
+    _write(tmp_path, obj=STRIP_OBJ.replace("mtllib strip.mtl", "mtllib strip materials.mtl"))
+    (tmp_path / "strip.mtl").rename(tmp_path / "strip materials.mtl")
+    _, groups = dl.load_mesh_groups(tmp_path / "strip.obj")
+    assert groups.libraries == (tmp_path / "strip materials.mtl",)
+    with jax.enable_x64(True):
+        scene = dl.load_scene(tmp_path / "scene.json")
+    assert scene.material_names == ("red", "blue")
+    np.testing.assert_array_equal(
+        np.asarray(scene.materials.diffuse)[scene.material_index("red")], [0.7, 0.2, 0.1])
+    red, blue = STRIP_MTL.split("newmtl blue")
+    (tmp_path / "red.mtl").write_text(red)
+    (tmp_path / "blue.mtl").write_text("newmtl blue" + blue)
+    _write(tmp_path, obj=STRIP_OBJ.replace("mtllib strip.mtl", "mtllib red.mtl blue.mtl"))
+    _, groups = dl.load_mesh_groups(tmp_path / "strip.obj")
+    assert groups.libraries == (tmp_path / "red.mtl", tmp_path / "blue.mtl")
+    with jax.enable_x64(True):
+        assert dl.load_scene(tmp_path / "scene.json").material_names == ("red", "blue")
+
+
 def _reference_scene(folder: Path, texels):
     """The same strip as three OBJ files of one material each, materials in the scene file,
     the map multiplied by its `Kd 0.5` by hand."""
