@@ -291,6 +291,22 @@ def factor_blocks(linearization: Linearization | SeparableLinearization,
 _SETTLED = 1e-6
 
 
+# What a fit that hit its step limit can do about it.
+STEP_ADVICE = "raise max_steps (--max-steps), or start closer (init, --init)"
+
+
+def solver_reason(result, step_limit) -> str:
+    """Why the solver's `result` fails a fit (`""` where it does not): `step_limit()`, in
+    the user's terms, where it hit its step limit; else optimistix's message."""
+    message = optx.RESULTS[result]
+    if not message:
+        return ""
+    if message in (optx.RESULTS[optx.RESULTS.nonlinear_max_steps_reached],
+                   optx.RESULTS[optx.RESULTS.max_steps_reached]):
+        return step_limit()
+    return f"solver: {message}"
+
+
 def _step_limit_reason(iterations: int, names, theta, blocks, gradient) -> str:
     """Why a fit that hit its step limit failed, in the user's terms: whether its parameters
     were still moving, measured by the Gauss-Newton step from where it stopped (per block,
@@ -305,9 +321,9 @@ def _step_limit_reason(iterations: int, names, theta, blocks, gradient) -> str:
         step[columns] = -v @ ((v.T @ gradient[columns]) / s[keep] ** 2)
     floor = np.array([1.0 if n.endswith(".shininess") else 0.01 for n in names])
     moves = np.abs(step) / np.maximum(np.abs(theta), floor)
-    advice = "raise max_steps (--max-steps), or start closer (init, --init)"
     if not blocks or not np.all(np.isfinite(moves)):
-        return f"the step limit ({iterations} steps) was reached before the fit settled: {advice}"
+        return (f"the step limit ({iterations} steps) was reached before the fit settled: "
+                f"{STEP_ADVICE}")
     moving = np.flatnonzero(moves > _SETTLED)
     if moving.size == 0:
         return (f"the step limit ({iterations} steps) was reached, but a Gauss-Newton step from "
@@ -318,7 +334,8 @@ def _step_limit_reason(iterations: int, names, theta, blocks, gradient) -> str:
     shown = ", ".join(f"{names[j]} by {step[j]:+.3g} (now {theta[j]:.6g})" for j in order[:3])
     more = f", and {order.size - 3} more" if order.size > 3 else ""
     return (f"the step limit ({iterations} steps) was reached while the parameters were still "
-            f"moving: a Gauss-Newton step from where it stopped changes {shown}{more}: {advice}")
+            f"moving: a Gauss-Newton step from where it stopped changes {shown}{more}: "
+            f"{STEP_ADVICE}")
 
 
 def _quantization_rms(targets) -> float:
@@ -408,14 +425,10 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
     else:  # A diverged solve: nothing is determined, and the verdict below says why.
         ident = Identifiability(tuple(names), np.full(len(names), np.nan), (), math.nan,
                                 np.full(len(names), np.nan))
-    message = optx.RESULTS[result]
-    reason = ""
-    step_limits = (optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.max_steps_reached)
-    if message and message in [optx.RESULTS[r] for r in step_limits]:  # in the user's terms
-        reason = _step_limit_reason(iterations, names, theta, blocks,
-                                    on_host(linearization.gradient))
-    elif message:
-        reason = f"solver: {message}"
+    reason = solver_reason(result, lambda: _step_limit_reason(
+        iterations, names, theta, blocks, on_host(linearization.gradient)))
+    if reason:
+        pass
     elif not math.isfinite(loss) or not np.all(np.isfinite(theta)):
         reason = "the loss or the parameters are not finite"
     elif noise_sigma is not None:

@@ -75,7 +75,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
 
-from ._analysis import FitResult
+from ._analysis import STEP_ADVICE, FitResult, solver_reason
 from ._cache import Program
 from ._identify import NOISE_FLOOR, THRESHOLD
 from ._params import LOG_SHININESS_LIMIT, MATERIAL_FIELDS, resolve_free, shininess_of
@@ -1806,17 +1806,6 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
                                     f"error at the noise floor is over {THRESHOLD:g}")
 
 
-def _step_reason(result, steps: int) -> str:
-    message = optx.RESULTS[result]
-    if not message:
-        return ""
-    if message in (optx.RESULTS[optx.RESULTS.nonlinear_max_steps_reached],
-                   optx.RESULTS[optx.RESULTS.max_steps_reached]):
-        return (f"the step limit ({steps} steps) was reached before the shininess settled: "
-                "raise max_steps (--max-steps), or start closer (init, --init)")
-    return f"solver: {message}"
-
-
 def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, solver,
                  solver_name: str, max_steps: int, multistart: bool | None,
                  noise_sigma: float | None, smoothness: float, gbuffers, budget, report,
@@ -1899,7 +1888,8 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                                          "shininess)"))
     materials = dl.unstack_materials(dl.Material(
         **{f: jnp.asarray(v) for f, v in values.items()}, shininess=jnp.asarray(shininess)))
-    reason = _step_reason(result, steps)
+    reason = solver_reason(result, lambda: f"the step limit ({steps} steps) was reached "
+                                           f"before the shininess settled: {STEP_ADVICE}")
     if not reason and not (math.isfinite(rss) and np.all(np.isfinite(x))):
         reason = "the loss or the parameters are not finite"
     if not reason and noise_sigma is not None and rmse > 3.0 * noise_sigma + 1e-9:
