@@ -271,7 +271,7 @@ class TexturedProblem(eqx.Module):
 
 
 class FixedFactors:
-    """The sparse LU factorizations (`_factor`) of the normal matrix's block over the
+    """The sparse LU factorizations (`_Factor`) of the normal matrix's block over the
     factored unknowns (`TexturedProblem.factored`: the free textures whose entries do not
     move with the shininess), per channel (one for all three with grey lights), over the
     unknowns of that block a pixel reads (`index[c]`), held on the host: a solve with them
@@ -521,7 +521,7 @@ def _with_factors(problem: TexturedProblem) -> TexturedProblem:
                    for c, entries in zip(couplings, problem.fixed_entries))
     matrices = _sparse_normal(problem, normal)[:problem.channels]
     index = [np.flatnonzero(mask & (m.diagonal() > 0)) for m in matrices]
-    factors = [_factor(m[i][:, i]) for m, i in zip(matrices, index)]
+    factors = [_Factor(m[i][:, i], _positions(problem, i)) for m, i in zip(matrices, index)]
     key = next(_FACTOR_KEYS)
     holder = FixedFactors(key, index, factors)
     problem = eqx.tree_at(lambda p: p.factor_key, problem, jnp.asarray(key, jnp.int32))
@@ -1563,17 +1563,92 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
     return out * (3 // problem.channels)
 
 
-def _factor(matrix: scipy.sparse.spmatrix):
-    """A sparse LU factorization of a symmetric positive (semi)definite matrix (SuperLU, a
-    minimum-degree order of `A + A^T`: half the fill of COLAMD on a texture's 9-point
-    stencil; in its symmetric mode, the pivots on the diagonal, as a positive definite
-    matrix needs no others: at 256^2 the factorization 1.4 -> 0.9 s, a solve twice as
-    fast). A relative ridge of 1e-12 on the diagonal keeps a singular one (texels read
-    only in a fixed combination) factorable: their variances come out huge, not a crash;
-    a well-determined variance moves by about its condition number times 1e-12."""
-    ridge = scipy.sparse.diags(1e-12 * matrix.diagonal())
-    return scipy.sparse.linalg.splu((matrix + ridge).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                                    diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+class _Factor:
+    """A sparse LU factorization of a symmetric positive (semi)definite matrix in a
+    nested-dissection order (`_nested_dissection`, from the unknowns' texel positions):
+    SuperLU on the reordered matrix, in its symmetric mode with the pivots on the diagonal
+    (a positive definite matrix needs no others). Against SuperLU's own minimum-degree
+    order of `A + A^T` (half COLAMD's fill), on the textured preset's colour texture: at
+    256^2 the factorization 0.62 -> 0.32 s, fill 8.2 -> 7.0 M, solves a tenth faster; at
+    512^2 5.1 -> 1.9 s, fill 40 -> 32 M, solves a fifth faster; the order itself 0.1 and
+    0.6 s. A relative ridge of 1e-12 on the diagonal keeps a singular matrix (texels read
+    only in a fixed combination) factorable: their variances come out huge, not a crash; a
+    well-determined variance moves by about its condition number times 1e-12."""
+
+    def __init__(self, matrix: scipy.sparse.spmatrix, position: np.ndarray):
+        self.order = _nested_dissection(matrix, position)
+        matrix = scipy.sparse.csr_matrix(matrix + scipy.sparse.diags(1e-12 * matrix.diagonal()))
+        self.lu = scipy.sparse.linalg.splu(
+            matrix[self.order][:, self.order].tocsc(), permc_spec="NATURAL",
+            diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """The solves of `rhs`'s columns (or of `rhs`, a vector)."""
+        out = np.empty_like(rhs)
+        out[self.order] = self.lu.solve(np.ascontiguousarray(rhs[self.order]))
+        return out
+
+
+def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
+                       ) -> np.ndarray:
+    """A fill-reducing order of a symmetric sparse matrix's unknowns from their positions
+    `(n, 2)`: each part is split at the median of its wider extent, the unknowns of its
+    first half coupled to the second (the separator) are ordered after both halves, and
+    parts of at most `leaf` unknowns stay as they are. Level by level over all parts at
+    once (no recursion: at 1024^2 a million unknowns): each unknown's place is a base-3
+    number, a digit per level (first half 0, second 1, separator 2; 0 once placed)."""
+    n = matrix.shape[0]
+    coo = scipy.sparse.coo_matrix(matrix)
+    once = coo.row < coo.col  # each coupling once (the matrix is symmetric)
+    first, second = coo.row[once].astype(np.int64), coo.col[once].astype(np.int64)
+    part = np.zeros(n, np.int64)  # the part an unknown is in, -1 once placed
+    key = np.zeros(n, np.int64)
+    for _ in range(39):  # 3^39 < 2^63
+        nodes = np.flatnonzero(part >= 0)
+        if nodes.size == 0:
+            break
+        nodes = nodes[np.argsort(part[nodes], kind="stable")]
+        labels = part[nodes]
+        starts = np.flatnonzero(np.concatenate([[True], labels[1:] != labels[:-1]]))
+        sizes = np.diff(np.append(starts, nodes.size))
+        local = np.repeat(np.arange(starts.size), sizes)
+        split = sizes[local] > leaf
+        part[nodes[~split]] = -1
+        digit = np.zeros(n, np.int64)
+        if split.any():
+            xy = position[nodes]
+            extent = np.maximum.reduceat(xy, starts) - np.minimum.reduceat(xy, starts)
+            coordinate = xy[np.arange(nodes.size), np.argmax(extent, axis=1)[local]]
+            within = np.lexsort((coordinate, local))  # by part, then along its wider axis
+            rank = np.empty(nodes.size, np.int64)
+            rank[within] = np.arange(nodes.size) - starts[local[within]]
+            side = np.full(n, -1)
+            side[nodes] = np.where(split, rank >= sizes[local] // 2, -1)
+            a, b = side[first], side[second]
+            cut = (a >= 0) & (b >= 0) & (a != b) & (part[first] == part[second])
+            separator = np.zeros(n, bool)
+            separator[np.where(a[cut] == 0, first[cut], second[cut])] = True
+            moving = nodes[split]
+            digit[moving] = side[moving]
+            digit[separator] = 2
+            part[moving] = 2 * part[moving] + side[moving]
+            part[separator] = -1
+        key = 3 * key + digit
+    return np.argsort(key, kind="stable")
+
+
+def _positions(problem: TexturedProblem, unknowns: np.ndarray) -> np.ndarray:
+    """Where these unknowns sit, `(n, 2)`: a texel at its centre in its texture's UV square
+    (one square per material, side by side), a constant at the square's centre."""
+    out = np.empty((unknowns.size, 2))
+    for b in problem.blocks:
+        inside = (unknowns >= b.offset) & (unknowns < b.offset + b.size)
+        if b.shape is None:
+            out[inside] = (2.0 * b.material + 0.5, 0.5)
+            continue
+        (h, w), (rows, columns) = b.shape, np.divmod(unknowns[inside] - b.offset, b.shape[1])
+        out[inside] = np.stack([2.0 * b.material + (columns + 0.5) / w, (rows + 0.5) / h], 1)
+    return out
 
 
 def _solved(factor, rhs: np.ndarray, batch: int = 16) -> np.ndarray:
@@ -1669,7 +1744,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         (N^-1)_FF = N_FF^-1 + Y S^-1 Y^T,   (N^-1)_CC = S^-1,
         Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y,
 
-    with `N_FF` factored (`_factor`): `diag(N_FF^-1)` is probed (texels `spacing` apart
+    with `N_FF` factored (`_Factor`): `diag(N_FF^-1)` is probed (texels `spacing` apart
     share a solve, whose entries at them are the diagonal plus inverse couplings `spacing`
     or more texels away, which decay within a few texels), and `Y` is solved column by
     column, coarse unknowns whose columns' reaches (the texels their column couples to,
@@ -1719,7 +1794,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         place[f] = np.arange(f.size)
         y_c = scipy.sparse.csc_matrix((f.size, coarse.size))
         if f.size:
-            factor = _factor(fine_rows[:, f])
+            factor = _Factor(fine_rows[:, f], _positions(problem, f))
             if len(probes):
                 out[c, f] = np.sum(_solved(factor, probes[:, f].T) * probes[:, f].T, axis=1)
             if coarse.size:

@@ -14,6 +14,8 @@ import numpy as np
 import optimistix as optx
 import pytest
 import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.linalg
 from helpers import dataset
 
 import data_synth
@@ -637,3 +639,57 @@ def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, sea
         mode="wrap" if wrap == "repeat" else "constant").reshape(-1) > 0
     np.testing.assert_array_equal(_texfit._reach([texture], np.flatnonzero(support)),
                                   np.flatnonzero(want))
+
+
+def _bilinear_rows(h: int, w: int, rng) -> scipy.sparse.csr_matrix:
+    """Random bilinear lookups of an `h x w` texture, three per texel: `A`'s rows (each a
+    pixel reading a 2 x 2 square, across the edge where the texture repeats)."""
+    pixels = 3 * h * w
+    i, j = rng.integers(0, h, pixels), rng.integers(0, w, pixels)
+    fy, fx = rng.random(pixels), rng.random(pixels)
+    columns = np.stack([i * w + j, i * w + (j + 1) % w, ((i + 1) % h) * w + j,
+                        ((i + 1) % h) * w + (j + 1) % w], axis=1)
+    weights = np.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], axis=1)
+    a = scipy.sparse.csr_matrix((weights.ravel(), (np.repeat(np.arange(pixels), 4),
+                                                   columns.ravel())), (pixels, h * w))
+    return a
+
+
+def test_nested_dissection_factors_a_texture_with_less_fill():
+    """The nested-dissection order (from the texels' positions) is a permutation, its
+    factorization solves the matrix, and it fills in less than SuperLU's own
+    minimum-degree order; two materials' textures and a constant factor together."""
+    rng = np.random.default_rng(3)
+    h, w = 48, 64
+    a = _bilinear_rows(h, w, rng)
+    matrix = (a.T @ a).tocsr()
+    rows, columns = np.divmod(np.arange(h * w), w)
+    position = np.stack([(columns + 0.5) / w, (rows + 0.5) / h], axis=1)
+    order = _texfit._nested_dissection(matrix, position)
+    np.testing.assert_array_equal(np.sort(order), np.arange(h * w))
+    factor = _texfit._Factor(matrix, position)
+    rhs = rng.standard_normal((h * w, 3))
+    np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-9)
+    minimum_degree = scipy.sparse.linalg.splu(
+        matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True})
+    fill = factor.lu.L.nnz + factor.lu.U.nnz
+    assert fill < 0.9 * (minimum_degree.L.nnz + minimum_degree.U.nnz), fill
+    # Two materials' textures (16x16 and 8x8) and a constant read with the first: one matrix.
+    first, second = _bilinear_rows(16, 16, rng), _bilinear_rows(8, 8, rng)
+    light = scipy.sparse.csr_matrix(rng.random((first.shape[0], 1)))
+    a = scipy.sparse.bmat([[first, None, light], [None, second, None]])
+    both = (a.T @ a).tocsr()
+    staged = _texfit.TexturedProblem(
+        views=(), couplings=(), fixed_entries=(), tiles=(), fixed_tile_inverses=(),
+        factor_key=jnp.asarray(-1), start=jnp.zeros((3, 321)), free_mask=jnp.ones((1, 321)),
+        shininess=jnp.ones(2), fields=("ambient", "diffuse"), shininess_free=(),
+        blocks=(_texfit.Block(0, "diffuse", (16, 16), 0, True),
+                _texfit.Block(1, "diffuse", (8, 8), 256, True),
+                _texfit.Block(0, "ambient", None, 320, True)))
+    unknowns = np.arange(321)
+    position = _texfit._positions(staged, unknowns)
+    assert np.all(position[256:320, 0] > 2.0) and np.allclose(position[320], (0.5, 0.5))
+    factor = _texfit._Factor(both, position)
+    rhs = rng.standard_normal(321)
+    np.testing.assert_allclose(both @ factor.solve(rhs), rhs, atol=1e-9)
