@@ -1589,11 +1589,16 @@ class _Factor:
         return out
 
 
+# An unknown with this many times the median count of couplings across a nested-dissection
+# cut covers its own (see `_nested_dissection`).
+HEAVY_CROSSING = 4.0
+
+
 def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
                        ) -> np.ndarray:
     """A fill-reducing order of a symmetric sparse matrix's unknowns from their positions
-    `(n, 2)`: each part is split at the median of its wider extent, the unknowns of its
-    first half coupled to the second (the separator) are ordered after both halves, and
+    `(n, 2)`: each part is split at the median of its wider extent, the unknowns that
+    cover the couplings between the halves (the separator) are ordered after both, and
     parts of at most `leaf` unknowns stay as they are. Level by level over all parts at
     once (no recursion: at 1024^2 a million unknowns): each unknown's place is a base-3
     number, a digit per level (first half 0, second 1, separator 2; 0 once placed)."""
@@ -1626,8 +1631,22 @@ def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf
             side[nodes] = np.where(split, rank >= sizes[local] // 2, -1)
             a, b = side[first], side[second]
             cut = (a >= 0) & (b >= 0) & (a != b) & (part[first] == part[second])
+            # The couplings across the cut are covered by their first half's ends, but for
+            # those of an unknown with far more of them than most (a coarse texel beside
+            # the cut, coupled to a wide patch of fine ones): it covers its own. With the
+            # first half's ends alone, a 64^2 specular texture beside a 512^2 colour one
+            # filled in 3.9x as much as minimum degree; with this 0.64x (factored in a
+            # quarter of its time).
+            low, high = np.where(a[cut] == 0, first[cut], second[cut]), np.where(
+                a[cut] == 0, second[cut], first[cut])
+            ends = np.concatenate([low, high])
+            crossing = np.bincount(ends, minlength=n)
+            heavy = np.zeros(n, bool)
+            if ends.size:
+                heavy = crossing > HEAVY_CROSSING * np.median(crossing[ends])
             separator = np.zeros(n, bool)
-            separator[np.where(a[cut] == 0, first[cut], second[cut])] = True
+            separator[heavy] = True
+            separator[low[~heavy[low] & ~heavy[high]]] = True
             moving = nodes[split]
             digit[moving] = side[moving]
             digit[separator] = 2

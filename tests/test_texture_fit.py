@@ -641,55 +641,63 @@ def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, sea
                                   np.flatnonzero(want))
 
 
-def _bilinear_rows(h: int, w: int, rng) -> scipy.sparse.csr_matrix:
-    """Random bilinear lookups of an `h x w` texture, three per texel: `A`'s rows (each a
-    pixel reading a 2 x 2 square, across the edge where the texture repeats)."""
-    pixels = 3 * h * w
-    i, j = rng.integers(0, h, pixels), rng.integers(0, w, pixels)
-    fy, fx = rng.random(pixels), rng.random(pixels)
-    columns = np.stack([i * w + j, i * w + (j + 1) % w, ((i + 1) % h) * w + j,
-                        ((i + 1) % h) * w + (j + 1) % w], axis=1)
-    weights = np.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], axis=1)
-    a = scipy.sparse.csr_matrix((weights.ravel(), (np.repeat(np.arange(pixels), 4),
-                                                   columns.ravel())), (pixels, h * w))
-    return a
+def _bilinear_rows(shape: tuple[int, int], uv: np.ndarray, light: np.ndarray
+                   ) -> scipy.sparse.csr_matrix:
+    """`A`'s rows for a texture of `shape` read by bilinear lookups at `uv` (the texture
+    repeating), each pixel's under its own `light`."""
+    taps, weights = (np.asarray(a) for a in dl.texture_taps(shape, uv))
+    return scipy.sparse.csr_matrix(((weights * light[:, None]).ravel(), (
+        np.repeat(np.arange(len(uv)), 4), taps.ravel())), (len(uv), shape[0] * shape[1]))
 
 
-def test_nested_dissection_factors_a_texture_with_less_fill():
-    """The nested-dissection order (from the texels' positions) is a permutation, its
+def _fill(factor) -> int:
+    return factor.L.nnz + factor.U.nnz
+
+
+def test_nested_dissection_factors_textures_with_less_fill():
+    """The nested-dissection order (from the unknowns' positions) is a permutation, its
     factorization solves the matrix, and it fills in less than SuperLU's own
-    minimum-degree order; two materials' textures and a constant factor together."""
+    minimum-degree order: a colour texture alone, and beside an 8x coarser specular one
+    read by the same pixels (each coarse texel coupled to a patch of fine ones across the
+    cuts); two materials' textures and a constant factor together."""
     rng = np.random.default_rng(3)
-    h, w = 48, 64
-    a = _bilinear_rows(h, w, rng)
-    matrix = (a.T @ a).tocsr()
-    rows, columns = np.divmod(np.arange(h * w), w)
-    position = np.stack([(columns + 0.5) / w, (rows + 0.5) / h], axis=1)
-    order = _texfit._nested_dissection(matrix, position)
-    np.testing.assert_array_equal(np.sort(order), np.arange(h * w))
-    factor = _texfit._Factor(matrix, position)
-    rhs = rng.standard_normal((h * w, 3))
-    np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-9)
-    minimum_degree = scipy.sparse.linalg.splu(
-        matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-        options={"SymmetricMode": True})
-    fill = factor.lu.L.nnz + factor.lu.U.nnz
-    assert fill < 0.9 * (minimum_degree.L.nnz + minimum_degree.U.nnz), fill
-    # Two materials' textures (16x16 and 8x8) and a constant read with the first: one matrix.
-    first, second = _bilinear_rows(16, 16, rng), _bilinear_rows(8, 8, rng)
-    light = scipy.sparse.csr_matrix(rng.random((first.shape[0], 1)))
-    a = scipy.sparse.bmat([[first, None, light], [None, second, None]])
-    both = (a.T @ a).tocsr()
+    (h, w), (hc, wc) = (96, 128), (12, 16)
+    uv = rng.random((3 * h * w, 2))
+    a = _bilinear_rows((h, w), uv, rng.uniform(0.2, 1.0, len(uv)))
+    coarse = _bilinear_rows((hc, wc), uv, rng.uniform(0.0, 0.5, len(uv)))
+    blocks = (_texfit.Block(0, "diffuse", (h, w), 0, True),
+              _texfit.Block(0, "specular", (hc, wc), h * w, True),
+              _texfit.Block(1, "diffuse", (8, 8), h * w + hc * wc, True),
+              _texfit.Block(0, "ambient", None, h * w + hc * wc + 64, True))
+    size = blocks[-1].offset + 1
     staged = _texfit.TexturedProblem(
         views=(), couplings=(), fixed_entries=(), tiles=(), fixed_tile_inverses=(),
-        factor_key=jnp.asarray(-1), start=jnp.zeros((3, 321)), free_mask=jnp.ones((1, 321)),
-        shininess=jnp.ones(2), fields=("ambient", "diffuse"), shininess_free=(),
-        blocks=(_texfit.Block(0, "diffuse", (16, 16), 0, True),
-                _texfit.Block(1, "diffuse", (8, 8), 256, True),
-                _texfit.Block(0, "ambient", None, 320, True)))
-    unknowns = np.arange(321)
-    position = _texfit._positions(staged, unknowns)
-    assert np.all(position[256:320, 0] > 2.0) and np.allclose(position[320], (0.5, 0.5))
-    factor = _texfit._Factor(both, position)
-    rhs = rng.standard_normal(321)
-    np.testing.assert_allclose(both @ factor.solve(rhs), rhs, atol=1e-9)
+        factor_key=jnp.asarray(-1), start=jnp.zeros((3, size)), free_mask=jnp.ones((1, size)),
+        shininess=jnp.ones(2), fields=("ambient", "diffuse", "specular"), shininess_free=(),
+        blocks=blocks)
+    position = _texfit._positions(staged, np.arange(size))
+    np.testing.assert_allclose(position[[0, h * w - 1, h * w]], [
+        (0.5 / w, 0.5 / h), ((w - 0.5) / w, (h - 0.5) / h), (0.5 / wc, 0.5 / hc)])
+    assert np.all(position[blocks[2].offset:blocks[3].offset, 0] > 2.0)
+    np.testing.assert_allclose(position[-1], (0.5, 0.5))
+    for rows in (a, scipy.sparse.hstack([a, coarse])):
+        matrix = (rows.T @ rows).tocsr()
+        n = matrix.shape[0]
+        order = _texfit._nested_dissection(matrix, position[:n])
+        np.testing.assert_array_equal(np.sort(order), np.arange(n))
+        factor = _texfit._Factor(matrix, position[:n])
+        rhs = rng.standard_normal((n, 3))
+        np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
+        minimum_degree = scipy.sparse.linalg.splu(
+            matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True})
+        assert _fill(factor.lu) < 0.9 * _fill(minimum_degree), (n, _fill(factor.lu),
+                                                                 _fill(minimum_degree))
+    # With a second material's texture and a constant read with the first: one matrix.
+    other = _bilinear_rows((8, 8), rng.random((256, 2)), np.ones(256))
+    light = scipy.sparse.csr_matrix(rng.random((len(uv), 1)))
+    rows = scipy.sparse.bmat([[a, coarse, None, light], [None, None, other, None]])
+    matrix = (rows.T @ rows).tocsr()
+    factor = _texfit._Factor(matrix, position)
+    rhs = rng.standard_normal(size)
+    np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
