@@ -68,11 +68,17 @@ class Material(eqx.Module):
 
 
 def stack_materials(materials) -> Material:
-    """Stack single materials into one `Material` with a leading axis `M` (index = position)."""
+    """Stack single materials into one `Material` with a leading axis `M` (index = position).
+    Values keep their dtype whatever the caller's x64 mode: a scene's materials hold float64
+    (`parse_scene`), which a stack made with x64 off would truncate to float32."""
     materials = list(materials)
     if not materials:
         raise ValueError("`stack_materials` needs at least one material.")
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *materials)
+    stack = lambda *xs: jnp.stack(xs)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(materials)):
+        return jax.tree.map(stack, *materials)  # inside a trace: its own mode
+    with jax.enable_x64(True):
+        return jax.tree.map(stack, *materials)
 
 
 def unstack_materials(materials: Material) -> list[Material]:

@@ -4,6 +4,7 @@ checked against an independent float64 evaluation of the GL lighting equation.""
 import copy
 import json
 import math
+import warnings
 from pathlib import Path
 
 import jax
@@ -872,3 +873,21 @@ def test_render_matches_independent_gl_reference(tmp_path, shading, local_viewer
     cos_angle = _dot(-to_spot, _unit(_np(spot["direction"])))
     inside = cos_angle >= math.cos(math.radians(spot["cutoff_deg"]))
     assert 10 < inside.sum() < inside.size - 10
+
+
+def test_restacked_materials_stay_float64_with_x64_off(tmp_path, float32):
+    """A scene's materials hold float64 whatever the x64 mode; unstacked and stacked again
+    with x64 off (as `difflight fit --init` rebuilds the start materials) they stay float64
+    and exact, with no dtype warning (they were truncated to float32, with one)."""
+    data = _reference_scene()
+    for k, material in enumerate(data["materials"].values()):
+        material["diffuse"] = [0.1234567891234 + k, 0.5, 0.25]
+    scene = dl.load_scene(_write(tmp_path, data))
+    assert len(scene.material_names) > 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = dl.stack_materials(dl.unstack_materials(scene.materials))
+    for a, b in zip(jax.tree.leaves(scene.materials), jax.tree.leaves(again)):
+        assert b.dtype == np.float64
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(again.diffuse)[0, 0] == 0.1234567891234
