@@ -427,11 +427,9 @@ def analyse(scene: dl.Scene, problem: Problem, theta, *, result: optx.RESULTS,
                                 np.full(len(names), np.nan))
     reason = solver_reason(result, lambda: _step_limit_reason(
         iterations, names, theta, blocks, on_host(linearization.gradient)))
-    if reason:
-        pass
-    elif not math.isfinite(loss) or not np.all(np.isfinite(theta)):
+    if not reason and not (math.isfinite(loss) and np.all(np.isfinite(theta))):
         reason = "the loss or the parameters are not finite"
-    elif noise_sigma is not None:
+    if not reason and noise_sigma is not None:
         allowed = 3.0 * math.hypot(noise_sigma, _quantization_rms(targets)) + 1e-9
         if rmse > allowed:
             reason = (f"residual RMSE {rmse:.3g} is far above the noise level "

@@ -1647,10 +1647,10 @@ def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf
             separator = np.zeros(n, bool)
             separator[heavy] = True
             separator[low[~heavy[low] & ~heavy[high]]] = True
-            moving = nodes[split]
-            digit[moving] = side[moving]
+            halved = nodes[split]
+            digit[halved] = side[halved]
             digit[separator] = 2
-            part[moving] = 2 * part[moving] + side[moving]
+            part[halved] = 2 * part[halved] + side[halved]
             part[separator] = -1
         key = 3 * key + digit
     return np.argsort(key, kind="stable")
