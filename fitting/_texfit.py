@@ -560,7 +560,7 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], smoothnes
         assert coupling.stencil, "a texture couples to itself by a stencil"
         i = np.broadcast_to(texels[:, :, None], (len(texels), TILE * TILE, TILE * TILE))
         j = np.broadcast_to(texels[:, None, :], i.shape)
-        places = _stencil_places(b, b, i.reshape(-1), j.reshape(-1), far=-1)[0].reshape(i.shape)
+        places = _stencil_places(b.shape, b.shape, i, j)
         pair = valid[:, :, None] & valid[:, None, :] & (places >= 0)
         slots = np.where(pair, places * b.size + i, -1)
         prior = None
@@ -665,56 +665,143 @@ def _corner_taps(shape: tuple[int, int], taps: np.ndarray, weights: np.ndarray
 
 def _taps(view: TexturedView, k: int, block: Block) -> np.ndarray:
     """Block `k`'s texel indices `(taps, n)` over its pixels in `view` (a constant: one
-    tap, index 0); a tap of weight 0 at the corner's texel (a nearest lookup's taps are then
-    its one texel, as are a clamped lookup's past the edge)."""
+    tap, index 0; `_corner_texels` for a texture)."""
     start, end = view.ranges[k]
     if view.corner[k] is None:
         return np.zeros((1, end - start), np.int64)
-    h, w = block.shape
-    rows, columns = np.divmod(np.asarray(view.corner[k], np.int64), w)
-    taps = np.stack([((rows + dy) % h) * w + (columns + dx) % w for dy, dx in CORNER])
-    return np.where(np.asarray(view.weight[k]) != 0, taps, taps[0])
+    return _corner_texels(block.shape, np.asarray(view.corner[k], np.int64),
+                          np.asarray(view.weight[k]))
+
+
+def _corner_texels(shape: tuple[int, int], corner: Int[Array | np.ndarray, " n"],
+                   weight: Float[Array | np.ndarray, "4 n"]) -> Int[Array | np.ndarray, "4 n"]:
+    """The texels of a lookup's taps at the `CORNER` offsets from `corner`, across the edge
+    as a repeating texture wraps; a tap of weight 0 at the corner's texel (a nearest
+    lookup's taps are then its one texel, as are a clamped lookup's past the edge). NumPy
+    or JAX arrays, as given."""
+    xp = corner.__array_namespace__()
+    h, w = shape
+    rows, columns = corner // w, corner % w
+    taps = xp.stack([((rows + dy) % h) * w + (columns + dx) % w for dy, dx in CORNER])
+    return xp.where(weight != 0, taps, taps[0])
+
+
+def _stencil_places(row: tuple[int, int], column: tuple[int, int],
+                    rows: Int[Array | np.ndarray, "..."], columns: Int[Array | np.ndarray, "..."]
+                    ) -> Int[Array | np.ndarray, "..."]:
+    """Each pair's place in `STENCIL` between a texture of shape `row` and one of shape
+    `column` that many times coarser (`stride = row // column` per axis; `(1, 1)`: one
+    shape): row texel `(i, j)` and column texel `(i // sy + dy, j // sx + dx)` (the
+    difference modulo the column texture's size, across the edge where it repeats: 0, +1,
+    -1 in this order of precedence where it is 1 or 2 texels wide), -1 for a pair farther
+    apart. NumPy or JAX arrays, as given (broadcast against each other)."""
+    xp = rows.__array_namespace__()
+    (h, w), (hc, wc) = row, column
+    places = []
+    for a, b, size, step in ((rows // w, columns // wc, hc, h // hc),
+                             (rows % w, columns % wc, wc, w // wc)):
+        gap = (b - a // step) % size
+        places.append(xp.where(gap == 0, 1, xp.where(gap == 1, 2, xp.where(
+            gap == size - 1, 0, -len(STENCIL)))))
+    out = places[0] * 3 + places[1]
+    return xp.where(out < 0, -1, out)
+
+
+@Program
+def _stencil_slots(row: tuple[int, int], column: tuple[int, int],
+                   corner_row: Int[Array, " n"], weight_row: Float[Array, "4 n"],
+                   corner_column: Int[Array, " n"], weight_column: Float[Array, "4 n"]
+                   ) -> tuple[Int[Array, "4 4 n"], Bool[Array, ""]]:
+    """The stencil slots (`place * row texels + row texel`) of every pixel's contributions
+    between two textures' lookups (`(row tap, column tap, pixel)`, as `_entries` spreads
+    them), and whether any pair is farther apart than the stencil reaches."""
+    rows = _corner_texels(row, corner_row, weight_row)[:, None, :]
+    columns = _corner_texels(column, corner_column, weight_column)[None, :, :]
+    places = _stencil_places(row, column, rows, columns)
+    slots = places * (row[0] * row[1]) + rows
+    return slots.astype(jnp.int32), jnp.any(places < 0)
+
+
+def _stencil_of(views, p: int, q: int, row: Block, column: Block
+                ) -> tuple[tuple[Int[Array, " _c"] | None, ...], tuple[int, int]] | None:
+    """Per view, the slots of the contributions between blocks `p` and `q` (`None` where
+    no pixel reads them), and the stride, where the two are textures, `p` `stride` times
+    `q`'s size, and every pair is within the stencil (`_stencil_places`); else `None`."""
+    if row.shape is None or column.shape is None:
+        return None
+    (h, w), (hc, wc) = row.shape, column.shape
+    if h % hc or w % wc:
+        return None
+    # All views at once, in one program: per view, slots of a few hundred thousand pixels.
+    joined = lambda arrays: jnp.concatenate([a for a in arrays if a is not None], axis=-1)
+    slots, apart = _stencil_slots(
+        row.shape, column.shape, joined([v.corner[p] for v in views]),
+        joined([v.weight[p] for v in views]), joined([v.corner[q] for v in views]),
+        joined([v.weight[q] for v in views]))
+    if bool(apart):
+        return None
+    ends = np.cumsum([0] + [end - start for start, end in (v.ranges[p] for v in views)])
+    per_view = tuple(None if start == end else slots[:, :, start:end].reshape(-1)
+                     for start, end in zip(ends[:-1], ends[1:]))
+    return per_view, (h // hc, w // wc)
+
+
+def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+    """`np.unique(keys, return_inverse=True)` of keys in `[0, bound)`: by marking them in a
+    table where it is no larger than a few times the keys (a constant's coupling to a
+    texture: at 256^2 a twentieth of the time of the sort), else by the sort."""
+    if bound > 4 * keys.size:
+        return np.unique(keys, return_inverse=True)
+    seen = np.zeros(bound, bool)
+    seen[keys] = True
+    return np.flatnonzero(seen), (np.cumsum(seen) - 1)[keys]
 
 
 def _couplings(blocks: tuple[Block, ...], views) -> tuple[Coupling, ...]:
     """The normal matrix's structure: per ordered pair of free blocks of one material read by
     some pixel, the ELL columns of every row (or its stencil) and where each pixel
     contribution lands."""
-    out = []
+    out, stencils = [], {}
+
+    def stencil(p, q):
+        if (p, q) not in stencils:
+            stencils[p, q] = _stencil_of(views, p, q, blocks[p], blocks[q])
+        return stencils[p, q]
+
     for p, row in enumerate(blocks):
         for q, column in enumerate(blocks):
             if not (row.free and column.free and row.material == column.material):
                 continue
-            pairs = []  # per view, each contribution's row and column texels
-            for view in views:
-                start, end = view.ranges[p]
-                if start == end:
-                    pairs.append(None)
-                    continue
-                a, b = _taps(view, p, row), _taps(view, q, column)
-                shape = (len(a), len(b), end - start)
-                pairs.append((np.broadcast_to(a[:, None, :], shape).reshape(-1),
-                              np.broadcast_to(b[None, :, :], shape).reshape(-1)))
-            if all(pair is None for pair in pairs):
+            if all(start == end for start, end in (view.ranges[p] for view in views)):
                 continue
-            rows = np.concatenate([pair[0] for pair in pairs if pair is not None])
-            columns = np.concatenate([pair[1] for pair in pairs if pair is not None])
             moving = _moves(views, row) or _moves(views, column)
             # Against a finer texture it couples to by a strided stencil, this block's rows
             # are that stencil's transpose (the normal matrix is symmetric; its pairs are
             # these, transposed): no entries of their own (the partner is found below).
-            if (row.shape != column.shape
-                    and _stencil_places(column, row, columns, rows)[1] != (1, 1)):
+            if row.shape != column.shape and stencil(q, p) is not None:
                 out.append(Coupling(None, (None,) * len(views), None, p, q, moving, partner=-1))
                 continue
-            places, stride = _stencil_places(row, column, rows, columns)
+            found = stencil(p, q)
             whole = False
-            if places is not None:  # each contribution's slot from its place: no sort
-                neighbours, width = None, len(STENCIL)
-                slot = places * row.size + rows
+            if found is not None:  # each contribution's slot from its place: no sort
+                slots, stride = found
+                neighbours = None
                 own_slot = STENCIL.index((0, 0)) * row.size + np.arange(row.size)
             else:
-                unique, inverse = np.unique(rows * column.size + columns, return_inverse=True)
+                stride, slots = (1, 1), []
+                pairs = []  # per view, each contribution's row and column texels
+                for view in views:
+                    start, end = view.ranges[p]
+                    if start == end:
+                        pairs.append(None)
+                        continue
+                    a, b = _taps(view, p, row), _taps(view, q, column)
+                    shape = (len(a), len(b), end - start)
+                    pairs.append((np.broadcast_to(a[:, None, :], shape).reshape(-1),
+                                  np.broadcast_to(b[None, :, :], shape).reshape(-1)))
+                rows = np.concatenate([pair[0] for pair in pairs if pair is not None])
+                columns = np.concatenate([pair[1] for pair in pairs if pair is not None])
+                unique, inverse = _unique(rows * column.size + columns, row.size * column.size)
                 unique_rows, unique_columns = unique // column.size, unique % column.size
                 counts = np.bincount(unique_rows, minlength=row.size)
                 width = max(int(counts.max()), 1)
@@ -729,49 +816,17 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[Coupling, ...]:
                 own = unique_rows == unique_columns
                 own_slot[unique_rows[own]] = slot_of_unique[own]
                 whole = len(unique) == row.size * column.size
-            ends = np.cumsum([0] + [0 if pair is None else len(pair[0]) for pair in pairs])
-            slots = tuple(None if pair is None else jnp.asarray(slot[ends[v]:ends[v + 1]],
-                                                                jnp.int32)
-                          for v, pair in enumerate(pairs))
+                ends = np.cumsum([0] + [0 if pair is None else len(pair[0]) for pair in pairs])
+                slots = tuple(None if pair is None else slot[ends[v]:ends[v + 1]]
+                              for v, pair in enumerate(pairs))
+            slots = tuple(None if s is None else jnp.asarray(s, jnp.int32) for s in slots)
             diagonal = jnp.asarray(own_slot, jnp.int32) if p == q else None
-            out.append(Coupling(neighbours, slots, diagonal, p, q, moving, places is not None,
+            out.append(Coupling(neighbours, slots, diagonal, p, q, moving, found is not None,
                                 stride, whole=whole))
     where = {(c.row, c.column): k for k, c in enumerate(out)}
     return tuple(c if c.partner is None else Coupling(
         None, c.slots, None, c.row, c.column, c.moving, partner=where[(c.column, c.row)])
         for c in out)
-
-
-def _stencil_places(row: Block, column: Block, rows: np.ndarray, columns: np.ndarray,
-                    far: int | None = None) -> tuple[np.ndarray | None, tuple[int, int]]:
-    """`(places, stride)`: each pair's place in `STENCIL` and the stride, when both blocks
-    are textures, the row one `stride` times the column one's size (`(1, 1)`: one shape),
-    and every pair couples row texel `(i, j)` to a column texel at most one from
-    `(i // sy, j // sx)` (across the edge too: the modular difference); else no places and
-    the stride `(1, 1)`. With `far` given, pairs farther apart are at place `far` instead."""
-    if row.shape is None or column.shape is None:
-        return None, (1, 1)
-    (h, w), (hc, wc) = row.shape, column.shape
-    if h % hc or w % wc:
-        return None, (1, 1)
-    stride = (h // hc, w // wc)
-    out = np.zeros(len(rows), np.int32)
-    rows, columns = rows.astype(np.int32), columns.astype(np.int32)
-    for a, b, size, step, place in ((rows // w, columns // wc, hc, stride[0], 3),
-                                    (rows % w, columns % wc, wc, stride[1], 1)):
-        # Each difference's place along the axis, from a table over `(-size, size)` (the
-        # gap modulo `size`: 0, 1, 2 for -1, 0, +1, in this order of precedence where the
-        # texture is 1 or 2 texels wide; beyond the stencil's range for a pair farther
-        # apart): at 256^2 half the time of comparisons and a modulo.
-        table = np.full(2 * size, len(STENCIL) ** 2, np.int32)
-        table[[size - 1, -1]] = 0
-        table[[(size + 1) % (2 * size), 1 % (2 * size)]] = 2
-        table[size] = 1
-        out += np.take(table, b - (a if step == 1 else a // step) + size) * place
-    apart = out >= len(STENCIL)
-    if far is not None:
-        return np.where(apart, far, out), stride
-    return (None, (1, 1)) if np.any(apart) else (out.astype(np.int64), stride)
 
 
 def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array, "C PK"]:
