@@ -10,7 +10,7 @@ over the free (or textured) colour fields `f`, `L_f` the light the field multipl
 untextured field is one "texel" with weight 1). All unknowns `x` (every texel of every
 texture, every constant colour) form one sparse linear least-squares problem: each pixel
 touches at most 4 unknowns per field and channel. It is solved by conjugate gradients on the
-normal equations `A^T A x = A^T b` (lineax's `CG`) with `A^T A` assembled: per pair of
+normal equations `A^T A x = A^T b` (`fitting._cg`) with `A^T A` assembled: per pair of
 unknown blocks of one material (a `Coupling`), summed from the pixels' tap products: between
 two textures of one shape (a texture's own block among them) a 9-point stencil, applied as
 nine shifted copies of the texture; any other pair in ELL form, applied by a gather. The
@@ -65,7 +65,6 @@ import weakref
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 import scipy.ndimage
@@ -77,6 +76,7 @@ import difflight as dl
 
 from ._analysis import STEP_ADVICE, FitResult, solver_reason
 from ._cache import Program
+from ._cg import conjugate_gradient
 from ._identify import NOISE_FLOOR, THRESHOLD
 from ._params import LOG_SHININESS_LIMIT, MATERIAL_FIELDS, resolve_free, shininess_of
 from ._problem import Problem, _light_of_field, build_problem
@@ -1192,32 +1192,27 @@ def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, war
             out = out + problem.smoothness * _laplacian(problem, v)
         return jnp.where(iterated, out, 0.0)
 
-    struct = jax.ShapeDtypeStruct((3, problem.size), dtype)
-    operator = lx.FunctionLinearOperator(schur, struct, tags=lx.positive_semidefinite_tag)
     # The preconditioner, the start and the tolerance only steer the iteration: no
-    # derivative flows through them (lineax refuses a tangent in `options`).
+    # derivative flows through them (nor through the iteration: `_jacobians` solves for it).
     inverse = jnp.where(iterated, 1.0 / jnp.where(iterated, diagonal, 1.0), 0.0)
     steer = jax.lax.stop_gradient((_tile_inverses(problem, normal), inverse))
-    preconditioner = lx.FunctionLinearOperator(
-        lambda v: jnp.where(iterated, _precondition(problem, steer[0], steer[1], v), 0.0),
-        struct, tags=lx.positive_semidefinite_tag)
-    options = {"preconditioner": preconditioner}
-    if warm is not None:
-        options["y0"] = jax.lax.stop_gradient(jnp.where(iterated, warm, 0.0))
+    precondition = lambda v: jnp.where(iterated, _precondition(problem, *steer, v), 0.0)
+    start = (jnp.zeros((3, problem.size), dtype) if warm is None
+             else jax.lax.stop_gradient(jnp.where(iterated, warm, 0.0)))
     reduced = jnp.where(iterated, rhs - _normal_product(problem, normal, base, from_factored)
                         if factored else rhs, 0.0)
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
-    # lineax's CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
+    # The CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
     # absolute floor relative to the largest entry, as entries of b near zero would
     # otherwise never pass. The residual of `S` is the whole system's: its factored rows
     # are solved exactly.
     tolerance = jax.lax.stop_gradient(tolerance)
-    solver = lx.CG(rtol=tolerance, atol=tolerance * scale, max_steps=max_steps)
-    solution = lx.linear_solve(operator, reduced, solver, options=options, throw=False)
-    moving = jnp.where(iterated, solution.value, 0.0)
+    solution, steps = conjugate_gradient(schur, reduced, precondition, start, rtol=tolerance,
+                                         atol=tolerance * scale, max_steps=max_steps)
+    moving = jnp.where(iterated, solution, 0.0)
     if factored:
         base = base - solve_factored(_normal_product(problem, normal, moving, into_iterated))
-    return jnp.where(seen, base + moving, 0.0), solution.stats["num_steps"]
+    return jnp.where(seen, base + moving, 0.0), steps
 
 
 def _shininess(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
@@ -1325,7 +1320,7 @@ def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSetti
     solver applies and transposes at no further solve; Levenberg-Marquardt builds `J^T J`
     from it); the Jacobians' own tangents are zero (they are read, as the next point's warm
     start and for the standard errors, never differentiated). A CG solve's failure to
-    converge is reported in the result rather than raised, as lineax's own JVP would."""
+    converge is reported in the result (its steps), not raised."""
     bases = _bases(problem, _shininess(problem, log_shininess))
     normal = _normal(problem, bases)
     warm_y, warm_x, warm_jac = warm
@@ -1494,6 +1489,41 @@ def _final(problem: TexturedProblem, y):
     return _project(y, problem)
 
 
+# A derivative solve to a tolerance `t` leaves each column of the projected residual's
+# Jacobian off by up to about `JACOBIAN_ERROR * t` of the lobe's own motion `|dA x|`
+# (measured: 4 t on a random textured scene; `CGSettings`' `J^T J` within `(75 t)^2`).
+JACOBIAN_ERROR = 75.0
+
+
+@Program
+def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
+    """The Jacobians at the solution (`_jacobians`' `(jac_x, jac_r)`, solved to
+    `settings.derivative_tolerance`), solved again to `settings.tolerance` where some
+    shininess's column is within that error of zero (`JACOBIAN_ERROR`): a shininess the
+    targets do not determine (its lobe's motion made up for exactly by the unknowns) would
+    otherwise show the solves' error as its curvature `|J_k|^2`, and be reported determined
+    (on a random textured scene 2.9e-9 at 1e-4 against 2e-24 at 1e-12, with the projected
+    RMSE below 1e-12 from a shininess of 30 to 3000)."""
+    jac_x, jac_r = jacobians
+    bases = _bases(problem, _shininess(problem, y))
+    moves = lambda b: _moves(problem.views, b)
+
+    def motion(unit):
+        _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)), (y,), (unit,))
+        return sum(jnp.sum(m ** 2) for m in _apply(problem, moving, x, moves))
+
+    units = jnp.eye(y.shape[0], dtype=y.dtype)
+    error = (JACOBIAN_ERROR * max(settings.derivative_tolerance, settings.tolerance)) ** 2
+    unsure = jnp.sum(jac_r ** 2, axis=1) <= error * jax.vmap(motion)(units)
+
+    def again():
+        normal = _normal(problem, bases)
+        return _jacobians(problem, y, bases, normal, x, _apply(problem, bases, x),
+                          settings.tolerance, settings.max_steps, jac_x)
+
+    return jax.lax.cond(jnp.any(unsure), again, lambda: (jac_x, jac_r))
+
+
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
                    multistart: bool = True,
                    settings: CGSettings = CGSettings(loosest=1e-6, derivative_tolerance=1e-4)):
@@ -1518,7 +1548,7 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
         y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
         y, result, steps, (_, x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
                                                                           max_steps, settings)
-        jacobians = (jac_x, jac_r)
+        jacobians = _settled(problem, y, x, (jac_x, jac_r), settings)
     else:
         y = jnp.zeros((0,), problem.start.dtype)
         result, steps = optx.RESULTS.successful, jnp.array(0)

@@ -263,9 +263,9 @@ def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, conv
 
 def _random_textured(tmp_path):
     """`--random`'s scene 5 with textures: one 32x32 view of three UV spheres, m0 under a 4x8
-    colour texture whose highlight tells nothing (the targets fit exactly at a shininess
-    of 508 as at the true 389), m1 under 4x8 colour and 1x2 specular textures, m2 out of
-    view."""
+    colour texture whose highlight tells nothing (the projected RMSE is below 1e-12 at any
+    shininess from 30 to 3000, the true one 389), m1 under 4x8 colour and 1x2 specular
+    textures, m2 out of view."""
     (path,) = data_synth.write_random(1, tmp_path, seed=5, size=(32, 32), textures=True)
     return path
 
