@@ -39,6 +39,8 @@ from fitting import DEFAULT_FREE, SKIPS, build_problem, make_solver, residuals
 SOLVERS = ("lm", "gauss_newton", "dogleg", "varpro", "bfgs", "lbfgs", "adam")
 LEVELS = (1e-2, 1e-4, 1e-6)
 ADAM_RATES = (0.01, 0.03, 0.1, 0.3)
+# Adam on the texels: its learning-rate sweep at the smaller texture sizes.
+TEXEL_ADAM_RATES = (1e-3, 3e-3, 1e-2, 3e-2)
 
 
 def _median_ms(fn, runs: int) -> float:
@@ -678,11 +680,11 @@ def render_many(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _textured_one(size: int, adam: bool) -> dict:
+def _textured_one(size: int, rates: tuple[float, ...]) -> dict:
     """The `textured` preset at `size` (colour texture `size` x `size`, four views of it):
     a fit from the neutral guess on exact float64 targets, twice in this process (the second
     is warm), its errors over the observed texels, and Adam on the texels at the fitted
-    shininess (the usual way: a tuned learning rate), timed to 1e-4."""
+    shininess (the usual way: a tuned learning rate, the best of `rates`), timed to 1e-4."""
     folder = data_synth.write_preset("textured", Path(tempfile.mkdtemp()) / "t", size=(size, size))
     with jax.enable_x64(True):
         truth = dl.load_scene(folder / "scene.json")
@@ -701,16 +703,15 @@ def _textured_one(size: int, adam: bool) -> dict:
            "cold_timings": cold.timings, "steps": warm.iterations,
            "errors": errors, "converged": warm.converged,
            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    if adam:
-        row["adam"] = _textured_adam(scene, exact, warm, true, warm_s)
+    row["adam"] = _textured_adam(scene, exact, warm, true, warm_s, rates)
     if size == 128:
         _texture_picture(warm, true, Path(__file__).parent / "texture_fit.png")
     return row
 
 
-def _textured_adam(scene, exact, result, true, warm_seconds: float) -> dict:
+def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> dict:
     """optax Adam on every free unknown (texels and constants) at the fitted shininess, the
-    learning rate the best of a sweep (4000 steps each): seconds to every observed texel
+    learning rate the best of `rates` (4000 steps each): seconds to every observed texel
     within 1e-4, the best rate run on to 25x the warm fit's `warm_seconds`."""
     from fitting import _texfit
     from fitting._params import resolve_free
@@ -740,7 +741,7 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float) -> dict:
             return worst
 
         runs = []
-        for rate in (1e-3, 3e-3, 1e-2, 3e-2):
+        for rate in rates:
             optimizer = optax.adam(rate)
 
             @jax.jit
@@ -815,7 +816,10 @@ def _texture_picture(result, true, path: Path) -> None:
 def run_textured(sizes=(64, 128, 256)) -> list[dict]:
     rows = []
     for size in sizes:
-        rows.append(_child(["textured-one", str(size), "adam" if size <= 128 else "-"],
+        # Adam's rates: a sweep at the smaller sizes, then the best so far and its neighbours.
+        best = [r["adam"]["rate"] for r in rows if r.get("adam")]
+        rates = TEXEL_ADAM_RATES if not best else [best[-1] / 3, best[-1], best[-1] * 3]
+        rows.append(_child(["textured-one", str(size), ",".join(map(str, rates))],
                            f"textured {size}", env={"DIFFLIGHT_CACHE": "off"}, timeout=3600))
         print(render_textured(rows[-1:]).splitlines()[-1], flush=True)
     return rows
@@ -836,8 +840,11 @@ def render_textured(rows: list[dict]) -> str:
                          f"= {adam['ran_s'] / r['warm_s']:.0f}× the warm fit, error "
                          f"{adam['final_error']:.1e}; rate {adam['rate']:g})")
         else:
+            # The texels are there after the solve; the analysis adds their standard errors.
+            texels = t.get("staging", 0) + t["solve"]
             adam_text = (f"{adam['seconds']:.1f} = {adam['seconds'] / r['warm_s']:.1f}× the "
-                         f"warm fit ({adam['rate']:g})")
+                         f"warm fit, {adam['seconds'] / texels:.1f}× its texels "
+                         f"({adam['rate']:g})")
         unknowns = 3 * (r["size"] ** 2 + (r["size"] // 8) ** 2 + 1)
         lines.append(
             f"| {r['size']}² | {unknowns} | {r['cold_s']:.1f} | {r['warm_s']:.1f} | "
@@ -869,7 +876,8 @@ if __name__ == "__main__":
         count, size, method = int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
         print(json.dumps(_many_materials_one(count, size, method)))
     elif sys.argv[1:2] == ["textured-one"]:
-        print(json.dumps(_textured_one(int(sys.argv[2]), sys.argv[3] == "adam")))
+        rates = tuple(float(rate) for rate in sys.argv[3].split(","))
+        print(json.dumps(_textured_one(int(sys.argv[2]), rates)))
     elif sys.argv[1:2] == ["textures"]:  # this section alone
         print(render_textured(run_textured()))
     elif sys.argv[1:2] == ["many-materials"]:  # this section alone

@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+import scipy.linalg.lapack
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.linalg
@@ -1839,6 +1840,25 @@ def _quadratic_diagonal(rows: scipy.sparse.csr_matrix, inner: np.ndarray) -> np.
     return out
 
 
+def _symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
+    """The pseudo-inverse of a symmetric positive semidefinite matrix: from its Cholesky
+    factor (LAPACK's `potrf`, `potri`) where it is invertible well within float64
+    (`n^2 max|M| max|M^-1|`, a bound on its condition number, below 1e14: NumPy's `pinv`
+    would then drop no eigenvalue and give the same to rounding, in a fifth of the time),
+    else by `pinv`."""
+    n = matrix.shape[0]
+    factor, info = scipy.linalg.lapack.dpotrf(matrix, lower=True)
+    if info == 0:
+        inverse, info = scipy.linalg.lapack.dpotri(factor, lower=True)
+    if info != 0:
+        return np.linalg.pinv(matrix, hermitian=True)
+    inverse = np.tril(inverse) + np.tril(inverse, -1).T  # `potri` fills one triangle
+    bound = n ** 2 * np.max(np.abs(matrix), initial=0.0) * np.max(np.abs(inverse), initial=0.0)
+    if not np.isfinite(bound) or bound >= 1e14:
+        return np.linalg.pinv(matrix, hermitian=True)
+    return inverse
+
+
 def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
                       ) -> np.ndarray:
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
@@ -1913,7 +1933,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
             continue
         schur = matrix[coarse][:, coarse].toarray() - (n_fc.T @ y_c).toarray()
         schur = 0.5 * (schur + schur.T)[np.ix_(keep, keep)]
-        inverse = np.linalg.pinv(schur, hermitian=True)
+        inverse = _symmetric_inverse(schur)
         out[c, coarse[keep]] = np.diag(inverse)
         out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
     return np.where(seen, out, 0.0)

@@ -505,6 +505,22 @@ def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
 
 
 @pytest.mark.slow
+def test_symmetric_inverse_is_the_pseudo_inverse():
+    """The Schur complement's inverse from its Cholesky factor where it is well invertible,
+    NumPy's `pinv` where it is singular or nearly (the same answer either way)."""
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(60, 200))
+    invertible = m @ m.T
+    np.testing.assert_allclose(_texfit._symmetric_inverse(invertible),
+                               np.linalg.pinv(invertible, hermitian=True), rtol=1e-10,
+                               atol=1e-14)
+    q, _ = np.linalg.qr(rng.normal(size=(60, 60)))
+    for spectrum in (np.r_[np.ones(40), np.zeros(20)], np.geomspace(1.0, 1e-17, 60)):
+        matrix = (q * spectrum) @ q.T
+        np.testing.assert_array_equal(_texfit._symmetric_inverse(matrix),
+                                      np.linalg.pinv(matrix, hermitian=True))
+
+
 def test_texel_standard_errors_are_calibrated():
     """Gaussian noise on the targets: the errors of the observed texels, divided by their
     standard errors, cover 95% within 1.96 (within a few percent, over ~1700 texels)."""
