@@ -711,8 +711,9 @@ def _textured_one(size: int, rates: tuple[float, ...]) -> dict:
 
 def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> dict:
     """optax Adam on every free unknown (texels and constants) at the fitted shininess, the
-    learning rate the best of `rates` (4000 steps each): seconds to every observed texel
-    within 1e-4, the best rate run on to 25x the warm fit's `warm_seconds`."""
+    learning rate the best of `rates` and past them while the best is at an end (4000 steps
+    each): seconds to every observed texel within 1e-4, the best rate run on to 25x the
+    warm fit's `warm_seconds`."""
     from fitting import _texfit
     from fitting._params import resolve_free
 
@@ -740,8 +741,7 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> di
                 worst = jnp.maximum(worst, jnp.max(jnp.where(seen[f][None, :], e, 0.0)))
             return worst
 
-        runs = []
-        for rate in rates:
+        def sweep(rate):
             optimizer = optax.adam(rate)
 
             @jax.jit
@@ -761,8 +761,23 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> di
             entry = {"rate": rate, "run": run, "x": x, "state": state, "errs": [],
                      "ran_s": 0.0, "steps": None}
             _adam_chunks(entry, lambda e: len(e["errs"]) < 4000)
-            runs.append(entry)
-        key = lambda e: (e["steps"] or math.inf, e["errs"][-1])
+            return entry
+
+        # Sooner to 1e-4, else nearer it (a diverged run last).
+        key = lambda e: (e["steps"] or math.inf,
+                         e["errs"][-1] if math.isfinite(e["errs"][-1]) else math.inf)
+        runs = [sweep(rate) for rate in rates]
+        # A tuned rate beats both its neighbours: while the best is at an end of the sweep,
+        # the sweep goes on past it (3x a step, 4 more at most).
+        for _ in range(4):
+            best = min(runs, key=key)
+            ordered = sorted(runs, key=lambda e: e["rate"])
+            if best is ordered[-1]:
+                runs.append(sweep(best["rate"] * 3))
+            elif best is ordered[0]:
+                runs.append(sweep(best["rate"] / 3))
+            else:
+                break
         best = min(runs, key=key)
         # The best rate, on until it reaches 1e-4 or has run 25x the warm fit's time: past
         # that the fit is at least 25x sooner, whatever Adam does later.

@@ -1496,17 +1496,10 @@ def _final(problem: TexturedProblem, y):
 JACOBIAN_ERROR = 75.0
 
 
-@Program
-def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
-    """The Jacobians at the solution (`_jacobians`' `(jac_x, jac_r)`, solved to
-    `settings.derivative_tolerance`), solved again to `settings.tolerance` where some
-    shininess's column is within that error of zero (`JACOBIAN_ERROR`): a shininess the
-    targets do not determine (its lobe's motion made up for exactly by the unknowns) would
-    otherwise show the solves' error as its curvature `|J_k|^2`, and be reported determined
-    (on a random textured scene 2.9e-9 at 1e-4 against 2e-24 at 1e-12, with the projected
-    RMSE below 1e-12 from a shininess of 30 to 3000)."""
-    jac_x, jac_r = jacobians
-    bases = _bases(problem, _shininess(problem, y))
+def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool[Array, " S"]:
+    """Per free shininess, whether its column of the projected residual's Jacobian (solved
+    to `settings.derivative_tolerance`) is within its solves' error of zero
+    (`JACOBIAN_ERROR` times its lobe's own motion `|dA x|`)."""
     moves = lambda b: _moves(problem.views, b)
 
     def motion(unit):
@@ -1515,14 +1508,33 @@ def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
 
     units = jnp.eye(y.shape[0], dtype=y.dtype)
     error = (JACOBIAN_ERROR * max(settings.derivative_tolerance, settings.tolerance)) ** 2
-    unsure = jnp.sum(jac_r ** 2, axis=1) <= error * jax.vmap(motion)(units)
+    return jnp.sum(jac_r ** 2, axis=1) <= error * jax.vmap(motion)(units)
 
-    def again():
-        normal = _normal(problem, bases)
-        return _jacobians(problem, y, bases, normal, x, _apply(problem, bases, x),
-                          settings.tolerance, settings.max_steps, jac_x)
 
-    return jax.lax.cond(jnp.any(unsure), again, lambda: (jac_x, jac_r))
+_unsure_columns = Program(_unsure)
+
+
+@Program
+def _jacobians_at(problem: TexturedProblem, y, x, warm, settings: CGSettings):
+    """`_jacobians` at the solution `(y, x)`, to `settings.tolerance`, from `warm`."""
+    bases = _bases(problem, _shininess(problem, y))
+    return _jacobians(problem, y, bases, _normal(problem, bases), x, _apply(problem, bases, x),
+                      settings.tolerance, settings.max_steps, warm)
+
+
+def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
+    """The Jacobians at the solution (`_jacobians`' `(jac_x, jac_r)`, solved to
+    `settings.derivative_tolerance`), solved again to `settings.tolerance` where some
+    shininess's column is within that error of zero (`_unsure`): a shininess the targets do
+    not determine (its lobe's motion made up for exactly by the unknowns) would otherwise
+    show the solves' error as its curvature `|J_k|^2`, and be reported determined (on a
+    random textured scene 2.9e-9 at 1e-4 against 2e-24 at 1e-12, with the projected RMSE
+    below 1e-12 from a shininess of 30 to 3000). The test is a program of its own, and the
+    solves again another, compiled only where some column is unsure."""
+    jac_x, jac_r = jacobians
+    if not np.any(np.asarray(_unsure_columns(problem, y, x, jac_r, settings))):
+        return jacobians
+    return _jacobians_at(problem, y, x, jac_x, settings)
 
 
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
