@@ -2103,6 +2103,17 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                                            f"before the shininess settled: {STEP_ADVICE}")
     if not reason and not (math.isfinite(rss) and np.all(np.isfinite(x))):
         reason = "the loss or the parameters are not finite"
+    # A least-squares solution leaves no more than every free colour at zero would: with
+    # every unknown block free, the (weighted) targets less the fixed light. More is a
+    # solve that ran off (at 1024^2 from 8 views at 512^2 on this machine the first
+    # projection's RSS was 3.5e22 and the fit stopped at a shininess of 5e276, reported
+    # converged).
+    if (not reason and all(b.free for b in staged.blocks)
+            and rss > 1.01 * sum(float(np.sum(np.asarray(v.target) ** 2))
+                                 for v in staged.views)):
+        reason = ("the texel solves ran off: the residual exceeds that of every free colour "
+                  "at zero (texels or a highlight seen too little to be determined: add "
+                  "views, or a texture_smoothness prior)")
     if not reason and noise_sigma is not None and rmse > 3.0 * noise_sigma + 1e-9:
         reason = f"residual RMSE {rmse:.3g} is far above the noise level ({noise_sigma:.3g})"
     if not reason and int(cg_steps) >= CGSettings().max_steps:

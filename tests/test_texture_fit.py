@@ -717,3 +717,21 @@ def test_nested_dissection_factors_textures_with_less_fill():
     factor = _texfit._Factor(matrix, position)
     rhs = rng.standard_normal(size)
     np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
+
+
+def test_a_fit_whose_solves_ran_off_is_not_converged(monkeypatch):
+    """Texels whose residual exceeds that of every free colour at zero (no least-squares
+    solution leaves more) are a solve that ran off: the fit says so instead of reporting a
+    converged answer (at 1024^2 one stopped at a shininess of 5e276, RSS 3.5e22)."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    solve = _texfit.solve_textured
+
+    def ran_off(*args, **kwargs):
+        x, y, result, steps, cg_steps, residual, jacobians = solve(*args, **kwargs)
+        return x * 1e6, y, result, steps, cg_steps, residual + 1e3, jacobians
+
+    monkeypatch.setattr(_texfit, "solve_textured", ran_off)
+    result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)
+    assert not result.converged
+    assert "ran off" in result.reason
