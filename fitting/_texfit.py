@@ -789,7 +789,7 @@ def _couplings(blocks: tuple[Block, ...], views) -> tuple[Coupling, ...]:
                 neighbours = None
                 own_slot = STENCIL.index((0, 0)) * row.size + np.arange(row.size)
             else:
-                stride, slots = (1, 1), []
+                stride = (1, 1)
                 pairs = []  # per view, each contribution's row and column texels
                 for view in views:
                     start, end = view.ranges[p]
@@ -1496,6 +1496,7 @@ def _final(problem: TexturedProblem, y):
 JACOBIAN_ERROR = 75.0
 
 
+@Program
 def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool[Array, " S"]:
     """Per free shininess, whether its column of the projected residual's Jacobian (solved
     to `settings.derivative_tolerance`) is within its solves' error of zero
@@ -1509,9 +1510,6 @@ def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool
     units = jnp.eye(y.shape[0], dtype=y.dtype)
     error = (JACOBIAN_ERROR * max(settings.derivative_tolerance, settings.tolerance)) ** 2
     return jnp.sum(jac_r ** 2, axis=1) <= error * jax.vmap(motion)(units)
-
-
-_unsure_columns = Program(_unsure)
 
 
 @Program
@@ -1532,7 +1530,7 @@ def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
     below 1e-12 from a shininess of 30 to 3000). The test is a program of its own, and the
     solves again another, compiled only where some column is unsure."""
     jac_x, jac_r = jacobians
-    if not np.any(np.asarray(_unsure_columns(problem, y, x, jac_r, settings))):
+    if not np.any(np.asarray(_unsure(problem, y, x, jac_r, settings))):
         return jacobians
     return _jacobians_at(problem, y, x, jac_x, settings)
 
