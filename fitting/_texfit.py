@@ -262,6 +262,9 @@ class TexturedProblem(eqx.Module):
     channels: int = eqx.field(static=True, default=3)
     factored: tuple[int, ...] = eqx.field(static=True, default=())
     factors: "FixedFactors | None" = eqx.field(static=True, default=None)
+    # Over the factored textures, the unknowns their factorizations hold (`_with_factors`):
+    # there `_seen` (1 or 3 rows, as `channels`).
+    factored_seen: Float[Array, "_C U"] | None = None
     # `A^T (b - A_fixed start)` over the blocks whose light does not move (`_moves`), once;
     # `None` where a fixed block's light moves (and with it this).
     still_pulled: Float[Array, "3 U"] | None = None
@@ -510,23 +513,33 @@ def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
 
 def _with_factors(problem: TexturedProblem) -> TexturedProblem:
     """The problem with its factored textures' block of the normal matrix factored
-    (`FixedFactors`)."""
+    (`FixedFactors`) over the unknowns `_seen` counts there at the fixed entries, which it
+    counts there from then on (`factored_seen`): a solve zeroes the right-hand side of the
+    unknowns it does not count, and a factorization that held one of them solved a system
+    it no longer fitted. At 1024^2 from 8 views at 512^2 the ambient constant's diagonal
+    (a sum over every pixel) put the floor at 1.5e-6, above some read texels' diagonals:
+    their rows' zeros left a component along a direction the factorization held only by its
+    1e-12 ridge, and the factored solve came out at 1e14 (the fit's RSS at 3.5e22, at every
+    shininess)."""
     couplings, factored = problem.couplings, problem.factored
     mask = np.zeros(problem.size, bool)
     for k in factored:
         b = problem.blocks[k]
         mask[b.offset:b.offset + b.size] = True
-    # The moving couplings' entries do not reach the factored block's rows and columns.
+    # The moving couplings' entries do not reach the factored block's rows and columns, and
+    # as zeros they leave the moving blocks out of the floor of `_seen` there.
     normal = tuple(jnp.zeros((problem.channels, problem.blocks[c.row].size * c.width))
                    if entries is None else entries
                    for c, entries in zip(couplings, problem.fixed_entries))
     matrices = _sparse_normal(problem, normal)[:problem.channels]
-    index = [np.flatnonzero(mask & (m.diagonal() > 0)) for m in matrices]
+    seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))[:problem.channels]
+    index = [np.flatnonzero(mask & s) for s in seen]
     factors = [_Factor(m[i][:, i], _positions(problem, i)) for m, i in zip(matrices, index)]
     key = next(_FACTOR_KEYS)
     holder = FixedFactors(key, index, factors)
     problem = eqx.tree_at(lambda p: p.factor_key, problem, jnp.asarray(key, jnp.int32))
-    return dataclasses.replace(problem, factors=holder)
+    return dataclasses.replace(problem, factors=holder,
+                               factored_seen=jnp.asarray(seen & mask, problem.start.dtype))
 
 
 def _grey(views) -> bool:
@@ -1128,11 +1141,13 @@ def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
 
 def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array, "3 U"]:
     """The unknowns a solve determines: free, with a diagonal of the normal matrix (with the
-    prior's, `diagonal`) above `FAINT` times the largest of its material's in its channel.
-    An unknown read that faintly is below what float64 solves resolve (a highlight a few
-    pixels barely catch: at 1e-15 of the material's other unknowns, least squares set a
-    specular colour of 9e5, and the ambient colour beside it moved to make up for it), so
-    it is left at its start, as one no pixel reads."""
+    prior's, `diagonal`) above `FAINT` times the largest of its material's in its channel;
+    over the factored textures, those their factorizations hold (`factored_seen`) that this
+    diagonal is above zero at (the prior's diagonal: all of them; the pixels' alone: those
+    some pixel reads). An unknown read that faintly is below what float64 solves resolve (a
+    highlight a few pixels barely catch: at 1e-15 of the material's other unknowns, least
+    squares set a specular colour of 9e5, and the ambient colour beside it moved to make up
+    for it), so it is left at its start, as one no pixel reads."""
     strongest = {}
     for b in problem.blocks:
         if b.free:
@@ -1140,7 +1155,12 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
             strongest[b.material] = jnp.maximum(strongest.get(b.material, 0.0), largest)
     floor = _joined(problem, {k: FAINT * strongest[b.material]
                               for k, b in enumerate(problem.blocks) if b.free})
-    return (diagonal > floor) & (problem.free_mask > 0)
+    seen = (diagonal > floor) & (problem.free_mask > 0)
+    if problem.factored_seen is None:
+        return seen
+    factored = _joined(problem, {k: jnp.ones((1, problem.blocks[k].size), diagonal.dtype)
+                                 for k in problem.factored}) > 0
+    return jnp.where(factored, (problem.factored_seen > 0) & (diagonal > 0), seen)
 
 
 def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]

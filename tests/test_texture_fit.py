@@ -99,12 +99,13 @@ def _coloured(folder, out):
 
 
 def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), smoothness=0.0,
-                   factored=False):
+                   factored=False, weights=None):
     """The staged problem; `factored`: its fixed textures factored however small (by default
     these small ones are solved by CG, as the library does below `FACTOR_TEXELS`)."""
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
-    problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free))
+    problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free),
+                            weights=weights)
     return _texfit.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
                                   factor_texels=0 if factored else _texfit.FACTOR_TEXELS)
 
@@ -238,6 +239,47 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
         want = start[c].copy()
         want[seen] = np.linalg.solve(normal[np.ix_(seen, seen)], rhs[c, seen])
         np.testing.assert_allclose(x[c], want, atol=1e-8 * np.abs(want).max())
+
+
+def test_a_factored_texture_solves_for_the_texels_the_solve_counts():
+    """Texels read only by pixels weighted 1e-14 (a square of UV space in every view) have
+    diagonals above zero but below `FAINT` of the ambient constant's (a sum over every
+    pixel): the solve leaves them at their start (`_seen`), so the colour texture's
+    factorization must hold exactly the others. One that held them too solved a system
+    whose right-hand side it no longer fitted: at 1024^2 from 8 views at 512^2 it came out
+    at 1e14 through a direction only its ridge held. The projection is the dense solve
+    over the counted unknowns."""
+    folder = dataset("textured", SIZE)
+    _, exact = _exact(folder)
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    weights = []
+    for g in scene.gbuffers():
+        inside = np.all((g.uv > 0.3) & (g.uv < 0.5), axis=-1) & g.mask
+        weights.append(np.where(inside, 1e-14, 1.0))
+    free = ("ambient", "diffuse", "specular", "shininess")
+    with jax.enable_x64(True):
+        staged = _small_problem(folder, exact, free, factored=True, weights=weights)
+        y = jnp.log(jnp.array([30.0]))
+        normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
+        diagonal = np.asarray(_texfit._prior_diagonal(staged, normal))
+        seen = np.asarray(_texfit._seen(staged, jnp.asarray(diagonal)))
+        x, _, _ = _texfit._project(y, staged)
+        dense = np.asarray(_dense_normal(staged, y))[:, 0, :]
+        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+        fixed = staged.start * (1.0 - staged.free_mask)
+        left = [v.target - a for v, a in zip(staged.views, _texfit._apply(staged, bases, fixed))]
+        rhs = np.asarray(_texfit._apply_transpose(staged, bases, left) * staged.free_mask)[0]
+    (k,) = staged.factored
+    texture = staged.blocks[k]
+    rows = slice(texture.offset, texture.offset + texture.size)
+    faint = (diagonal[0, rows] > 0) & ~seen[0, rows]
+    assert faint.sum() >= 4, faint.sum()
+    (index,) = staged.factors.index
+    np.testing.assert_array_equal(index, texture.offset + np.flatnonzero(seen[0, rows]))
+    want = np.asarray(staged.start)[0].copy()
+    counted = seen[0]
+    want[counted] = np.linalg.solve(dense[np.ix_(counted, counted)], rhs[counted])
+    np.testing.assert_allclose(np.asarray(x)[0], want, atol=1e-8 * np.abs(want).max())
 
 
 @pytest.mark.parametrize("shift, converged", [(1e-12, True), (1e-8, True), (1e-6, False)])
