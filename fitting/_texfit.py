@@ -281,8 +281,9 @@ class FixedFactors:
     unknowns of that block a pixel reads (`index[c]`), held on the host: a solve with them
     is a callback from the compiled solve (`_solve_factored`), which finds them by the
     problem's `factor_key` (`FACTORS`). A static field of the problem that keeps them alive:
-    every one compares equal, so a problem staged anew reuses the compiled solves (the
-    compilation cache keeps the first one's factorizations until it is cleared)."""
+    every one compares equal, so a problem staged anew reuses the compiled solves (and the
+    compilation cache keeps the first one it saw: `release` frees a fit's factorizations
+    when its solves are done)."""
 
     def __init__(self, key: int, index: list[np.ndarray], factors: list):
         self.key, self.index, self.factors = key, index, factors
@@ -293,6 +294,11 @@ class FixedFactors:
 
     def __hash__(self) -> int:
         return hash(FixedFactors)
+
+    def release(self) -> None:
+        """Free the factorizations (at 1024^2 3 GB): the solves with them are done."""
+        self.index, self.factors = [], []
+        FACTORS.pop(self.key, None)
 
     def solve(self, v: np.ndarray) -> np.ndarray:
         """`N_FF^-1 v` over the factored unknowns of `v` `(..., 3, U)`, zero elsewhere; a
@@ -2053,6 +2059,8 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         staged, solver, max_steps=max_steps, multistart=multistart is not False)
     seconds = time.perf_counter() - start
     clock.add(solve=seconds)
+    if staged.factors is not None:  # the analysis factors a block of its own
+        staged.factors.release()
     observed, std_errors, shininess_se, unsure, shininess_unsure = clock.time(
         "analysis", lambda: analyse_textured(staged, x, y, residual, jacobians))
     x = np.asarray(x)
@@ -2123,9 +2131,9 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         reason = "the loss or the parameters are not finite"
     # A least-squares solution leaves no more than every free colour at zero would: with
     # every unknown block free, the (weighted) targets less the fixed light. More is a
-    # solve that ran off (at 1024^2 from 8 views at 512^2 on this machine the first
-    # projection's RSS was 3.5e22 and the fit stopped at a shininess of 5e276, reported
-    # converged).
+    # solve that ran off (at 1024^2 from 8 views at 512^2 the first projection's RSS was
+    # 3.5e22 while a factorization held texels the solves left out, `_with_factors`, and
+    # the fit stopped at a shininess of 5e276, reported converged).
     if (not reason and all(b.free for b in staged.blocks)
             and rss > 1.01 * sum(float(np.sum(np.asarray(v.target) ** 2))
                                  for v in staged.views)):
