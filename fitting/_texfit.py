@@ -115,6 +115,11 @@ FAINT = 1e-10
 # The textures whose entries do not move with the shininess are factored from this many
 # texels (in all) up (`_factored_blocks`).
 FACTOR_TEXELS = 512 * 512
+# A free texture's memory per texel, counted against the fit's limit before staging (on
+# top of its pixels'): measured peaks of the textured preset from 8 views at half its
+# texture's size, less the process before staging, 9.5 kB per texel at 512^2 and 8.3 kB at
+# 1024^2 (the factorizations, of the fit and then of the analysis, most of it), rounded up.
+BYTES_PER_TEXEL = 10240
 # A stencil coupling's texel offsets `(dy, dx)`, in the order of its entries.
 STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 # A lookup's taps: offsets `(down, right)` from its corner texel, in texels.
@@ -368,13 +373,23 @@ def _blend(blend: Float[Array, "N K"], per_sample: Float[Array, "NK 3"]) -> Floa
 
 
 def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
-                   smoothness: float = 0.0, factor_texels: int = FACTOR_TEXELS
-                   ) -> TexturedProblem:
+                   smoothness: float = 0.0, factor_texels: int = FACTOR_TEXELS,
+                   budget: dl.Budget | None = None) -> TexturedProblem:
     """Stage a textured fit from `build_problem`'s `problem` (built with `textured_free`'s
     fields, so no textured field is folded into the fixed light) and the user's free set;
     the textures whose entries do not move are factored if they hold at least
-    `factor_texels` texels (`_factored_blocks`)."""
+    `factor_texels` texels (`_factored_blocks`); each free texture is counted against
+    `budget` first (`BYTES_PER_TEXEL`)."""
     blocks = _blocks(scene, problem, user_free)
+    names = scene.material_names
+    for b in blocks:
+        if budget is not None and b.free and b.shape is not None:
+            try:
+                budget.add(f"fitting a {b.shape[1]}x{b.shape[0]} texture ({b.size:,} texels)",
+                           b.size * BYTES_PER_TEXEL)
+            except dl.InputError as e:
+                raise dl.InputError(f"{scene.path or 'scene'}: materials.{names[b.material]}"
+                                    f".{b.field}: {e}") from None
     fields = tuple(f for f in _FIELDS if any(b.field == f for b in blocks))
     views = []
     for view, g, model in zip(problem.views, gbuffers, (v.model for v in scene.views)):
@@ -2053,7 +2068,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         scene, targets, free=textured_free(scene, free), init=init, weights=weights,
         clip_level=clip_level, gbuffers=gbuffers, budget=budget, report=report))
     staged = clock.time("staging", lambda: stage_textured(scene, problem, user, gbuffers,
-                                                          smoothness))
+                                                          smoothness, budget=budget))
     start = time.perf_counter()
     x, y, result, steps, cg_steps, residual, jacobians = solve_textured(
         staged, solver, max_steps=max_steps, multistart=multistart is not False)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -23,6 +24,8 @@ from difflight._limits import (
     json_depth_error,
     primitive_faces,
 )
+from fitting import _texfit
+from fitting._problem import build_problem
 
 
 SCRIPT = Path(sys.executable).parent / "difflight"
@@ -177,6 +180,26 @@ def test_fit_and_fit_many_count_the_staged_problem(tmp_path):
     scenes = [data_synth.neutral_scene(folder / "scene.json") for _ in range(2)]
     with pytest.raises(dl.InputError, match="with the rest of the input"):
         fitting.fit_many(scenes, max_memory=int(1.5 * need), max_steps=1)
+
+
+def test_a_textured_fit_counts_its_free_texels():
+    """A free texture is counted against the fit's limit on top of its pixels (10 kB a
+    texel: a 4096^2 one would take some 170 GB), refused in one line naming the field."""
+    folder = dataset("textured", (40, 40))
+    scene = data_synth.neutral_scene(folder / "scene.json")
+    with jax.enable_x64(True):
+        targets = [np.asarray(t) for t in dl.load_scene(folder / "scene.json").render()]
+    pixels = dl.Budget("1T")
+    build_problem(scene, targets, free=_texfit.textured_free(scene, fitting.DEFAULT_FREE),
+                  budget=pixels)
+    texels = 40 * 40 * _texfit.BYTES_PER_TEXEL
+    with pytest.raises(dl.InputError, match=r"scene: materials.print.diffuse: fitting a "
+                       r"40x40 texture \(1,600 texels\) needs about 15.6 MiB .* over the memory "
+                       "limit"):
+        fitting.fit(scene, targets, max_memory=pixels.total + texels // 2)
+    # The 5x5 specular texture's 250 kB fit beside it.
+    fitting.fit(scene, targets, max_memory=pixels.total + texels + 26 * _texfit.BYTES_PER_TEXEL,
+                max_steps=1)
 
 
 def test_an_image_is_checked_from_its_header(tmp_path):
