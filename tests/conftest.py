@@ -16,6 +16,26 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
+# Each compiled program keeps its code in memory mappings of its own (three per kernel), and
+# a test worker compiles thousands of programs: past the kernel's `vm.max_map_count` (65530
+# by default) the next compilation aborts the process. Two CI runs lost a worker so, in an
+# example's compile late in the run; one worker held 43,000 mappings two thirds of the way
+# through. A worker holding more than this drops jax's caches between tests (freeing them).
+MAX_MAPPINGS = 30_000
+
+
+@pytest.fixture(autouse=True)
+def _bounded_mappings():
+    yield
+    try:
+        with open("/proc/self/maps") as maps:
+            count = sum(1 for _ in maps)
+    except OSError:  # not Linux
+        return
+    if count > MAX_MAPPINGS:
+        jax.clear_caches()
+
+
 @pytest.fixture
 def float32():
     """Run a test body with x64 off (arrays made inside are float32)."""
