@@ -115,6 +115,17 @@ FAINT = 1e-10
 # The textures whose entries do not move with the shininess are factored from this many
 # texels (in all) up (`_factored_blocks`).
 FACTOR_TEXELS = 512 * 512
+# Every sparse factorization holds `N + RIDGE diag(N)` (`_Factor`), and the analysis's
+# Schur complement the same ridge: an unknown's variance is then at most `1 / (RIDGE d)`,
+# and one whose variance is above RIDGE_SHARE of that bound is held by the ridge, not the
+# targets, and reported undetermined. At 512^2 from 8 views at 256^2 370 texels of the top
+# row (read by few pixels, in combination with the bottom row across the wrap) sat at the
+# bound, 0.99 of it, with a standard error at the noise floor of 0.36 (below THRESHOLD:
+# the bound caps it at about the targets' RMS over `sqrt(d)`), and their values off by up
+# to 78%; on `--random`'s scene 5 with textures, six texels the ambient colour trades
+# with, by up to 60%.
+RIDGE = 1e-12
+RIDGE_SHARE = 1e-2
 # A free texture's memory per texel, counted against the fit's limit before staging (on
 # top of its pixels'): measured peaks of the textured preset from 8 views at half its
 # texture's size, less the process before staging, 9.5 kB per texel at 512^2 and 8.3 kB at
@@ -1708,13 +1719,14 @@ class _Factor:
     order of `A + A^T` (half COLAMD's fill), on the textured preset's colour texture: at
     256^2 the factorization 0.62 -> 0.32 s, fill 8.2 -> 7.0 M, solves a tenth faster; at
     512^2 5.1 -> 1.9 s, fill 40 -> 32 M, solves a fifth faster; the order itself 0.1 and
-    0.6 s. A relative ridge of 1e-12 on the diagonal keeps a singular matrix (texels read
-    only in a fixed combination) factorable: their variances come out huge, not a crash; a
-    well-determined variance moves by about its condition number times 1e-12."""
+    0.6 s. A relative ridge (`RIDGE`) on the diagonal keeps a singular matrix (texels read
+    only in a fixed combination) factorable: their variances come out near the ridge's
+    bound, not a crash; a well-determined variance moves by about its condition number
+    times the ridge."""
 
     def __init__(self, matrix: scipy.sparse.spmatrix, position: np.ndarray):
         self.order = _nested_dissection(matrix, position)
-        matrix = scipy.sparse.csr_matrix(matrix + scipy.sparse.diags(1e-12 * matrix.diagonal()))
+        matrix = scipy.sparse.csr_matrix(matrix + scipy.sparse.diags(RIDGE * matrix.diagonal()))
         self.lu = scipy.sparse.linalg.splu(
             matrix[self.order][:, self.order].tocsc(), permc_spec="NATURAL",
             diag_pivot_thresh=0.0, options={"SymmetricMode": True})
@@ -1984,6 +1996,11 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
             continue
         schur = matrix[coarse][:, coarse].toarray() - (n_fc.T @ y_c).toarray()
         schur = 0.5 * (schur + schur.T)[np.ix_(keep, keep)]
+        # The ridge the fine factorization holds, on the coarse unknowns too: the Schur
+        # complement of `N + RIDGE diag(N)`, so every variance has the bound `RIDGE_SHARE`
+        # compares against (a coarse unknown the fine texels make up for, an ambient
+        # colour, then shows at it instead of being dropped by `pinv`).
+        schur[np.diag_indices_from(schur)] += RIDGE * matrix.diagonal()[coarse[keep]]
         inverse = _symmetric_inverse(schur)
         out[c, coarse[keep]] = np.diag(inverse)
         out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
@@ -2002,7 +2019,9 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     units; log shininess) with the noise level floored at `NOISE_FLOOR` of the targets'
     RMS, so that noise-free data still tell a combination they never see apart (texels
     only their sum is read of, an ambient colour the textures can make up for, a shininess
-    whose highlight no pixel shows)."""
+    whose highlight no pixel shows); an unknown also where the factorizations' ridge holds
+    its variance (`RIDGE_SHARE`), which caps a standard error at the floor below
+    `THRESHOLD` for a texel a few pixels read."""
     normal = _normal_at(problem, jnp.asarray(y))
     observed = np.asarray(_seen(problem, _diagonal(problem, normal)))
     residual = np.asarray(residual)
@@ -2013,7 +2032,8 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(int(usable.sum()) - unknowns, 1)
     floored = max(sigma2, (NOISE_FLOOR * float(np.sqrt(np.mean(targets[usable] ** 2)))) ** 2)
     inverse = _inverse_diagonal(problem, normal, spacing)
-    undetermined = observed & (floored * inverse > THRESHOLD ** 2)
+    held = inverse * RIDGE * np.asarray(_prior_diagonal(problem, normal)) > RIDGE_SHARE
+    undetermined = observed & ((floored * inverse > THRESHOLD ** 2) | held)
     variance = sigma2 * inverse
     shininess_se = np.zeros(0)
     shininess_undetermined = np.zeros(0, bool)
@@ -2053,7 +2073,8 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
                 f"{int(observed.all(axis=0).sum())} observed texels (read only in "
                 "combinations with others)")
     return _undetermined(parameter, f"the targets do not determine {what}: its standard "
-                                    f"error at the noise floor is over {THRESHOLD:g}")
+                                    f"error at the noise floor is over {THRESHOLD:g}, or "
+                                    f"bounded only by the solves' {RIDGE:g} ridge")
 
 
 def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, solver,

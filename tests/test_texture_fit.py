@@ -360,7 +360,10 @@ def test_a_random_textured_scene_fits_what_it_shows_and_names_what_it_cannot(tmp
     truth; m0's ambient colour and shininess, which the targets do not determine, are
     listed as undetermined with NaN standard errors (noise-free data: the floor of
     `identify` tells them), every reported colour at least 0 (the fit raised on m0's
-    negative ambient colour before)."""
+    negative ambient colour before); and every texel reported with a standard error is the
+    truth: m0's colour texels, which its ambient colour trades with, are all undetermined
+    (six of them were reported with standard errors and off by up to 60% while the
+    ambient's direction only the solves' ridge held)."""
     path = _random_textured(tmp_path)
     truth, exact = _exact(path)
     result = fitting.fit(data_synth.neutral_scene(path / "scene.json"), exact)
@@ -375,6 +378,15 @@ def test_a_random_textured_scene_fits_what_it_shows_and_names_what_it_cannot(tmp
     assert np.isnan(result.std_errors["m0"]["shininess"])
     assert np.all(np.isnan(result.std_errors["m0"]["ambient"]))
     assert np.isfinite(result.std_errors["m1"]["shininess"])
+    names = truth.material_names
+    for name, fields in result.textures.items():
+        for field, texture in fields.items():
+            want = np.asarray(truth.textures.get(names.index(name), field).texels)
+            reported = np.isfinite(result.texture_std_errors[name][field])
+            np.testing.assert_allclose(np.asarray(texture.texels)[reported], want[reported],
+                                       rtol=1e-6, atol=1e-9)
+    assert not np.isfinite(result.texture_std_errors["m0"]["diffuse"]).any()
+    assert np.isfinite(result.texture_std_errors["m1"]["diffuse"]).sum() > 50
 
 
 def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
