@@ -118,12 +118,13 @@ FACTOR_TEXELS = 512 * 512
 # Every sparse factorization holds `N + RIDGE diag(N)` (`_Factor`), and the analysis's
 # Schur complement the same ridge: an unknown's variance is then at most `1 / (RIDGE d)`,
 # and one whose variance is above RIDGE_SHARE of that bound is held by the ridge, not the
-# targets, and reported undetermined. At 512^2 from 8 views at 256^2 370 texels of the top
-# row (read by few pixels, in combination with the bottom row across the wrap) sat at the
-# bound, 0.99 of it, with a standard error at the noise floor of 0.36 (below THRESHOLD:
-# the bound caps it at about the targets' RMS over `sqrt(d)`), and their values off by up
-# to 78%; on `--random`'s scene 5 with textures, six texels the ambient colour trades
-# with, by up to 60%.
+# targets, and reported undetermined. The bound caps a standard error at the noise floor at
+# about the targets' RMS over `sqrt(d)`, below THRESHOLD for a texel a few pixels read: at
+# 512^2 from 8 views at 256^2 the worst texel of the top row (read by few pixels, with the
+# bottom row across the wrap) sat at 0.99 of the bound, its standard error at the floor
+# 0.36, its value off by 78% (15 more texels are now undetermined, 47 in all); on
+# `--random`'s scene 5 with textures, six texels the ambient colour trades with were off by
+# up to 60%.
 RIDGE = 1e-12
 RIDGE_SHARE = 1e-2
 # A free texture's memory per texel, counted against the fit's limit before staging (on
