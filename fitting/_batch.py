@@ -27,7 +27,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 import difflight as dl
 
 from ._analysis import FitResult, Linearization, analyse, linearize
-from ._cache import Program, use_compilation_cache
+from ._cache import Program, bound_compiled_code, use_compilation_cache
 from ._fit import fit, read_targets, resolve_solver
 from ._params import DEFAULT_FREE, FreeSet
 from ._problem import Plan, Problem, Report, bucket, build_problem
@@ -148,6 +148,7 @@ def fit_many(
     if len(targets) != len(scenes):
         raise dl.InputError(f"targets: {len(targets)} given for {len(scenes)} scenes")
     use_compilation_cache()
+    bound_compiled_code()
     mesh = device_mesh("batch", devices=devices)
     results: list[FitResult | None] = [None] * len(scenes)
     compile_total = run_total = analysis_total = start_total = staging_total = 0.0

@@ -15,6 +15,7 @@ import hashlib
 import importlib
 import os
 import pickle
+import weakref
 from pathlib import Path
 
 import equinox as eqx
@@ -140,6 +141,31 @@ class _Unpickler(pickle.Unpickler):
         return importlib.import_module(module).MISSING
 
 
+# Each compiled kernel keeps its code in memory mappings of its own (three per kernel on
+# XLA's CPU backend), and a process past the kernel's `vm.max_map_count` (65530 by default)
+# aborts in its next compilation, without a message (a test worker did, at the end of a
+# suite that compiles thousands of programs). A fit that starts with more than this many
+# mappings first drops every compiled program (`bound_compiled_code`).
+MAX_MAPPINGS = 40_000
+
+
+def bound_compiled_code(limit: int = MAX_MAPPINGS) -> bool:
+    """Drop jax's compiled programs, and `Program`s' own, where this process holds more
+    than `limit` memory mappings (they compile again where needed). **Returns:** whether
+    it did."""
+    try:
+        with open("/proc/self/maps") as maps:
+            count = sum(1 for _ in maps)
+    except OSError:  # not Linux
+        return False
+    if count <= limit:
+        return False
+    jax.clear_caches()
+    for program in Program.instances:
+        program._compiled.clear()
+    return True
+
+
 class Program:
     """`fn` compiled as `equinox.filter_jit` compiles it (arrays traced, everything else
     static), its traced program kept on disk while the compilation cache is on: a later
@@ -148,10 +174,13 @@ class Program:
     compiled code from the compilation cache. Arguments with no name across processes (a
     lambda, a callback object) or spread over devices compile as `filter_jit` does."""
 
+    instances: "weakref.WeakSet[Program]" = weakref.WeakSet()
+
     def __init__(self, fn):
         self.fn = fn
         self._jit = eqx.filter_jit(fn)
         self._compiled = {}
+        Program.instances.add(self)
 
     def _cached(self, args):
         """The compiled program for `args` through the disk cache, or `None` where it does

@@ -15,7 +15,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 import difflight as dl
 
 from ._analysis import FitResult, analyse
-from ._cache import use_compilation_cache
+from ._cache import bound_compiled_code, use_compilation_cache
 from ._params import DEFAULT_FREE
 from ._problem import Problem, Report, build_problem
 from ._shard import device_mesh, place, shard_problem
@@ -155,6 +155,7 @@ def fit(
         raise dl.InputError(f"method: must be one of {', '.join(METHODS)}, got {method!r}")
     solver, label, steps = resolve_solver(solver, dtype=dtype, max_steps=max_steps)
     use_compilation_cache()
+    bound_compiled_code()
     clock = Stopwatch()
     targets = clock.time("staging", lambda: read_targets(scene, targets, max_memory))
     recorder = None

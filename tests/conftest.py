@@ -16,24 +16,17 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
-# Each compiled program keeps its code in memory mappings of its own (three per kernel), and
-# a test worker compiles thousands of programs: past the kernel's `vm.max_map_count` (65530
-# by default) the next compilation aborts the process. Two CI runs lost a worker so, in an
-# example's compile late in the run; one worker held 43,000 mappings two thirds of the way
-# through. A worker holding more than this drops jax's caches between tests (freeing them).
-MAX_MAPPINGS = 30_000
-
-
+# A test worker compiles thousands of programs, and each compiled kernel keeps memory
+# mappings of its own: past the kernel's `vm.max_map_count` the next compilation aborts
+# the process (two CI runs lost a worker so; one held 63,987 mappings at the end of a
+# passing run). A fit drops the compiled programs past `MAX_MAPPINGS`; a test file can
+# compile more than the margin that leaves, so workers check between tests, at 30,000.
 @pytest.fixture(autouse=True)
 def _bounded_mappings():
     yield
-    try:
-        with open("/proc/self/maps") as maps:
-            count = sum(1 for _ in maps)
-    except OSError:  # not Linux
-        return
-    if count > MAX_MAPPINGS:
-        jax.clear_caches()
+    from fitting._cache import bound_compiled_code  # after the device set-up above
+
+    bound_compiled_code(30_000)
 
 
 @pytest.fixture

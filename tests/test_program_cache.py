@@ -139,3 +139,29 @@ def test_a_textured_fit_loads_its_programs_and_gives_the_traced_result(programs,
     for a, b in zip(traced[:-1], loaded[:-1]):
         np.testing.assert_array_equal(a, b)
     assert traced[-1] == loaded[-1]
+
+
+def _mappings() -> int:
+    with open("/proc/self/maps") as maps:
+        return sum(1 for _ in maps)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+def test_past_the_limit_compiled_programs_are_dropped():
+    """Each compiled kernel keeps memory mappings of its own, and past `vm.max_map_count` a
+    compile aborts the process: over the limit, `bound_compiled_code` (which every fit
+    calls first) drops jax's compiled programs and `Program`s' own, and the mappings of 50
+    compiled functions still referenced go; under it, nothing is dropped."""
+    programs = [jax.jit(lambda x, k=k: jnp.sin(x) * k + k) for k in range(50)]
+    before = _mappings()
+    for program in programs:
+        program(jnp.ones(3)).block_until_ready()
+    compiled = _mappings()
+    assert compiled > before + 100
+    held = Program(lambda x: x)
+    held._compiled["key"] = None
+    assert not _cache.bound_compiled_code(10 * compiled)
+    assert held._compiled
+    assert _cache.bound_compiled_code(compiled // 2)
+    assert not held._compiled
+    assert _mappings() < compiled - 100
