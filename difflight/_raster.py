@@ -23,7 +23,7 @@ from ._gbuffer import GBuffer
 from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, mesh_file_estimate, primitive_faces
 
 
-_MESH_FORMATS = ("obj", "ply", "stl", "off", "glb")
+_MESH_FORMATS = ("obj", "ply", "stl", "off", "glb", "gltf")
 _PRIMITIVES = ("icosphere", "uv_sphere", "torus", "box", "cylinder", "capsule")
 # A number or three numbers, as they come from a scene file (ints included: the runtime type
 # checker does not apply PEP 484's int-is-a-float rule).
@@ -86,11 +86,15 @@ def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray
 class MeshGroups(NamedTuple):
     """An OBJ file's material groups: face `k` was drawn under `usemtl names[face[k]]`
     (`""` for faces before the first `usemtl`), and `libraries` are the MTL files its
-    `mtllib` lines name, resolved against the OBJ's folder."""
+    `mtllib` lines name, resolved against the OBJ's folder. A glTF file's primitives are
+    groups too, named by their materials, whose fields its `materials` gives by name
+    (`difflight._gltf.GltfScene.materials`); `source` is that file."""
 
     names: tuple[str, ...]
     face: np.ndarray  # (F,) into `names`
     libraries: tuple[Path, ...]
+    materials: Mapping[str, dict] = {}
+    source: Path | None = None
 
 
 def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
@@ -135,7 +139,7 @@ def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
         raise InputError(
             f"{path}: unsupported mesh format {'.' + ext!r}; expected one of {expected}"
         )
-    if budget is not None:
+    if budget is not None and ext not in ("glb", "gltf"):  # glTF counts its accessors
         estimate, what = mesh_file_estimate(Path(path))
         try:
             budget.add(what, estimate)
@@ -145,8 +149,12 @@ def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
     try:
         if ext == "obj":
             mesh, groups = _load_obj(Path(path))
+        elif ext in ("glb", "gltf"):
+            mesh, groups = _load_gltf(Path(path), budget)
         else:
             mesh = trimesh.load_mesh(path, file_type=ext, process=False)
+    except InputError:
+        raise
     # trimesh's loaders raise whatever their parser hits (ValueError, IndexError, KeyError,
     # struct.error, ...), so anything from here is reported as an unreadable file.
     except Exception as e:
@@ -225,6 +233,28 @@ def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
         vertices=np.concatenate(vertices), faces=np.concatenate(faces), process=False,
         visual=trimesh.visual.TextureVisuals(uv=np.concatenate(uvs)) if has_uv else None)
     return mesh, MeshGroups(tuple(names), np.concatenate(group), tuple(libraries))
+
+
+def _load_gltf(path: Path, budget: Budget | None) -> tuple[trimesh.Trimesh, MeshGroups]:
+    """A glTF file's primitives in world space joined in node order, each keeping its own
+    UVs (no atlas), grouped by material. Its `NORMAL`s are not kept: a mesh file's normals
+    are computed smooth."""
+    from ._gltf import read_gltf
+
+    scene = read_gltf(path, budget=budget)
+    if not scene.primitives:
+        raise InputError(f"{path}: the file holds no triangle faces")
+    names = ("", *dict.fromkeys(p.material for p in scene.primitives))
+    offsets = np.cumsum([0] + [len(p.vertices) for p in scene.primitives])
+    faces = np.concatenate([p.faces + o for p, o in zip(scene.primitives, offsets)])
+    group = np.concatenate([np.full(len(p.faces), names.index(p.material))
+                            for p in scene.primitives])
+    uvs = [p.uv for p in scene.primitives]
+    visual = (trimesh.visual.TextureVisuals(uv=np.concatenate(uvs))
+              if all(uv is not None for uv in uvs) else None)
+    mesh = trimesh.Trimesh(vertices=np.concatenate([p.vertices for p in scene.primitives]),
+                           faces=faces, process=False, visual=visual)
+    return mesh, MeshGroups(names, group, (), scene.materials, path)
 
 
 def primitive_mesh(name: str, params: Mapping, *, budget: Budget | None = None

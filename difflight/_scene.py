@@ -33,7 +33,7 @@ _FLOAT32_MAX = 3.4028234663852886e38
 _TOP_FIELDS = {
     "version", "camera", "objects", "materials", "lights", "global_ambient", "local_viewer",
     "two_sided", "specular_model", "shading", "background", "views", "separate_specular",
-    "clamp_vertex_color",
+    "clamp_vertex_color", "gltf",
 }
 _CAMERA_FIELDS = {
     "eye", "look_at", "up", "fov_y_deg", "width", "height", "projection", "ortho_height",
@@ -52,6 +52,7 @@ _LIGHT_FIELDS = {
     },
 }
 _VIEW_FIELDS = {"camera", "lights", "global_ambient", "target"}
+_GLTF_FIELDS = {"file", "camera", "light_scale"}
 _MATERIAL_DEFAULTS = {
     "ambient": (0.2, 0.2, 0.2), "diffuse": (0.8, 0.8, 0.8), "specular": (0.0, 0.0, 0.0),
     "emission": (0.0, 0.0, 0.0), "shininess": 0.0,
@@ -142,7 +143,8 @@ class _Reader:
 class SceneObject:
     """One object: its world-space mesh, material names and normal mode. `material` is one
     name, or with `face_group` (an OBJ whose `usemtl` groups take their materials from its
-    MTL) one name per group, face `k` showing `material[face_group[k]]`."""
+    MTL) one name per group, face `k` showing `material[face_group[k]]`. `vertex_normals`:
+    the file's own `(V, 3)` normals (a glTF's `NORMAL`), else `None` (computed smooth)."""
 
     name: str
     mesh: Any  # trimesh.Trimesh, in world space
@@ -150,6 +152,7 @@ class SceneObject:
     back_material: str | None
     normals: str  # "smooth" or "flat"
     face_group: np.ndarray | None = None
+    vertex_normals: np.ndarray | None = None
 
     @property
     def material_names(self) -> tuple[str, ...]:
@@ -173,7 +176,8 @@ class View:
 class Scene:
     """A loaded scene file. `materials` is a stack in the order of `material_names`;
     `textures` its textured colour fields (a textured field's colour in `materials` is the
-    texture's mean, for reports: the texture replaces it in renders and fits)."""
+    texture's mean, for reports: the texture replaces it in renders and fits); `notes`, one
+    line each, what loading approximated or ignored (a glTF file's spot cones, say)."""
 
     path: Path | None
     objects: tuple[SceneObject, ...]
@@ -182,6 +186,7 @@ class Scene:
     views: tuple[View, ...]
     background: tuple[float, float, float]
     textures: MaterialTextures = MaterialTextures()
+    notes: tuple[str, ...] = ()
 
     def material_index(self, name: str) -> int:
         return self.material_names.index(name)
@@ -206,6 +211,7 @@ class Scene:
                     material=material,
                     back_material=None if back is None else self.material_index(back),
                     flat=obj.normals == "flat",
+                    vertex_normals=obj.vertex_normals,
                     uv=mesh_uv(obj.mesh),
                 )
             )
@@ -456,15 +462,25 @@ class _MtlMaterials:
                 continue
             if name in self.used:
                 first = self.used[name][2]
-                if (first.colors, first.maps, first.shininess, first.illum) != (
+                if not isinstance(first, MtlMaterial) or (
+                        first.colors, first.maps, first.shininess, first.illum) != (
                         found.colors, found.maps, found.shininess, found.illum):
                     r.fail(where, f"material '{name}' of {path} differs from the one of that "
-                                  f"name in {first.file}: rename one (usemtl and newmtl)")
+                                  f"name in {getattr(first, 'file', first)}: rename one "
+                                  "(usemtl and newmtl)")
             else:
                 self.used[name] = (*self._material(found, where), found)
             return
         named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
         r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
+
+    def add(self, name: str, fields: dict, source: Path, where: str):
+        """A material a mesh file gives by its fields (a glTF's), under `name`."""
+        if name not in self.used:
+            self.used[name] = (*merge_material(self.r, fields, {}, where), source)
+        elif self.used[name][2] != source:
+            self.r.fail(where, f"material '{name}' of {source} has the name of one in "
+                               f"{self.used[name][2]}: rename one")
 
     def _material(self, m: MtlMaterial, where: str) -> tuple[Material, dict[str, Texture]]:
         colors, maps = m.fields()
@@ -526,7 +542,12 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             r.fail(f"{where}.mesh.file", f"{before} face{'s come' if before > 1 else ' comes'} "
                                          "before any usemtl: give the object a 'material'")
         for g in np.unique(groups.face):
-            if groups.names[g] not in materials:
+            if groups.names[g] in materials:
+                continue
+            if groups.names[g] in groups.materials:
+                mtl.add(groups.names[g], groups.materials[groups.names[g]], groups.source,
+                        f"{where}.mesh.file")
+            else:
                 mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file")
         names["material"], face_group = groups.names, groups.face
     elif groups is not None:
@@ -571,19 +592,27 @@ def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
 def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -> Scene:
     r = _Reader(file, budget, folder)
     folder = r.folder
-    r.fields(data, "scene", _TOP_FIELDS, required=("camera", "objects"))
+    # A glTF file gives the objects and the camera (and lights), so the scene need not.
+    given = isinstance(data, dict) and "gltf" in data
+    r.fields(data, "scene", _TOP_FIELDS, required=() if given else ("camera", "objects"))
+    gltf = _gltf(r, data["gltf"], folder) if given else None
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
-    # Without a materials block every object takes its materials from its OBJ's MTL.
-    materials, textures = (_materials(r, data["materials"], "materials") if "materials" in data
-                           else ({}, MaterialTextures()))
-    if not isinstance(data["objects"], list) or not data["objects"]:
+    if gltf is not None:
+        materials, textures = _gltf_materials(r, gltf, data.get("materials"))
+    else:  # without a materials block every object takes its materials from its OBJ's MTL
+        materials, textures = (_materials(r, data["materials"], "materials")
+                               if "materials" in data else ({}, MaterialTextures()))
+    if not isinstance(data.get("objects", []), list) or not (gltf or data["objects"]):
         r.fail("objects", "must be a non-empty list")
     mtl = _MtlMaterials(r)
-    objects = tuple(
+    file_objects = () if gltf is None else _gltf_objects(gltf)
+    objects = file_objects + tuple(
         _object(r, v, f"objects[{i}]", folder, materials, mtl)
-        for i, v in enumerate(data["objects"])
+        for i, v in enumerate(data.get("objects", []))
     )
+    if not objects:
+        r.fail("gltf.file", "the file places no mesh and the scene has no objects")
     textures = _with_mtl(materials, textures, mtl)
     from ._raster import mesh_uv
 
@@ -595,10 +624,11 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
                 key = "back_material" if name == obj.back_material else "material"
                 fields = [f for m, f in zip(textures.materials, textures.fields)
                           if names[m] == name]
-                r.fail(f"objects[{i}].{key}" if key in data["objects"][i] else
-                       f"objects[{i}].mesh.file",
+                k = i - len(file_objects)
+                r.fail("gltf.file" if k < 0 else f"objects[{k}].{key}" if key in data[
+                    "objects"][k] else f"objects[{k}].mesh.file",
                        f"material '{name}' has a texture ({', '.join(fields)}) but the mesh of "
-                       f"'{obj.name}' has no texture coordinates (UVs: OBJ vt, GLB TEXCOORD_0, "
+                       f"'{obj.name}' has no texture coordinates (UVs: OBJ vt, glTF TEXCOORD, "
                        "PLY s t)")
     model = dict(
         local_viewer=r.boolean(data.get("local_viewer", False), "local_viewer"),
@@ -610,8 +640,10 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
         shading=r.choice(data.get("shading", "phong"), "shading", SHADING_MODES),
         clamp_vertex_color=r.boolean(data.get("clamp_vertex_color", True), "clamp_vertex_color"),
     )
-    camera = _camera(r, data["camera"], "camera")
-    lights = _lights(r, data.get("lights", []), "lights")
+    camera = (_camera(r, data["camera"], "camera") if gltf is None
+              else _gltf_camera(r, gltf, data.get("camera", {})))
+    lights = (_lights(r, data["lights"], "lights") if "lights" in data
+              else () if gltf is None else gltf.lights)
     ambient = r.color(data.get("global_ambient", [0.2, 0.2, 0.2]), "global_ambient")
     background = r.color(data.get("background", [0, 0, 0]), "background")
 
@@ -655,6 +687,7 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
         views=views,
         background=background,
         textures=textures,
+        notes=() if gltf is None else gltf.notes,
     )
 
 
@@ -697,3 +730,106 @@ def material_to_dict(material: Material) -> dict:
         "emission": as_list(material.emission),
         "shininess": float(np.asarray(material.shininess)),
     }
+
+
+def _gltf(r: _Reader, value, folder: Path):
+    """The scene's `gltf` field (a path, or `{"file", "camera", "light_scale"}`) read as a
+    `GltfScene`, with the camera it names."""
+    from ._gltf import read_gltf
+
+    if isinstance(value, str):
+        value = {"file": value}
+    r.fields(value, "gltf", _GLTF_FIELDS, required=("file",))
+    path = Path(r.string(value["file"], "gltf.file"))
+    path = path if path.is_absolute() else folder / path
+    scale = r.number(value.get("light_scale", 1.0), "gltf.light_scale", low=0.0)
+    try:
+        gltf = read_gltf(path, budget=r.budget, light_scale=scale)
+    except InputError as e:
+        r.fail("gltf.file", str(e))
+    if "camera" in value:
+        name = r.string(value["camera"], "gltf.camera")
+        try:
+            gltf = dataclasses.replace(gltf, cameras=(gltf.camera(name),))
+        except InputError as e:
+            r.fail("gltf.camera", str(e))
+    return gltf
+
+
+def _gltf_objects(gltf) -> tuple[SceneObject, ...]:
+    """A glTF file's primitives as scene objects, each with its material and normals."""
+    import trimesh
+
+    return tuple(
+        SceneObject(
+            name=p.name,
+            mesh=trimesh.Trimesh(vertices=p.vertices, faces=p.faces, process=False, visual=None
+                                 if p.uv is None else trimesh.visual.TextureVisuals(uv=p.uv)),
+            material=p.material, back_material=None, normals="smooth", vertex_normals=p.normals)
+        for p in gltf.primitives
+    )
+
+
+def _gltf_camera(r: _Reader, gltf, block) -> Camera:
+    """The file's camera (`gltf.camera`, else the first in node order) with the scene's
+    `camera` block over it field by field; `width` and `height` default to 640 wide at the
+    file's aspect ratio (4:3 when it gives none)."""
+    r.fields(block, "camera", _CAMERA_FIELDS)
+    if not gltf.cameras:
+        if "eye" not in block or "look_at" not in block:
+            r.fail("camera", f"{gltf.path} has no camera: give the scene's camera an eye and "
+                             "a look_at")
+        fields = {}
+    else:
+        file = gltf.cameras[0]
+        fields = dict(eye=list(file.eye), look_at=list(file.look_at), up=list(file.up),
+                      projection=file.projection)
+        fields.update({"fov_y_deg": file.fov_y_deg} if file.projection == "perspective"
+                      else {"ortho_height": file.ortho_height})
+    aspect = gltf.cameras[0].aspect if gltf.cameras and gltf.cameras[0].aspect else 4 / 3
+    width, height = block.get("width"), block.get("height")
+    if isinstance(width, int) and height is None:
+        block = {**block, "height": max(round(width / aspect), 1)}
+    elif isinstance(height, int) and width is None:
+        block = {**block, "width": max(round(height * aspect), 1)}
+    fields.update(width=640, height=max(round(640 / aspect), 1))
+    return _camera(r, {**fields, **block}, "camera")
+
+
+def _gltf_materials(r: _Reader, gltf, block) -> tuple[dict[str, Material], MaterialTextures]:
+    """The glTF file's materials, each with the scene's entry of its name over it field by
+    field (`merge_material`), then the scene's other materials."""
+    if block is not None and not isinstance(block, dict):
+        r.fail("materials", "must be an object naming materials")
+    block = block or {}
+    materials, own = {}, {}
+    for name, fields in gltf.materials.items():
+        materials[name], own[name] = merge_material(r, fields, block.get(name, {}),
+                                                    f"materials.{name}")
+    others = {k: v for k, v in block.items() if k not in gltf.materials}
+    if others:
+        scene_materials, scene_textures = _materials(r, others, "materials")
+        materials.update(scene_materials)
+        for texture, m, field in zip(scene_textures.textures, scene_textures.materials,
+                                     scene_textures.fields):
+            own.setdefault(list(scene_materials)[m], {})[field] = texture
+    names = list(materials)
+    slots = [(names.index(name), field, texture) for name, maps in own.items()
+             for field, texture in maps.items()]
+    return materials, MaterialTextures(tuple(t for _, _, t in slots),
+                                       tuple(m for m, _, _ in slots),
+                                       tuple(f for _, f, _ in slots))
+
+
+def merge_material(r: _Reader, file_fields: dict, entry: Any, where: str
+                   ) -> tuple[Material, dict[str, Texture]]:
+    """A material from the fields a mesh file gives it (an RGB, a `GltfImage`, or a number
+    for `shininess`, by field) with the scene's `entry` over them: an entry overrides only
+    the fields it names; the rest come from the file, then GL's defaults."""
+    from ._gltf import GltfImage
+
+    parsed, textures = _material(r, entry, where)
+    named = {k: textures.get(k, getattr(parsed, k)) for k in entry}
+    given = {k: Texture(v.texels, wrap=v.wrap, filter=v.filter) if isinstance(v, GltfImage)
+             else v for k, v in file_fields.items()}
+    return _with_textures({**_MATERIAL_DEFAULTS, **given, **named})
