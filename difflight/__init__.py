@@ -11,6 +11,7 @@ from ._color import (
 )
 from ._errors import InputError as InputError
 from ._gbuffer import GBuffer as GBuffer
+from ._gltf import GltfScene as GltfScene, read_gltf as read_gltf
 from ._implicit import sphere_gbuffer as sphere_gbuffer
 from ._io import (
     SUPPORTED_EXTENSIONS as SUPPORTED_EXTENSIONS,

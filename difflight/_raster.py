@@ -98,13 +98,14 @@ class MeshGroups(NamedTuple):
 
 
 def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
-    """Load a triangle mesh from an OBJ, PLY, STL, OFF or GLB file.
+    """Load a triangle mesh from an OBJ, PLY, STL, OFF, GLB or glTF file.
 
     The mesh is used as stored: no vertices are merged, dropped or reordered
     (`process=False`), so vertex indices match the file (an OBJ with `usemtl` groups has its
-    vertices split per group, see `load_mesh_groups`). The geometry of a GLB scene is merged
-    into one mesh with its node transforms applied. STL stores unindexed triangles, so an STL
-    mesh has three vertices per face.
+    vertices split per group, see `load_mesh_groups`). The primitives of a GLB or glTF scene
+    are joined into one mesh in node order with their node transforms applied, each with its
+    own UVs (`difflight._gltf`). STL stores unindexed triangles, so an STL mesh has three
+    vertices per face.
 
     **Arguments:**
 
@@ -126,8 +127,9 @@ def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trime
 
 def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
                      ) -> tuple[trimesh.Trimesh, MeshGroups | None]:
-    """`load_mesh`, and for an OBJ file with `usemtl` lines its faces' material groups
-    (`None` for other files). Faces keep the file's order; UVs are the file's `vt`."""
+    """`load_mesh`, and for an OBJ file with `usemtl` lines, or a GLB or glTF file, its
+    faces' material groups (`None` for other files). Faces keep the file's order; UVs are the
+    file's `vt` (a glTF's `TEXCOORD` with `v` flipped to GL's bottom-left origin)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such mesh file")
@@ -239,22 +241,28 @@ def _load_gltf(path: Path, budget: Budget | None) -> tuple[trimesh.Trimesh, Mesh
     """A glTF file's primitives in world space joined in node order, each keeping its own
     UVs (no atlas), grouped by material. Its `NORMAL`s are not kept: a mesh file's normals
     are computed smooth."""
-    from ._gltf import read_gltf
+    from ._gltf import GltfPrimitive, read_gltf
 
     scene = read_gltf(path, budget=budget)
-    if not scene.primitives:
+    parts = scene.primitives
+    if not parts:
         raise InputError(f"{path}: the file holds no triangle faces")
-    names = ("", *dict.fromkeys(p.material for p in scene.primitives))
-    offsets = np.cumsum([0] + [len(p.vertices) for p in scene.primitives])
-    faces = np.concatenate([p.faces + o for p, o in zip(scene.primitives, offsets)])
-    group = np.concatenate([np.full(len(p.faces), names.index(p.material))
-                            for p in scene.primitives])
-    uvs = [p.uv for p in scene.primitives]
-    visual = (trimesh.visual.TextureVisuals(uv=np.concatenate(uvs))
-              if all(uv is not None for uv in uvs) else None)
-    mesh = trimesh.Trimesh(vertices=np.concatenate([p.vertices for p in scene.primitives]),
-                           faces=faces, process=False, visual=visual)
-    return mesh, MeshGroups(names, group, (), scene.materials, path)
+    names = ("", *dict.fromkeys(p.material for p in parts))
+    group = np.concatenate([np.full(len(p.faces), names.index(p.material)) for p in parts])
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
+    joined = GltfPrimitive(
+        name=str(path), vertices=np.concatenate([p.vertices for p in parts]),
+        faces=np.concatenate([p.faces + o for p, o in zip(parts, offsets)]), normals=None,
+        uv=None if any(p.uv is None for p in parts) else np.concatenate([p.uv for p in parts]),
+        material="")
+    return gltf_mesh(joined), MeshGroups(names, group, (), scene.materials, path)
+
+
+def gltf_mesh(primitive) -> trimesh.Trimesh:
+    """A `difflight._gltf.GltfPrimitive` as a trimesh mesh, with its UVs (`mesh_uv`)."""
+    uv = primitive.uv
+    return trimesh.Trimesh(vertices=primitive.vertices, faces=primitive.faces, process=False,
+                           visual=None if uv is None else trimesh.visual.TextureVisuals(uv=uv))
 
 
 def primitive_mesh(name: str, params: Mapping, *, budget: Budget | None = None

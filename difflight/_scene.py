@@ -758,14 +758,11 @@ def _gltf(r: _Reader, value, folder: Path):
 
 def _gltf_objects(gltf) -> tuple[SceneObject, ...]:
     """A glTF file's primitives as scene objects, each with its material and normals."""
-    import trimesh
+    from ._raster import gltf_mesh
 
     return tuple(
-        SceneObject(
-            name=p.name,
-            mesh=trimesh.Trimesh(vertices=p.vertices, faces=p.faces, process=False, visual=None
-                                 if p.uv is None else trimesh.visual.TextureVisuals(uv=p.uv)),
-            material=p.material, back_material=None, normals="smooth", vertex_normals=p.normals)
+        SceneObject(name=p.name, mesh=gltf_mesh(p), material=p.material, back_material=None,
+                    normals="smooth", vertex_normals=p.normals)
         for p in gltf.primitives
     )
 

@@ -97,6 +97,12 @@ def _box_file(w):
     return path
 
 
+def _glb_file(w):
+    path = _tmp(w, "box.glb")
+    trimesh.creation.box().export(path)
+    return path
+
+
 SMOKE = {
     # difflight: data types
     "dl.AbstractLight": lambda w: isinstance(w["lights"][0], dl.AbstractLight),
@@ -140,6 +146,8 @@ SMOKE = {
     "dl.mesh_uv": lambda w: dl.mesh_uv(trimesh.creation.box()) is None,
     "dl.load_mesh_groups": lambda w: dl.load_mesh_groups(_box_file(w))[1] is None,
     "dl.MeshGroups": lambda w: dl.MeshGroups(("", "a"), np.ones(2, int), ()).names[1] == "a",
+    "dl.read_gltf": lambda w: len(dl.read_gltf(_glb_file(w)).primitives) == 1,
+    "dl.GltfScene": lambda w: isinstance(dl.read_gltf(_glb_file(w)), dl.GltfScene),
     "dl.read_mtl": lambda w: dl.read_mtl(_mtl_file(w))["a"].shininess == 5.0,
     "dl.MtlMaterial": lambda w: isinstance(dl.read_mtl(_mtl_file(w))["a"], dl.MtlMaterial),
     "dl.write_mtl": lambda w: dl.write_mtl(_tmp(w, "out.mtl"), {"a": dl.Material()})[-1]
