@@ -523,3 +523,50 @@ def test_memory_is_counted_per_instance(tmp_path):
     path = g.write_glb(tmp_path / "many.glb")
     with pytest.raises(dl.InputError, match="gltf.file: .*meshes: .*over the memory limit"):
         dl.parse_scene({"gltf": str(path)}, file="s.json", max_memory="200M")
+
+
+# `tests/data/blender_scene.glb`: Blender 5.0.1's export (`bpy.ops.export_scene.gltf(...,
+# export_cameras=True, export_lights=True)`, photometric units by default) of a UV sphere
+# "Globe" (16 x 8, smooth, an 8 x 8 image texture: left half red, right half blue, its top
+# half at 0.5), a "Cube" rotated 30 degrees about z and scaled (1, 2, 1), a 10 x 10 "Floor",
+# a camera "Cam" at (0, -8, 3) rotated 75 degrees about x (yfov 40 degrees, 640 x 480), a 3 W
+# sun, a 200 W point light at (3, -3, 4) and a 500 W spot (50 degrees, blend 0.3). The
+# values below are Blender's own (`matrix_world`, in glTF's Y-up axes: (x, z, -y)).
+BLENDER = Path(__file__).parent / "data" / "blender_scene.glb"
+
+
+def test_a_glb_blender_writes():
+    scene = read_gltf(BLENDER)
+    assert [p.name for p in scene.primitives] == ["Globe/Sphere", "Cube/Cube", "Floor/Plane"]
+    assert [p.material for p in scene.primitives] == ["globe_paint", "cube_red", "floor_grey"]
+    assert [len(p.faces) for p in scene.primitives] == [224, 12, 2]
+    floor = scene.primitives[2]
+    corners = {(-5, 0, 5): (0, 0), (5, 0, 5): (1, 0), (5, 0, -5): (1, 1), (-5, 0, -5): (0, 1)}
+    for position, uv in zip(floor.vertices, floor.uv):
+        assert tuple(uv) == corners[tuple(np.round(position, 6) + 0.0)]  # Blender's UVs
+    texels = scene.materials["globe_paint"]["diffuse"].texels
+    assert texels.shape == (8, 8, 3)
+    np.testing.assert_allclose(texels[4:, :4], np.broadcast_to([1, 0, 0], (4, 4, 3)))
+    np.testing.assert_allclose(texels[4:, 4:], np.broadcast_to([0, 0, 1], (4, 4, 3)))
+    # Blender stores a byte image's pixels sRGB-encoded: the top half's 0.5 is a code.
+    top = float(dl.srgb_decode(np.round(0.5 * 255) / 255))
+    np.testing.assert_allclose(texels[:4], texels[4:] * top, atol=1e-6)
+    camera = scene.camera("Cam")
+    np.testing.assert_allclose(camera.eye, [0, 3, 8], atol=1e-6)
+    np.testing.assert_allclose(np.subtract(camera.look_at, camera.eye),
+                               [0, -0.258819, -0.965926], atol=1e-6)
+    np.testing.assert_allclose(camera.up, [0, 0.965926, -0.258819], atol=1e-6)
+    assert camera.fov_y_deg == pytest.approx(40, abs=1e-5) and camera.aspect == pytest.approx(4 / 3)
+    sun, bulb, spot = scene.lights
+    np.testing.assert_allclose(sun.direction, [-0.296198, -0.813798, -0.5], atol=1e-6)
+    np.testing.assert_allclose(bulb.position, [3, 4, 3], atol=1e-6)
+    np.testing.assert_allclose(spot.position, [-3, 5, 3], atol=1e-6)
+    np.testing.assert_allclose(spot.direction, [0.454519, -0.766044, -0.454519], atol=1e-6)
+    assert float(spot.cutoff_deg) == pytest.approx(25, abs=1e-5)
+    # Photometric: 3 W/m^2 as 683 lm/W, 200 W as 683 / (4 pi) cd per W.
+    assert float(sun.diffuse[0]) == pytest.approx(3 * 683, rel=1e-3)
+    assert float(bulb.diffuse[0]) == pytest.approx(200 * 683 / (4 * math.pi), rel=1e-3)
+    assert sum("photometric" in n for n in scene.notes) == 3
+    scaled = read_gltf(BLENDER, light_scale=1 / 683).lights
+    assert float(scaled[0].diffuse[0]) == pytest.approx(3, rel=1e-3)
+    assert float(scaled[1].diffuse[0]) == pytest.approx(200 / (4 * math.pi), rel=1e-3)
