@@ -207,7 +207,7 @@ class _Reader:
             data = path.read_bytes()
         except OSError as e:
             raise InputError(f"{path}: cannot read ({e.strerror})") from None
-        self.bin = None
+        self.bin, self.size = None, len(data)
         if path.suffix.lower() == ".glb" or data[:4] == b"glTF":
             text = self._glb_chunks(data)
         else:
@@ -384,6 +384,8 @@ class _Reader:
             name = str(node.get("name", where))
             if "mesh" in node:
                 primitives.extend(self._primitives(node["mesh"], matrix, name, where))
+                if "skin" in node:
+                    self.notes.append(f"{self.path}: {where}: skin ignored (the mesh as stored)")
             if "camera" in node:
                 cameras.append(self._camera(node["camera"], matrix, node.get("name"), where))
             light = node.get("extensions", {}).get("KHR_lights_punctual") if isinstance(
@@ -481,7 +483,7 @@ class _Reader:
                 faces += (count(primitive["indices"]) if "indices" in primitive else v) // 3 + 1
         try:
             self.budget.add(f"the meshes' {vertices:,} vertices and about {faces:,} faces",
-                            faces * BYTES_PER_FACE + vertices * BYTES_PER_VERTEX)
+                            faces * BYTES_PER_FACE + vertices * BYTES_PER_VERTEX + self.size)
         except InputError as e:
             self.fail("meshes", str(e))
 

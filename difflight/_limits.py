@@ -167,8 +167,9 @@ def primitive_faces(name: str, params: dict) -> int:
 
 def mesh_file_estimate(path: Path) -> tuple[int, str]:
     """`(bytes, what)`: the memory a mesh file will take to load and ray-cast, from its size
-    and header (before trimesh reads it). A header that claims more vertices or faces than
-    the file can hold is an `InputError`."""
+    and header (before trimesh reads it); a glTF file's come from its accessors
+    (`difflight._gltf`). A header that claims more vertices or faces than the file can hold
+    is an `InputError`."""
     size = path.stat().st_size
     ext = path.suffix.lower()
     with path.open("rb") as file:
@@ -182,9 +183,6 @@ def mesh_file_estimate(path: Path) -> tuple[int, str]:
         # Binary STL: 84 header bytes and 50 per triangle; ASCII takes more per triangle.
         faces = max(size - 84, 0) // 50 + 1
         vertices = 3 * faces
-    elif ext == ".glb":
-        # No counts to trust up front: a triangle takes at least 12 bytes of indices.
-        faces = vertices = size // 12 + 1
     else:  # OBJ: count its vertex and face lines in bounded chunks (as a polygon, a face
         # line may hold several triangles: two, a quad's, are counted per line)
         vertices, faces = _obj_counts(path)

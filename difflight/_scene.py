@@ -644,6 +644,10 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
               else _gltf_camera(r, gltf, data.get("camera", {})))
     lights = (_lights(r, data["lights"], "lights") if "lights" in data
               else () if gltf is None else gltf.lights)
+    notes = () if gltf is None else gltf.notes
+    if gltf is not None and not lights and "lights" not in data:
+        notes += (f"{gltf.path}: no KHR_lights_punctual lights: only the global ambient lights "
+                  "the scene (give the scene lights)",)
     ambient = r.color(data.get("global_ambient", [0.2, 0.2, 0.2]), "global_ambient")
     background = r.color(data.get("background", [0, 0, 0]), "background")
 
@@ -687,7 +691,7 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
         views=views,
         background=background,
         textures=textures,
-        notes=() if gltf is None else gltf.notes,
+        notes=notes,
     )
 
 

@@ -503,10 +503,11 @@ def test_file_level_errors(tmp_path):
     assert "gltf.camera" in error({"gltf": {"file": str(path), "camera": "x"}})
     assert "gltf.light_scale" in error({"gltf": {"file": str(path), "light_scale": -1}})
     assert "unknown field 'scale'" in error({"gltf": {"file": str(path), "scale": 2}})
-    # With the scene's camera it loads.
+    # With the scene's camera it loads; no lights are noted.
     with jax.enable_x64(True):
-        dl.parse_scene({"gltf": str(path), "camera": {"eye": [0, 0, 3], "look_at": [0, 0, 0],
-                                                      "width": 4, "height": 4}}, file="s.json")
+        dark = dl.parse_scene({"gltf": str(path), "camera": {
+            "eye": [0, 0, 3], "look_at": [0, 0, 0], "width": 4, "height": 4}}, file="s.json")
+    assert any("no KHR_lights_punctual lights" in n for n in dark.notes)
     # A texture without UVs.
     g = _textured_quad(tmp_path, uv=None)
     g.doc["meshes"][0]["primitives"][0]["attributes"].pop("TEXCOORD_0", None)
