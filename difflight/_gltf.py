@@ -48,7 +48,7 @@ _COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
 _WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _STRIP, _FAN = 4, 5, 6
 _MODE_NAMES = {0: "POINTS", 1: "LINES", 2: "LINE_LOOP", 3: "LINE_STRIP"}
-_REPEAT, _CLAMP, _NEAREST = 10497, 33071, 9728
+_REPEAT, _CLAMP, _MIRRORED, _NEAREST = 10497, 33071, 33648, 9728
 _IMAGE_SUFFIXES = {"image/png": ".png", "image/jpeg": ".jpg"}
 # Extensions whose absence would change what the file means: their data is read here.
 _READ_EXTENSIONS = {"KHR_lights_punctual", "KHR_materials_emissive_strength"}
@@ -293,10 +293,10 @@ class _Reader:
 
     # Binary data.
 
-    def buffer(self, index: int, where: str) -> bytes:
+    def buffer(self, index: Any, where: str) -> bytes:
+        buffer = self.item("buffers", index, where)
         if index in self.buffers:
             return self.buffers[index]
-        buffer = self.item("buffers", index, where)
         where = f"buffers[{index}]"
         uri = buffer.get("uri")
         if uri is None:
@@ -355,9 +355,9 @@ class _Reader:
         if "bufferView" not in accessor:  # no data: zeros, as the specification says
             return np.zeros((count, width), dtype)
         view = self.view(accessor["bufferView"], f"{where}.bufferView")
-        stride = self.item("bufferViews", accessor["bufferView"], where).get("byteStride")
         element = width * dtype.itemsize
-        stride = element if stride is None else int(stride)
+        stride = int(self.number(self.json["bufferViews"][accessor["bufferView"]], "byteStride",
+                                 f"bufferViews[{accessor['bufferView']}]", element, low=1))
         start = int(self.number(accessor, "byteOffset", where, 0, low=0))
         end = start + stride * (count - 1) + element
         if stride < element or end > len(view):
@@ -400,7 +400,7 @@ class _Reader:
         return GltfScene(self.path, tuple(primitives), materials, tuple(cameras),
                          tuple(lights), tuple(self.notes))
 
-    def _roots(self) -> list[int]:
+    def _roots(self) -> list:
         scenes = self.array("scenes")
         if scenes:
             scene = self.json.get("scene", 0)
@@ -613,7 +613,9 @@ class _Reader:
             fields["diffuse"] = dataclasses.replace(image, texels=image.texels * factor)
         emission = self.numbers(material.get("emissiveFactor", [0, 0, 0]),
                                 f"{where}.emissiveFactor", 3)
-        strength = material.get("extensions", {}).get("KHR_materials_emissive_strength", {})
+        extensions = material.get("extensions")
+        strength = extensions.get("KHR_materials_emissive_strength") if isinstance(
+            extensions, dict) else None
         if isinstance(strength, dict) and "emissiveStrength" in strength:
             emission = emission * self.number(strength, "emissiveStrength", where, low=0.0)
         if (emission < 0).any():
@@ -636,12 +638,15 @@ class _Reader:
         wrap, filter = "repeat", "linear"
         if "sampler" in texture:
             sampler = self.item("samplers", texture["sampler"], f"{at}.sampler")
-            modes = {sampler.get("wrapS", _REPEAT), sampler.get("wrapT", _REPEAT)}
-            if modes == {_CLAMP}:
+            modes = [sampler.get(axis, _REPEAT) for axis in ("wrapS", "wrapT")]
+            if not all(m in (_REPEAT, _CLAMP, _MIRRORED) for m in modes):
+                self.fail(f"samplers[{texture['sampler']}]", f"wrap modes must be {_REPEAT}, "
+                                                             f"{_CLAMP} or {_MIRRORED}")
+            if modes == [_CLAMP, _CLAMP]:
                 wrap = "clamp"
-            elif modes != {_REPEAT}:
+            elif modes != [_REPEAT, _REPEAT]:
                 self.notes.append(f"{self.path}: samplers[{texture['sampler']}]: wrap modes "
-                                  f"{sorted(modes)} sampled as GL_REPEAT (only REPEAT and "
+                                  f"{modes} sampled as GL_REPEAT (only REPEAT and "
                                   "CLAMP_TO_EDGE on both axes are kept)")
             filter = "nearest" if sampler.get("magFilter") == _NEAREST else "linear"
         limit = None if self.budget is None else self.budget.limit
@@ -658,7 +663,7 @@ class _Reader:
             else:
                 data = bytes(self.view(image.get("bufferView"), f"{image_at}.bufferView"))
                 mime = image.get("mimeType")
-            if mime not in _IMAGE_SUFFIXES:
+            if not isinstance(mime, str) or mime not in _IMAGE_SUFFIXES:
                 self.fail(image_at, f"image type {mime!r}: expected "
                                     f"{' or '.join(_IMAGE_SUFFIXES)}")
             # OpenImageIO's Python binding reads files only (no in-memory IOProxy).
@@ -683,7 +688,7 @@ class _Reader:
         camera = self.item("cameras", index, f"{where}.camera")
         at = f"cameras[{index}]"
         kind = camera.get("type")
-        eye, forward, up = _frame(matrix)
+        eye, forward, up = self._frame(matrix, where)
         if kind == "perspective":
             params = camera.get("perspective")
             if not isinstance(params, dict):
@@ -691,7 +696,7 @@ class _Reader:
             yfov = self.number(params, "yfov", f"{at}.perspective", low=0.0)
             if not 0.0 < yfov < math.pi:
                 self.fail(f"{at}.perspective.yfov", f"must be in (0, pi), got {yfov}")
-            aspect = (self.number(params, "aspectRatio", f"{at}.perspective", low=0.0)
+            aspect = (self.number(params, "aspectRatio", f"{at}.perspective", low=1e-6)
                       if "aspectRatio" in params else None)
             fov, height = math.degrees(yfov), None
         elif kind == "orthographic":
@@ -717,6 +722,8 @@ class _Reader:
         extension = self.json.get("extensions", {}).get("KHR_lights_punctual", {}) if isinstance(
             self.json.get("extensions"), dict) else {}
         lights = extension.get("lights", []) if isinstance(extension, dict) else []
+        if not isinstance(lights, list):
+            self.fail("extensions.KHR_lights_punctual.lights", "must be a list")
         index = ref.get("light")
         if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(lights):
             self.fail(f"{at}.light", f"refers to light {json.dumps(index)}, but the file's "
@@ -738,7 +745,7 @@ class _Reader:
                 "photometric (lux or candela; Blender's default export): used as the GL light "
                 "colour as it is; set light_scale (1/683 for Blender's watts) or export with "
                 "export_import_convert_lighting_mode='COMPAT'")
-        eye, forward, _ = _frame(matrix)
+        eye, forward, _ = self._frame(matrix, where)
         kind = light.get("type")
         if kind == "directional":
             return DirectionalLight(direction=forward, **colors)
@@ -766,9 +773,11 @@ class _Reader:
         return SpotLight(position=eye, direction=forward, cutoff_deg=math.degrees(outer),
                          exponent=exponent, attenuation=(0.0, 0.0, 1.0), **colors)
 
-
-def _frame(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A camera's or light's world position, forward (local -Z) and up (local +Y) axes."""
-    forward, up = matrix[:3, :3] @ (0.0, 0.0, -1.0), matrix[:3, :3] @ (0.0, 1.0, 0.0)
-    return (matrix[:3, 3].copy(), forward / np.linalg.norm(forward),
-            up / np.linalg.norm(up))
+    def _frame(self, matrix: np.ndarray, where: str
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A camera's or light's world position, forward (local -Z) and up (local +Y)."""
+        forward, up = matrix[:3, :3] @ (0.0, 0.0, -1.0), matrix[:3, :3] @ (0.0, 1.0, 0.0)
+        if min(np.linalg.norm(forward), np.linalg.norm(up)) < 1e-12:
+            self.fail(where, "its world transform is singular (a zero scale)")
+        return (matrix[:3, 3].copy(), forward / np.linalg.norm(forward),
+                up / np.linalg.norm(up))

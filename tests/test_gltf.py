@@ -96,13 +96,7 @@ class Gltf:
 
     def write_glb(self, path: Path) -> Path:
         self.doc["buffers"][0] = {"byteLength": len(self.data)}
-        text = json.dumps(self.doc).encode()
-        text += b" " * (-len(text) % 4)
-        body = bytes(self.data) + b"\0" * (-len(self.data) % 4)
-        chunks = (struct.pack("<II", len(text), 0x4E4F534A) + text
-                  + struct.pack("<II", len(body), 0x004E4942) + body)
-        path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
-        return path
+        return write_glb(path, self.doc, bytes(self.data))
 
     def write_gltf(self, path: Path, *, data_uri=False) -> Path:
         if data_uri:
@@ -113,6 +107,17 @@ class Gltf:
         self.doc["buffers"][0] = {"byteLength": len(self.data), "uri": uri}
         path.write_text(json.dumps(self.doc))
         return path
+
+
+def write_glb(path: Path, doc: dict, data: bytes) -> Path:
+    """A GLB file: the 12-byte header, the JSON chunk and the BIN chunk, each padded to 4."""
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    body = data + b"\0" * (-len(data) % 4)
+    chunks = (struct.pack("<II", len(text), 0x4E4F534A) + text
+              + struct.pack("<II", len(body), 0x004E4942) + body)
+    path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
+    return path
 
 
 def quaternion(axis, degrees):
@@ -571,3 +576,39 @@ def test_a_glb_blender_writes():
     scaled = read_gltf(BLENDER, light_scale=1 / 683).lights
     assert float(scaled[0].diffuse[0]) == pytest.approx(3, rel=1e-3)
     assert float(scaled[1].diffuse[0]) == pytest.approx(200 / (4 * math.pi), rel=1e-3)
+
+
+def _paths(value, prefix=()):
+    yield prefix
+    children = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(
+        value, list) else ()
+    for key, child in children:
+        yield from _paths(child, (*prefix, key))
+
+
+@pytest.mark.parametrize("bad", [None, -1, 10**9, 0.5, "x", [], {}, [0] * 16])
+def test_every_field_bad_is_one_input_error(tmp_path, bad):
+    """Each field of a file replaced by a wrong value: the file reads, or one InputError."""
+    g = _textured_quad(tmp_path)
+    g.node(extensions={"KHR_lights_punctual": {"light": g.light(type="spot", spot={})}})
+    g.doc["samplers"] = [{"wrapS": 33071, "wrapT": 33071, "magFilter": 9728}]
+    g.doc["textures"][0]["sampler"] = 0
+    path = g.write_glb(tmp_path / "ok.glb")
+    doc, data = json.loads(json.dumps(g.doc)), bytes(g.data)
+    failures = []
+    for where in list(_paths(doc))[1:]:
+        mutated = json.loads(json.dumps(doc))
+        parent = mutated
+        for key in where[:-1]:
+            parent = parent[key]
+        parent[where[-1]] = bad
+        write_glb(path, mutated, data)
+        try:
+            with jax.enable_x64(True):
+                dl.parse_scene({"gltf": str(path)}, file="s.json")
+        except dl.InputError as e:
+            if "\n" in str(e) or not str(e).startswith("s.json: "):
+                failures.append((where, str(e)))
+        except Exception as e:  # any other exception is what this test finds
+            failures.append((where, f"{type(e).__name__}: {str(e).splitlines()[0]}"))
+    assert not failures, failures
