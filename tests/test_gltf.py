@@ -612,3 +612,40 @@ def test_every_field_bad_is_one_input_error(tmp_path, bad):
         except Exception as e:  # any other exception is what this test finds
             failures.append((where, f"{type(e).__name__}: {str(e).splitlines()[0]}"))
     assert not failures, failures
+
+
+def test_views_override_and_a_fit_recovers_the_file_materials(tmp_path):
+    import fitting
+
+    g = Gltf()
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    g.node(mesh=g.mesh(sphere.vertices, sphere.faces, normals=sphere.vertex_normals,
+                       material=g.material("clay", color=(0.6, 0.3, 0.2))))
+    g.node(mesh=g.mesh(QUAD * 3, QUAD_FACES, material=g.material("wall", color=(0.2, 0.4, 0.5))),
+           translation=[0, 0, -1.5])
+    g.node(camera=g.camera(type="perspective", perspective={"yfov": 0.9}), translation=[0, 0, 4])
+    g.node(extensions={"KHR_lights_punctual": {"light": g.light(type="point", intensity=12)}},
+           translation=[2, 2, 3])
+    path = g.write_glb(tmp_path / "fit.glb")
+    truth = {"clay": {"specular": [0.4, 0.4, 0.4], "shininess": 30}}
+    other = [{"type": "directional", "direction": [-1, -0.5, -1]}]
+    data = {"gltf": str(path), "camera": {"width": 24, "height": 24}, "materials": truth,
+            "views": [{}, {"lights": other, "camera": {"eye": [1, 1, 4], "look_at": [0, 0, 0],
+                                                      "width": 24, "height": 24}}]}
+    with jax.enable_x64(True):
+        scene = dl.parse_scene(data, file="s.json")
+        targets = scene.render()
+    assert isinstance(scene.views[0].lights[0], dl.PointLight)
+    assert isinstance(scene.views[1].lights[0], dl.DirectionalLight)
+    assert scene.views[1].camera.eye == (1, 1, 4)
+    # The scene's diffuse over the file's, the rest as in the truth.
+    start = {"clay": {**truth["clay"], "diffuse": [0.5, 0.5, 0.5]},
+             "wall": {"diffuse": [0.5, 0.5, 0.5]}}
+    with jax.enable_x64(True):
+        guess = dl.parse_scene({**data, "materials": start}, file="s.json")
+    result = fitting.fit(guess, targets, free=("diffuse",))
+    assert result.converged
+    np.testing.assert_allclose(np.asarray(result.materials["clay"].diffuse), [0.6, 0.3, 0.2],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(result.materials["wall"].diffuse), [0.2, 0.4, 0.5],
+                               rtol=1e-6)
