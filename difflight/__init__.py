@@ -9,7 +9,7 @@ from ._color import (
     srgb_decode as srgb_decode,
     srgb_encode as srgb_encode,
 )
-from ._errors import InputError as InputError
+from ._errors import InputError as InputError, InputNote as InputNote
 from ._gbuffer import GBuffer as GBuffer
 from ._gltf import GltfScene as GltfScene, read_gltf as read_gltf
 from ._implicit import sphere_gbuffer as sphere_gbuffer

@@ -122,7 +122,8 @@ class GltfScene:
       is there when a primitive names none.
     - `cameras`: the camera nodes in node order (depth first from the scene's roots).
     - `lights`: the nodes' `KHR_lights_punctual` lights as GL lights, in node order.
-    - `notes`: one line each on what was approximated or ignored.
+    - `notes`: one line each on what was approximated or ignored (a scene warns them as
+      `InputNote`s).
     """
 
     path: Path

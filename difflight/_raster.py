@@ -10,6 +10,7 @@ import inspect
 import io
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
@@ -18,7 +19,7 @@ import numpy as np
 import trimesh
 
 from ._camera import Camera
-from ._errors import InputError
+from ._errors import InputError, InputNote
 from ._gbuffer import GBuffer
 from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, mesh_file_estimate, primitive_faces
 
@@ -244,6 +245,8 @@ def _load_gltf(path: Path, budget: Budget | None) -> tuple[trimesh.Trimesh, Mesh
     from ._gltf import GltfPrimitive, read_gltf
 
     scene = read_gltf(path, budget=budget)
+    for note in scene.notes:
+        warnings.warn(note, InputNote, stacklevel=4)
     parts = scene.primitives
     if not parts:
         raise InputError(f"{path}: the file holds no triangle faces")

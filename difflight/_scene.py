@@ -11,6 +11,7 @@ import functools
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import Camera
-from ._errors import InputError
+from ._errors import InputError, InputNote
 from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._limits import RENDER_BYTES_PER_PIXEL, Budget, json_depth_error
 from ._material import Material, stack_materials
@@ -176,8 +177,7 @@ class View:
 class Scene:
     """A loaded scene file. `materials` is a stack in the order of `material_names`;
     `textures` its textured colour fields (a textured field's colour in `materials` is the
-    texture's mean, for reports: the texture replaces it in renders and fits); `notes`, one
-    line each, what loading approximated or ignored (a glTF file's spot cones, say)."""
+    texture's mean, for reports: the texture replaces it in renders and fits)."""
 
     path: Path | None
     objects: tuple[SceneObject, ...]
@@ -186,7 +186,6 @@ class Scene:
     views: tuple[View, ...]
     background: tuple[float, float, float]
     textures: MaterialTextures = MaterialTextures()
-    notes: tuple[str, ...] = ()
 
     def material_index(self, name: str) -> int:
         return self.material_names.index(name)
@@ -644,10 +643,12 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
               else _gltf_camera(r, gltf, data.get("camera", {})))
     lights = (_lights(r, data["lights"], "lights") if "lights" in data
               else () if gltf is None else gltf.lights)
-    notes = () if gltf is None else gltf.notes
-    if gltf is not None and not lights and "lights" not in data:
-        notes += (f"{gltf.path}: no KHR_lights_punctual lights: only the global ambient lights "
-                  "the scene (give the scene lights)",)
+    if gltf is not None:
+        notes = gltf.notes + ((f"{gltf.path}: no KHR_lights_punctual lights: only the global "
+                               "ambient lights the scene (give the scene lights)",)
+                              if not lights and "lights" not in data else ())
+        for note in notes:
+            warnings.warn(note, InputNote, stacklevel=3)
     ambient = r.color(data.get("global_ambient", [0.2, 0.2, 0.2]), "global_ambient")
     background = r.color(data.get("background", [0, 0, 0]), "background")
 
@@ -691,7 +692,6 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
         views=views,
         background=background,
         textures=textures,
-        notes=notes,
     )
 
 

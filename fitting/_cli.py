@@ -45,17 +45,10 @@ def _check_output(path: Path, extensions=dl.SUPPORTED_EXTENSIONS) -> None:
         raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
 
 
-def _print_notes(scene: dl.Scene) -> None:
-    """What loading the scene approximated or ignored (a glTF file's spot cones...)."""
-    for note in scene.notes:
-        print(f"note: {note}")
-
-
 def _render(args) -> int:
     out = Path(args.output)
     _check_output(out)
     scene = dl.load_scene(args.scene)
-    _print_notes(scene)
     images = scene.render()
     paths = _output_paths(out, len(images))
     for path, image in zip(paths, images):
@@ -166,7 +159,6 @@ def _fit(args) -> int:
     if args.mtl is not None:
         _check_output(Path(args.mtl), (".mtl",))
     scene = dl.load_scene(args.scene)
-    _print_notes(scene)
     if args.target:
         if len(args.target) != len(scene.views):
             raise dl.InputError(

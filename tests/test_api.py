@@ -121,6 +121,7 @@ SMOKE = {
     "dl.LightTerms": lambda w: isinstance(w["terms"], dl.LightTerms),
     "dl.Image": lambda w: isinstance(w["targets"][0], dl.Image),
     "dl.InputError": lambda w: issubclass(dl.InputError, ValueError),
+    "dl.InputNote": lambda w: issubclass(dl.InputNote, UserWarning),
     "dl.RasterObject": lambda w: dl.RasterObject(trimesh.creation.box(), material=0),
     "dl.Scene": lambda w: isinstance(w["scene"], dl.Scene),
     "dl.SceneObject": lambda w: isinstance(w["scene"].objects[0], dl.SceneObject),

@@ -7,6 +7,7 @@ import base64
 import json
 import math
 import struct
+import warnings
 from pathlib import Path
 
 import jax
@@ -206,11 +207,21 @@ def test_strip_and_fan_become_triangles(tmp_path):
         assert mesh.area == pytest.approx(4)
 
 
+def load(data, **options):
+    """`dl.parse_scene` in float64, and the notes it warns (`InputNote`; any other warning
+    fails as the test configuration says)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", dl.InputNote)
+        with jax.enable_x64(True):
+            scene = dl.parse_scene(data, file="s.json", **options)
+    return scene, [str(w.message) for w in caught]
+
+
 def _render(path, size=32, **scene):
-    data = {"gltf": str(path), "camera": {"width": size, "height": size}, **scene}
+    """The first view of the file, `size` square, and the notes loading it warned."""
+    loaded, notes = load({"gltf": str(path), "camera": {"width": size, "height": size}, **scene})
     with jax.enable_x64(True):
-        loaded = dl.parse_scene(data, file="s.json")
-        return loaded, loaded.render()[0]
+        return loaded, loaded.render()[0], notes
 
 
 def _textured_quad(tmp_path, uv=QUAD_UV):
@@ -231,7 +242,7 @@ def _textured_quad(tmp_path, uv=QUAD_UV):
 
 def test_texture_lands_where_the_uvs_put_it(tmp_path):
     path = _textured_quad(tmp_path).write_glb(tmp_path / "quad.glb")
-    scene, image = _render(path, 64, global_ambient=[0, 0, 0],
+    _, image, _ = _render(path, 64, global_ambient=[0, 0, 0],
                            lights=[{"type": "directional", "direction": [0, 0, -1]}],
                            materials={"paint": {"ambient": [0, 0, 0]}})
     centre = image[16:48, 16:48]
@@ -253,7 +264,7 @@ def test_camera_from_the_file_sees_a_point_at_the_centre(tmp_path):
     g.node(camera=g.camera(type="perspective", name="cam",
                            perspective={"yfov": 0.3, "aspectRatio": 2.0}),
            translation=eye.tolist(), rotation=quaternion([0, 0, 1], 90))
-    scene, image = _render(g.write_glb(tmp_path / "c.glb"), 33,
+    scene, image, _ = _render(g.write_glb(tmp_path / "c.glb"), 33,
                            lights=[{"type": "directional", "direction": [0, 0, -1]}])
     camera = scene.views[0].camera
     np.testing.assert_allclose(camera.eye, eye)
@@ -264,10 +275,8 @@ def test_camera_from_the_file_sees_a_point_at_the_centre(tmp_path):
     assert g_buffer.mask[16, 16]
     np.testing.assert_allclose(g_buffer.position[16, 16], [2, 1, -3], atol=1e-3)
     # Sizes: 640 wide at the file's aspect ratio unless the scene says.
-    with jax.enable_x64(True):
-        wide = dl.parse_scene({"gltf": str(tmp_path / "c.glb")}, file="s.json")
-        tall = dl.parse_scene({"gltf": str(tmp_path / "c.glb"), "camera": {"height": 50}},
-                              file="s.json")
+    wide, _ = load({"gltf": str(tmp_path / "c.glb")})
+    tall, _ = load({"gltf": str(tmp_path / "c.glb"), "camera": {"height": 50}})
     assert (wide.views[0].camera.width, wide.views[0].camera.height) == (640, 320)
     assert (tall.views[0].camera.width, tall.views[0].camera.height) == (100, 50)
 
@@ -281,10 +290,8 @@ def test_orthographic_camera_and_camera_by_name(tmp_path):
         "xmag": 2.0, "ymag": 1.5, "znear": 0.1, "zfar": 10}), name="top",
         translation=[0, 0, 6])
     path = g.write_glb(tmp_path / "o.glb")
-    with jax.enable_x64(True):
-        first = dl.parse_scene({"gltf": str(path)}, file="s.json").views[0].camera
-        top = dl.parse_scene({"gltf": {"file": str(path), "camera": "top"}},
-                             file="s.json").views[0].camera
+    first = load({"gltf": str(path)})[0].views[0].camera
+    top = load({"gltf": {"file": str(path), "camera": "top"}})[0].views[0].camera
     assert first.projection == "perspective" and first.eye == (0, 0, 3)
     assert top.projection == "orthographic" and top.ortho_height == 3.0
     assert (top.width, top.height) == (640, 480)  # xmag / ymag = 4:3
@@ -303,11 +310,12 @@ def _lit(tmp_path, light, node):
 
 
 def _same_as(path, light_json):
-    """The file rendered under its own light equals it under `light_json`, a scene light."""
-    scene, image = _render(path, 32)
-    _, expected = _render(path, 32, lights=[light_json])
+    """The file rendered under its own light equals it under `light_json`, a scene light;
+    the notes loading it warned."""
+    _, image, notes = _render(path, 32)
+    _, expected, _ = _render(path, 32, lights=[light_json])
     np.testing.assert_allclose(image, expected, rtol=1e-12, atol=1e-12)
-    return scene
+    return notes
 
 
 def test_directional_light(tmp_path):
@@ -316,17 +324,17 @@ def test_directional_light(tmp_path):
     direction = rotation @ [0, 0, -1]
     path = _lit(tmp_path, {"type": "directional", "color": [1, 0.5, 0.25], "intensity": 2},
                 {"rotation": quaternion([1, 2, 0.5], 50), "translation": [9, 9, 9]})
-    scene = _same_as(path, {"type": "directional", "direction": direction.tolist(),
+    notes = _same_as(path, {"type": "directional", "direction": direction.tolist(),
                             "diffuse": [2, 1, 0.5], "specular": [2, 1, 0.5]})
-    assert scene.notes == ()
+    assert notes == []
 
 
 def test_point_light_falls_off_as_inverse_square(tmp_path):
     path = _lit(tmp_path, {"type": "point", "intensity": 20, "range": 100},
                 {"translation": [1, 2, 3]})
-    scene = _same_as(path, {"type": "point", "position": [1, 2, 3], "attenuation": [0, 0, 1],
+    notes = _same_as(path, {"type": "point", "position": [1, 2, 3], "attenuation": [0, 0, 1],
                             "diffuse": [20, 20, 20], "specular": [20, 20, 20]})
-    assert any("range ignored" in n for n in scene.notes)
+    assert any("range ignored" in n for n in notes)
 
 
 def test_spot_light_cone_and_exponent(tmp_path):
@@ -335,10 +343,10 @@ def test_spot_light_cone_and_exponent(tmp_path):
                            "spot": {"innerConeAngle": inner, "outerConeAngle": outer}},
                 {"translation": [0, 0, 3]})
     exponent, error = spot_exponent(inner, outer)
-    scene = _same_as(path, {"type": "spot", "position": [0, 0, 3], "direction": [0, 0, -1],
-                            "cutoff_deg": 25.0, "exponent": exponent, "attenuation": [0, 0, 1],
-                            "diffuse": [30, 30, 30], "specular": [30, 30, 30]})
-    (note,) = scene.notes
+    (note,) = _same_as(path, {"type": "spot", "position": [0, 0, 3], "direction": [0, 0, -1],
+                              "cutoff_deg": 25.0, "exponent": exponent,
+                              "attenuation": [0, 0, 1], "diffuse": [30, 30, 30],
+                              "specular": [30, 30, 30]})
     assert "cos^" in note and "25 deg cutoff" in note
     assert 0 < error < 0.2  # the cone falloff GL cannot follow (README)
 
@@ -357,12 +365,10 @@ def test_spot_exponent_fit_is_the_least_squares_one():
 
 def test_photometric_intensities_are_noted_and_scaled(tmp_path):
     path = _lit(tmp_path, {"type": "directional", "intensity": 2049.0}, {})
-    with jax.enable_x64(True):
-        raw = dl.parse_scene({"gltf": str(path)}, file="s.json")
-        scaled = dl.parse_scene({"gltf": {"file": str(path), "light_scale": 1 / 683}},
-                                file="s.json")
-    assert any("photometric" in n for n in raw.notes)
-    assert not any("photometric" in n for n in scaled.notes)
+    _, raw = load({"gltf": str(path)})
+    scaled, notes = load({"gltf": {"file": str(path), "light_scale": 1 / 683}})
+    assert any("photometric" in n for n in raw)
+    assert not any("photometric" in n for n in notes)
     np.testing.assert_allclose(np.asarray(scaled.views[0].lights[0].diffuse), 2049 / 683)
 
 
@@ -383,10 +389,7 @@ def test_multi_mesh_keeps_materials_and_uvs(tmp_path):
         np.testing.assert_allclose(p.uv, expected, atol=1e-7)
     assert scene.materials["red_3"]["diffuse"] == pytest.approx((0.2, 0.9, 0.2))
     # Through the scene: one object each, with its own material.
-    with jax.enable_x64(True):
-        loaded = dl.parse_scene({"gltf": str(path), "camera": {"eye": [4, 0, 10],
-                                                               "look_at": [4, 0, 0]}},
-                                file="s.json")
+    loaded, _ = load({"gltf": str(path), "camera": {"eye": [4, 0, 10], "look_at": [4, 0, 0]}})
     assert [o.material for o in loaded.objects] == ["red", "blue", "material_2", "red_3"]
     np.testing.assert_allclose(np.asarray(loaded.materials.diffuse[loaded.material_index(
         "blue")]), [0.1, 0.1, 0.8], rtol=1e-6)
@@ -396,11 +399,9 @@ def test_multi_mesh_keeps_materials_and_uvs(tmp_path):
         [p.uv for p in scene.primitives]))
     assert groups.names == ("", "red", "blue", "material_2", "red_3")
     np.testing.assert_array_equal(groups.face, np.repeat([1, 2, 3, 4], 2))
-    with jax.enable_x64(True):
-        plain = dl.parse_scene({
-            "camera": {"eye": [4, 0, 10], "look_at": [4, 0, 0], "width": 16, "height": 16},
-            "objects": [{"mesh": {"file": str(path)}}],
-            "materials": {"blue": {"diffuse": [0, 1, 0]}}}, file="s.json")
+    plain, _ = load({
+        "camera": {"eye": [4, 0, 10], "look_at": [4, 0, 0], "width": 16, "height": 16},
+        "objects": [{"mesh": {"file": str(path)}}], "materials": {"blue": {"diffuse": [0, 1, 0]}}})
     diffuse = {n: np.asarray(plain.materials.diffuse[plain.material_index(n)]).tolist()
                for n in plain.material_names}
     assert diffuse["blue"] == [0, 1, 0]
@@ -409,13 +410,11 @@ def test_multi_mesh_keeps_materials_and_uvs(tmp_path):
 
 def test_scene_materials_override_field_by_field(tmp_path):
     path = _textured_quad(tmp_path).write_glb(tmp_path / "quad.glb")
-    with jax.enable_x64(True):
-        scene = dl.parse_scene({
-            "gltf": str(path), "camera": {"width": 8, "height": 8},
-            "materials": {"paint": {"specular": [0.5, 0.5, 0.5], "shininess": 20},
-                          "extra": {"diffuse": [0, 1, 0]}},
-            "objects": [{"mesh": {"primitive": "box"}, "material": "extra",
-                         "translate": [0, 0, -5]}]}, file="s.json")
+    scene, _ = load({
+        "gltf": str(path), "camera": {"width": 8, "height": 8},
+        "materials": {"paint": {"specular": [0.5, 0.5, 0.5], "shininess": 20},
+                      "extra": {"diffuse": [0, 1, 0]}},
+        "objects": [{"mesh": {"primitive": "box"}, "material": "extra", "translate": [0, 0, -5]}]})
     index = scene.material_index("paint")
     texture = scene.textures.get(index, "diffuse")
     assert texture is not None and texture.shape == (4, 4)  # the file's, kept
@@ -424,9 +423,8 @@ def test_scene_materials_override_field_by_field(tmp_path):
     np.testing.assert_allclose(np.asarray(scene.materials.ambient[index]), 0.2)  # GL's
     assert [o.material for o in scene.objects] == ["paint", "extra"]
     # A colour in the scene replaces the file's texture.
-    with jax.enable_x64(True):
-        flat = dl.parse_scene({"gltf": str(path), "camera": {"width": 8, "height": 8},
-                               "materials": {"paint": {"diffuse": [0, 1, 0]}}}, file="s.json")
+    flat, _ = load({"gltf": str(path), "camera": {"width": 8, "height": 8},
+                    "materials": {"paint": {"diffuse": [0, 1, 0]}}})
     assert len(flat.textures) == 0
 
 
@@ -509,10 +507,9 @@ def test_file_level_errors(tmp_path):
     assert "gltf.light_scale" in error({"gltf": {"file": str(path), "light_scale": -1}})
     assert "unknown field 'scale'" in error({"gltf": {"file": str(path), "scale": 2}})
     # With the scene's camera it loads; no lights are noted.
-    with jax.enable_x64(True):
-        dark = dl.parse_scene({"gltf": str(path), "camera": {
-            "eye": [0, 0, 3], "look_at": [0, 0, 0], "width": 4, "height": 4}}, file="s.json")
-    assert any("no KHR_lights_punctual lights" in n for n in dark.notes)
+    _, notes = load({"gltf": str(path), "camera": {
+        "eye": [0, 0, 3], "look_at": [0, 0, 0], "width": 4, "height": 4}})
+    assert any("no KHR_lights_punctual lights" in n for n in notes)
     # A texture without UVs.
     g = _textured_quad(tmp_path, uv=None)
     g.doc["meshes"][0]["primitives"][0]["attributes"].pop("TEXCOORD_0", None)
@@ -604,8 +601,7 @@ def test_every_field_bad_is_one_input_error(tmp_path, bad):
         parent[where[-1]] = bad
         write_glb(path, mutated, data)
         try:
-            with jax.enable_x64(True):
-                dl.parse_scene({"gltf": str(path)}, file="s.json")
+            load({"gltf": str(path)})
         except dl.InputError as e:
             if "\n" in str(e) or not str(e).startswith("s.json: "):
                 failures.append((where, str(e)))
@@ -632,8 +628,8 @@ def test_views_override_and_a_fit_recovers_the_file_materials(tmp_path):
     data = {"gltf": str(path), "camera": {"width": 24, "height": 24}, "materials": truth,
             "views": [{}, {"lights": other, "camera": {"eye": [1, 1, 4], "look_at": [0, 0, 0],
                                                       "width": 24, "height": 24}}]}
+    scene, _ = load(data)
     with jax.enable_x64(True):
-        scene = dl.parse_scene(data, file="s.json")
         targets = scene.render()
     assert isinstance(scene.views[0].lights[0], dl.PointLight)
     assert isinstance(scene.views[1].lights[0], dl.DirectionalLight)
@@ -641,8 +637,7 @@ def test_views_override_and_a_fit_recovers_the_file_materials(tmp_path):
     # The scene's diffuse over the file's, the rest as in the truth.
     start = {"clay": {**truth["clay"], "diffuse": [0.5, 0.5, 0.5]},
              "wall": {"diffuse": [0.5, 0.5, 0.5]}}
-    with jax.enable_x64(True):
-        guess = dl.parse_scene({**data, "materials": start}, file="s.json")
+    guess, _ = load({**data, "materials": start})
     result = fitting.fit(guess, targets, free=("diffuse",))
     assert result.converged
     np.testing.assert_allclose(np.asarray(result.materials["clay"].diffuse), [0.6, 0.3, 0.2],
