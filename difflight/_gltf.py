@@ -38,7 +38,7 @@ import numpy as np
 from ._camera import Camera
 from ._errors import InputError
 from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
-from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget
+from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, json_depth_error
 
 
 FORMATS = ("glb", "gltf")
@@ -198,22 +198,25 @@ def read_gltf(path: str | os.PathLike, *, budget: Budget | None = None,
 
 
 class _Reader:
+    """One file's JSON and binary data, read on demand, every error naming the field."""
+
     def __init__(self, path: Path, budget: Budget | None):
         self.path, self.budget = path, budget
         if not path.exists():
             raise InputError(f"{path}: no such glTF file")
         if path.is_dir():
             raise InputError(f"{path}: is a directory, not a glTF file")
+        data = self.read(path, "")
+        self.bin = None
+        text = self._glb_chunks(data) if path.suffix.lower() == ".glb" or data[:4] == b"glTF" \
+            else data
         try:
-            data = path.read_bytes()
-        except OSError as e:
-            raise InputError(f"{path}: cannot read ({e.strerror})") from None
-        self.bin, self.size = None, len(data)
-        if path.suffix.lower() == ".glb" or data[:4] == b"glTF":
-            text = self._glb_chunks(data)
-        else:
-            text = data
-        try:
+            text = text.decode("utf-8")
+            # Python's JSON parser recurses: a file nested 100,000 deep would end in
+            # RecursionError.
+            too_deep = json_depth_error(text)
+            if too_deep:
+                self.fail("", f"invalid JSON: {too_deep}")
             self.json = json.loads(text)
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise InputError(f"{path}: not glTF JSON ({' '.join(str(e).split())})") from None
@@ -223,12 +226,25 @@ class _Reader:
             self.json.get("asset"), dict) else ""
         if not version.startswith("2."):
             self.fail("asset.version", f"must be 2.x (glTF 2.0), got {version or 'none'!r}")
-        unread = [e for e in self.array("extensionsRequired") if e not in _READ_EXTENSIONS]
+        unread = [e for e in self.array("extensionsRequired")
+                  if not isinstance(e, str) or e not in _READ_EXTENSIONS]
         if unread:
             self.fail("extensionsRequired", f"needs {', '.join(map(str, unread))}, which "
                                             "difflight does not read")
         self.notes: list[str] = []
         self.buffers: dict[int, bytes] = {}
+
+    def read(self, file: Path, where: str) -> bytes:
+        """A file's bytes, counted against the budget before they are read."""
+        try:
+            size = file.stat().st_size
+            if self.budget is not None:
+                self.budget.add(f"{file} ({size:,} bytes)", size)
+            return file.read_bytes()
+        except OSError as e:
+            self.fail(where, f"cannot read {file} ({e.strerror})")
+        except InputError as e:
+            self.fail(where, str(e))
 
     def fail(self, where: str, message: str):
         text = f"{self.path}: {where + ': ' if where else ''}{message}"
@@ -323,11 +339,7 @@ class _Reader:
                 return base64.b64decode(payload, validate=True)
             except ValueError:
                 self.fail(where, "is not valid base64")
-        file = self.path.parent / urllib.parse.unquote(uri)
-        try:
-            return file.read_bytes()
-        except OSError as e:
-            self.fail(where, f"cannot read {file} ({e.strerror})")
+        return self.read(self.path.parent / urllib.parse.unquote(uri), where)
 
     def view(self, index: Any, where: str) -> memoryview:
         view = self.item("bufferViews", index, where)
@@ -484,7 +496,7 @@ class _Reader:
                 faces += (count(primitive["indices"]) if "indices" in primitive else v) // 3 + 1
         try:
             self.budget.add(f"the meshes' {vertices:,} vertices and about {faces:,} faces",
-                            faces * BYTES_PER_FACE + vertices * BYTES_PER_VERTEX + self.size)
+                            faces * BYTES_PER_FACE + vertices * BYTES_PER_VERTEX)
         except InputError as e:
             self.fail("meshes", str(e))
 
