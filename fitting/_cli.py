@@ -45,13 +45,39 @@ def _check_output(path: Path, extensions=dl.SUPPORTED_EXTENSIONS) -> None:
         raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
 
 
+def _target_paths(scene: dl.Scene, folder: Path | None) -> list[Path]:
+    """Where `render` writes without an output file: each view's `target`, or that file's
+    name in `folder`, so that `render` then `fit` needs no renaming."""
+    paths = []
+    for i, view in enumerate(scene.views):
+        if view.target is None:
+            where = f"views[{i}]" if len(scene.views) > 1 else "the scene"
+            raise dl.InputError(f"{scene.path}: {where} names no 'target' to render to "
+                                "(give -o OUT.exr, or a 'target' to every view)")
+        path = view.target if folder is None else folder / view.target.name
+        if path in paths:
+            raise dl.InputError(f"{scene.path}: views[{paths.index(path)}] and views[{i}] "
+                                f"would both be written to {path}")
+        if path.suffix.lower() not in dl.SUPPORTED_EXTENSIONS:
+            raise dl.InputError(f"{scene.path}: views[{i}].target: cannot render to "
+                                f"'{path.suffix}' (use one of "
+                                f"{', '.join(dl.SUPPORTED_EXTENSIONS)})")
+        paths.append(path)
+    return paths
+
+
 def _render(args) -> int:
-    out = Path(args.output)
-    _check_output(out)
+    out = None if args.output is None else Path(args.output)
+    if out is not None and not out.is_dir():
+        _check_output(out)
     scene = dl.load_scene(args.scene)
+    if out is None or out.is_dir():
+        paths = _target_paths(scene, out)
+    else:
+        paths = _output_paths(out, len(scene.views))
     images = scene.render()
-    paths = _output_paths(out, len(images))
     for path, image in zip(paths, images):
+        path.parent.mkdir(parents=True, exist_ok=True)
         dl.write_image(path, image)
         print(f"wrote {path}")
     return 0
@@ -361,7 +387,10 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("render", help="render a scene file's views to images")
     p.add_argument("scene", help="scene JSON file")
-    p.add_argument("-o", "--output", required=True, help="output image (.exr .hdr .tif .png)")
+    p.add_argument("-o", "--output",
+                   help="output image (.exr .hdr .tif .png; OUT_0, OUT_1... per view), or a "
+                   "folder to write each view's target file name in (default: each view's "
+                   "'target', folders made as needed)")
     _add_max_memory(p)
     p.set_defaults(run=_render)
 

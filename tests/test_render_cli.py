@@ -117,6 +117,56 @@ def test_render_writes_one_image_per_view(tmp_path, capsys):
     assert not np.allclose(expected[0][:10, :12], expected[1])
 
 
+def _two_target_views(data):
+    data["views"] = [
+        {"target": "targets/front.exr"},
+        {"camera": {"eye": [0, 3, 5], "look_at": [0, -0.5, 0], "width": 12, "height": 10},
+         "target": "targets/top.png"},
+    ]
+    return data
+
+
+def test_render_without_output_writes_each_views_target(tmp_path, capsys):
+    scene = _write_scene(tmp_path, _two_target_views(_scene_data()))
+    assert main(["render", str(scene)]) == 0
+    paths = [tmp_path / "targets" / "front.exr", tmp_path / "targets" / "top.png"]
+    assert capsys.readouterr().out == "".join(f"wrote {p}\n" for p in paths)
+    expected = dl.load_scene(scene).render()
+    assert np.allclose(dl.read_image(paths[0]).pixels, expected[0], rtol=1e-6, atol=1e-7)
+    png = dl.read_image(paths[1]).pixels
+    assert np.abs(png - np.clip(expected[1], 0, 1)).max() < 0.02  # 8-bit sRGB steps
+    # render -> fit: the fit reads the files it wrote without being told where they are
+    assert main(["fit", str(scene), "-o", str(tmp_path / "result.json"), "--free",
+                 "diffuse", "--max-steps", "3"]) in (0, 1)
+    assert json.loads((tmp_path / "result.json").read_text())["materials"]
+
+
+def test_render_to_a_folder_writes_the_targets_names_there(tmp_path, capsys):
+    scene = _write_scene(tmp_path, _two_target_views(_scene_data()))
+    out = tmp_path / "elsewhere"
+    out.mkdir()
+    assert main(["render", str(scene), "-o", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["front.exr", "top.png"]
+    assert not (tmp_path / "targets").exists()
+
+
+@pytest.mark.parametrize("views, message", [
+    ([{"target": "a.exr"}, {}], "views[1] names no 'target' to render to"),
+    (None, "the scene names no 'target' to render to"),
+    ([{"target": "a.exr"}, {"target": "a.exr"}], "views[0] and views[1] would both be "
+                                                 "written to"),
+    ([{"target": "photo.jpg"}], "views[0].target: cannot render to '.jpg'"),
+])
+def test_render_to_targets_refuses_what_it_cannot_write(tmp_path, capsys, views, message):
+    data = _scene_data()
+    if views is not None:
+        data["views"] = views
+    scene = _write_scene(tmp_path, data)
+    assert main(["render", str(scene)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
 # ---------------------------------------------------------------- errors
 
 
