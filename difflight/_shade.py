@@ -102,10 +102,14 @@ def blend(fragments: Fragments, colors: Float[Array, "NK C"]) -> Float[Array, "N
     return blend_weights(fragments.weights, colors)
 
 
-def blend_weights(weights: Float[Array, "N K"], colors: Float[Array, "NK C"]
-                  ) -> Float[Array, "N C"]:
+def blend_weights(weights: Float[Array, "N K"],
+                  colors: Float[Array, "NK *C"]) -> Float[Array, "N *C"]:  # noqa: F821
+    """Blend per-sample values (colours, or anything with trailing axes) into per-pixel
+    values with per-pixel sample weights: the one blend of every shading and fitting path."""
     n, k = weights.shape
-    return jnp.sum(colors.reshape(n, k, colors.shape[-1]) * weights[:, :, None], axis=1)
+    trailing = colors.shape[1:]
+    return jnp.sum(colors.reshape(n, k, *trailing)
+                   * weights.reshape(n, k, *([1] * len(trailing))), axis=1)
 
 
 def vertex_colors(weights: Float[Array, "N K"], primary: Float[Array, "NK 3"],

@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 import difflight as dl
+from difflight._shade import blend_weights
 
 from ._cache import Program
 from ._params import DEFAULT_FREE, MATERIAL_FIELDS, FreeSet, resolve_free
@@ -67,7 +68,8 @@ class Plan:
     def union(self, other: "Plan") -> "Plan":
         """The plan that computes everything either does (for a batch of problems, which
         share their colour path: `fit_many` groups them by `clamp` and `separate`)."""
-        assert (self.clamp, self.separate) == (other.clamp, other.separate)
+        if (self.clamp, self.separate) != (other.clamp, other.separate):
+            raise ValueError("plans of different colour paths (clamp, separate) have no union")
         return Plan(
             tuple(f for f in MATERIAL_FIELDS if f in self.fields or f in other.fields),
             self.lobe or other.lobe, self.constant or other.constant,
@@ -150,8 +152,7 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
             color = color + getattr(materials, field)[m] * light
         if plan.constant:
             color = color + view.constant
-    n, k = view.blend.shape
-    return jnp.sum(color.reshape(n, k, 3) * view.blend[:, :, None], axis=1)
+    return blend_weights(view.blend, color)
 
 
 def residuals_natural(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:

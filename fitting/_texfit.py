@@ -74,6 +74,7 @@ import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
+from difflight._shade import blend_weights
 
 from ._analysis import STEP_ADVICE, FitResult, solver_reason
 from ._cache import Program
@@ -379,11 +380,6 @@ def _start_values(scene: dl.Scene, blocks, fixed: dl.Material) -> np.ndarray:
     return np.concatenate(rows)
 
 
-def _blend(blend: Float[Array, "N K"], per_sample: Float[Array, "NK 3"]) -> Float[Array, "N 3"]:
-    n, k = blend.shape
-    return jnp.sum(per_sample.reshape(n, k, -1) * blend[:, :, None], axis=1)
-
-
 def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                    smoothness: float = 0.0, factor_texels: int = FACTOR_TEXELS,
                    budget: dl.Budget | None = None) -> TexturedProblem:
@@ -413,7 +409,8 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                     if model.two_sided else front)
         order = np.argsort(material, kind="stable")
         pixel_material = material[order]
-        assert np.array_equal(pixel_material, np.asarray(view.pixel_material))
+        if not np.array_equal(pixel_material, np.asarray(view.pixel_material)):
+            raise RuntimeError("the texel staging's pixel order differs from build_problem's")
         uv = np.zeros((n, 2)) if g.uv is None else g.uv[g.mask][order]
         dtype = view.target.dtype
         ranges, corner, weight = [], [], []
@@ -493,8 +490,8 @@ def _view_arrays(view, fields: tuple[str, ...], lobe: bool
             light = jnp.zeros_like(view.light_in[0])
         else:
             light = _light_of_field(field, view.light_in, view.specular_in)
-        basis.append((_blend(view.blend, light) * view.sqrt_weight).T)
-    fixed_light = (_blend(view.blend, view.constant) if view.plan.constant
+        basis.append((blend_weights(view.blend, light) * view.sqrt_weight).T)
+    fixed_light = (blend_weights(view.blend, view.constant) if view.plan.constant
                    else jnp.zeros_like(view.target))
     return jnp.stack(basis), ((view.target - fixed_light) * view.sqrt_weight).T
 
@@ -604,7 +601,8 @@ def _tiles(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...], smoothnes
             rows * columns, TILE * TILE)
         valid = texels >= 0
         texels = np.where(valid, texels, 0)
-        assert coupling.stencil, "a texture couples to itself by a stencil"
+        if not coupling.stencil:
+            raise RuntimeError("a texture couples to itself by a stencil, got a table")
         i = np.broadcast_to(texels[:, :, None], (len(texels), TILE * TILE, TILE * TILE))
         j = np.broadcast_to(texels[:, None, :], i.shape)
         places = _stencil_places(b.shape, b.shape, i, j)
@@ -702,7 +700,8 @@ def _corner_taps(shape: tuple[int, int], taps: np.ndarray, weights: np.ndarray
     # column its first.
     corner = (rows[:, 2], columns[:, 0])
     dy, dx = (rows - corner[0][:, None]) % h, (columns - corner[1][:, None]) % w
-    assert np.all((dy <= 1) & (dx <= 1)), "a lookup's taps within a 2 x 2 square"
+    if not np.all((dy <= 1) & (dx <= 1)):
+        raise RuntimeError("a bilinear lookup's taps lie outside a 2 x 2 square")
     out = np.zeros((len(CORNER), len(taps)), weights.dtype)
     pixels = np.arange(len(taps))
     for k in range(taps.shape[1]):  # each pixel once per tap: no repeated index
@@ -984,7 +983,7 @@ def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
         basis = view.basis
         if view.lobe:
             terms = view.terms
-            specular = _blend(view.blend, dl.incoming_specular(
+            specular = blend_weights(view.blend, dl.incoming_specular(
                 terms, shininess[terms.material], view.specular_colors)).T * view.sqrt_weight
             basis = basis.at[problem.fields.index("specular")].set(specular)
         out.append(basis)

@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
+from difflight._shade import blend_weights
 
 from ._cache import Program
 from ._params import LOG_SHININESS_LIMIT, shininess_of
@@ -40,13 +41,6 @@ def _free_mask(problem: Problem, count: int) -> np.ndarray:
         if field in _LINEAR:
             mask[list(indices), _LINEAR.index(field)] = True
     return mask
-
-
-def _blend(view, per_sample):
-    n, k = view.blend.shape
-    x = per_sample.reshape(n, k, *per_sample.shape[1:])
-    w = view.blend.reshape(n, k, *([1] * (per_sample.ndim - 1)))
-    return jnp.sum(x * w, axis=1)
 
 
 def _per_material(view, count: int, values):
@@ -74,7 +68,7 @@ def _static(problem: Problem, count: int) -> _Static:
     for view in problem.views:
         ambient_in, diffuse_in = view.light_in
         per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in], axis=1)
-        basis = _blend(view, per_sample) * view.sqrt_weight[:, None, :]
+        basis = blend_weights(view.blend, per_sample) * view.sqrt_weight[:, None, :]
         target = view.target * view.sqrt_weight
         gram = gram + _per_material(view, count, jnp.einsum("nfc,ngc->ncfg", basis, basis))
         rhs = rhs + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, target))
@@ -128,7 +122,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     specular = []
     for view, basis, target in zip(problem.views, static.bases, static.targets):
         terms = view.terms
-        spec = _blend(view, dl.incoming_specular(
+        spec = blend_weights(view.blend, dl.incoming_specular(
             terms, shininess[terms.material], view.light_colors[2]
         )) * view.sqrt_weight
         cross = cross + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, spec))
