@@ -714,23 +714,23 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> di
     learning rate the best of `rates` and past them while the best is at an end (4000 steps
     each): seconds to every observed texel within 1e-4, the best rate run on to 25x the
     warm fit's `warm_seconds`."""
-    from fitting import _texfit
     from fitting._params import resolve_free
+    from fitting._texels import operator as tx_operator, staging as tx_staging
 
     free = fitting.DEFAULT_FREE
     with jax.enable_x64(True):
-        problem = build_problem(scene, exact, free=_texfit.textured_free(scene, free))
-        staged = _texfit.stage_textured(scene, problem, resolve_free(free, scene.material_names),
+        problem = build_problem(scene, exact, free=tx_staging.textured_free(scene, free))
+        staged = tx_staging.stage_textured(scene, problem, resolve_free(free, scene.material_names),
                                         scene.gbuffers())
         staged = eqx.tree_at(lambda p: p.shininess, staged, jnp.asarray(
             [result.materials["print"].shininess]))
-        bases = _texfit._bases(staged, staged.shininess)
+        bases = tx_operator._bases(staged, staged.shininess)
         blocks = {b.field: b for b in staged.blocks}
         target = {f: jnp.asarray(true["print"][f].reshape(-1, 3).T) for f in true["print"]}
         seen = {f: jnp.asarray(result.observed_texels["print"][f].reshape(-1)) for f in target}
 
         def loss(x):
-            images = _texfit._apply(staged, bases, x)
+            images = tx_operator._apply(staged, bases, x)
             return 0.5 * sum(jnp.sum((a - v.target) ** 2) for v, a in zip(staged.views, images))
 
         def error(x):

@@ -1,7 +1,7 @@
 """Scale out: many independent fits in one compiled SPMD solve (`fit_many`).
 
 A scene with textures has as many unknowns as texels and is solved per texel in closed form
-(`fitting._texfit`): such scenes do not batch and are fitted one after another by `fit`.
+(`fitting._texels`): such scenes do not batch and are fitted one after another by `fit`.
 
 `fit_many` stages each scene alone (`build_problem`), then pads it to a common shape so one
 compiled solver serves them all: pixel counts up to a bucket size (a power of two, so a

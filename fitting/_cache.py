@@ -79,8 +79,8 @@ def _fingerprint() -> str:
     """The code that traces: difflight's and fitting's source, and the libraries' versions."""
     digest = hashlib.sha256()
     for folder in (Path(difflight.__file__).parent, Path(__file__).parent):
-        for path in sorted(folder.glob("*.py")):
-            digest.update(path.name.encode() + path.read_bytes())
+        for path in sorted(folder.rglob("*.py")):  # subpackages (`fitting._texels`) too
+            digest.update(path.relative_to(folder).as_posix().encode() + path.read_bytes())
     versions = (jax.__version__, jaxlib.__version__, eqx.__version__, optimistix.__version__,
                 lineax.__version__, jax.default_backend(), jax.devices()[0].device_kind)
     digest.update(repr(versions).encode())

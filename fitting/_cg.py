@@ -1,5 +1,5 @@
 """Preconditioned conjugate gradients that stop on the residual alone: the textured fit's
-texel solves (`fitting._texfit`).
+texel solves (`fitting._texels`).
 
 lineax's `CG` (0.1) also goes on until every step `dy_i` is within `atol + rtol |y_i|`,
 with one `atol` for both spaces, the right-hand side's units. Where `b` is small against

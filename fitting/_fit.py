@@ -31,7 +31,7 @@ from ._solvers import (
     solver_name,
     with_history,
 )
-from ._texfit import fit_textured
+from ._texels.fit import fit_textured
 from ._varpro import VariableProjection, multistart as best_start, use_multistart
 
 
@@ -146,7 +146,7 @@ def fit(
 
     A scene with textures (`scene.textures`) is fitted per texel: every colour (each texel of
     a textured field, each constant one) in closed form by conjugate gradients, the solver
-    over the shininess values (`fitting._texfit`); in float64, with the light colours fixed.
+    over the shininess values (`fitting._texels`); in float64, with the light colours fixed.
 
     **Returns:** a `FitResult`.
     """

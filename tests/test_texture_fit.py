@@ -21,9 +21,19 @@ from helpers import dataset
 import data_synth
 import difflight as dl
 import fitting
-from fitting import _texfit
 from fitting._params import resolve_free
 from fitting._problem import build_problem
+from fitting._texels import (
+    analysis as tx_analysis,
+    driver as tx_driver,
+    factor as tx_factor,
+    fit as tx_fit,
+    normal as tx_normal,
+    operator as tx_operator,
+    prior as tx_prior,
+    projection as tx_projection,
+    staging as tx_staging,
+)
 
 
 SIZE = (40, 40)  # a 40x40 colour texture and a 5x5 specular one, four 40x40 views
@@ -104,18 +114,18 @@ def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), s
     these small ones are solved by CG, as the library does below `FACTOR_TEXELS`)."""
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
-    problem = build_problem(scene, targets, free=_texfit.textured_free(scene, free),
+    problem = build_problem(scene, targets, free=tx_staging.textured_free(scene, free),
                             weights=weights)
-    return _texfit.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
-                                  factor_texels=0 if factored else _texfit.FACTOR_TEXELS)
+    return tx_staging.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
+                                  factor_texels=0 if factored else tx_staging.FACTOR_TEXELS)
 
 
 def _dense_normal(staged, y):
     """`A^T A` per channel `(U, 3, U)`, column by column from the pixel-wise products `A`
     and `A^T` (not from the assembled entries the solver uses), free unknowns only."""
-    bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+    bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
     mask = staged.free_mask
-    mv = lambda v: _texfit._apply_transpose(staged, bases, _texfit._apply(staged, bases,
+    mv = lambda v: tx_operator._apply_transpose(staged, bases, tx_operator._apply(staged, bases,
                                                                            v * mask)) * mask
     u = staged.size
     return jax.lax.map(lambda e: mv(jnp.broadcast_to(e, (3, u))), jnp.eye(u), batch_size=256)
@@ -128,13 +138,14 @@ def _check_assembly(staged):
     with jax.enable_x64(True):
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
         dense = np.asarray(_dense_normal(staged, y))
-        normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
+        normal = tx_normal._normal(staged, tx_operator._bases(
+            staged, tx_operator._shininess(staged, y)))
         v = jnp.asarray(np.random.default_rng(0).normal(size=(3, staged.size)))
-        got = np.asarray(_texfit._normal_product(staged, normal, v * staged.free_mask)
+        got = np.asarray(tx_normal._normal_product(staged, normal, v * staged.free_mask)
                          * staged.free_mask)
-        diagonal = np.asarray(_texfit._diagonal(staged, normal)) * np.asarray(staged.free_mask)
+        diagonal = np.asarray(tx_normal._diagonal(staged, normal)) * np.asarray(staged.free_mask)
         sparse = [m @ np.asarray(v * staged.free_mask)[c]
-                  for c, m in enumerate(_texfit._sparse_normal(staged, normal))]
+                  for c, m in enumerate(tx_factor._sparse_normal(staged, normal))]
     want = np.einsum("ucw,cu->cw", dense, np.asarray(v))
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     np.testing.assert_allclose(np.stack(sparse), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
@@ -172,12 +183,12 @@ def test_projection_jacobians_match_finite_differences(factored):
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, factored=factored)
         assert bool(staged.factored) == factored
-        settings = _texfit.CGSettings()
+        settings = tx_projection.CGSettings()
         y, h = jnp.log(jnp.array([25.0])), 1e-5
         cold = (y, staged.start, jnp.zeros((1, *staged.start.shape)))
-        linearized = lambda t, warm=cold: _texfit._linearized(t, staged, warm, settings)
+        linearized = lambda t, warm=cold: tx_projection._linearized(t, staged, warm, settings)
         (x, r, jac_x, jac_r, steps), (dx, dr, *_) = jax.jvp(linearized, (y,), (jnp.ones(1),))
-        plus, minus = (_texfit._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
+        plus, minus = (tx_projection._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
         there = jnp.log(jnp.array([25.5]))
         near = linearized(there, (there, *cold[1:]))
         warm = linearized(y, (there, near[0], near[2]))
@@ -217,18 +228,19 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
         staged = _small_problem(folder, exact, free, smoothness, factored)
         assert (staged.channels, bool(staged.factored)) == (3 if coloured else 1, factored)
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
-        x, _, steps = _texfit._project(y, staged)
+        x, _, steps = tx_projection._project(y, staged)
         x = np.asarray(x)
         dense = np.asarray(_dense_normal(staged, y))
         if smoothness:
-            prior = lambda e: smoothness * _texfit._laplacian(staged, e * staged.free_mask)
+            prior = lambda e: smoothness * tx_prior._laplacian(staged, e * staged.free_mask)
             dense = dense + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+        bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
         fixed = staged.start * (1.0 - staged.free_mask)
-        left = [v.target - a for v, a in zip(staged.views, _texfit._apply(staged, bases, fixed))]
-        rhs = np.asarray(_texfit._apply_transpose(staged, bases, left) * staged.free_mask)
+        left = [v.target - a for v, a in zip(staged.views,
+                                             tx_operator._apply(staged, bases, fixed))]
+        rhs = np.asarray(tx_operator._apply_transpose(staged, bases, left) * staged.free_mask)
     start = np.asarray(staged.start)
     assert np.any(np.asarray(staged.free_mask) == 0) == (free == ("diffuse",))
     # With the colour texture the only free block, factored, no CG step is taken.
@@ -260,15 +272,17 @@ def test_a_factored_texture_solves_for_the_texels_the_solve_counts():
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, free, factored=True, weights=weights)
         y = jnp.log(jnp.array([30.0]))
-        normal = _texfit._normal(staged, _texfit._bases(staged, _texfit._shininess(staged, y)))
-        diagonal = np.asarray(_texfit._prior_diagonal(staged, normal))
-        seen = np.asarray(_texfit._seen(staged, jnp.asarray(diagonal)))
-        x, _, _ = _texfit._project(y, staged)
+        normal = tx_normal._normal(staged, tx_operator._bases(
+            staged, tx_operator._shininess(staged, y)))
+        diagonal = np.asarray(tx_prior._prior_diagonal(staged, normal))
+        seen = np.asarray(tx_normal._seen(staged, jnp.asarray(diagonal)))
+        x, _, _ = tx_projection._project(y, staged)
         dense = np.asarray(_dense_normal(staged, y))[:, 0, :]
-        bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+        bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
         fixed = staged.start * (1.0 - staged.free_mask)
-        left = [v.target - a for v, a in zip(staged.views, _texfit._apply(staged, bases, fixed))]
-        rhs = np.asarray(_texfit._apply_transpose(staged, bases, left) * staged.free_mask)[0]
+        left = [v.target - a for v, a in zip(staged.views,
+                                             tx_operator._apply(staged, bases, fixed))]
+        rhs = np.asarray(tx_operator._apply_transpose(staged, bases, left) * staged.free_mask)[0]
     (k,) = staged.factored
     texture = staged.blocks[k]
     rows = slice(texture.offset, texture.offset + texture.size)
@@ -298,7 +312,7 @@ def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, conv
         y = jnp.log(jnp.array([40.0, 200.0]))
         solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
         aux = (y, None, None, jnp.asarray(jac_r), jnp.asarray(residual), None)
-        finished, step = _texfit._newton_finished(solver, aux)
+        finished, step = tx_driver._newton_finished(solver, aux)
     assert bool(finished) == converged
     np.testing.assert_allclose(step, [-shift, shift], rtol=1e-6)
 
@@ -325,7 +339,7 @@ def test_each_shininess_moves_its_own_pixels_and_the_solves_converge(tmp_path):
         assert len(staged.shininess_free) == 2
         y = jnp.log(jnp.array([30.0, 300.0]))
         cold = (y, staged.start, jnp.zeros((2, *staged.start.shape)))
-        *_, jac_r, steps = _texfit._linearized(y, staged, cold, _texfit.CGSettings())
+        *_, jac_r, steps = tx_projection._linearized(y, staged, cold, tx_projection.CGSettings())
     moves = np.abs(np.asarray(jac_r)) > 0
     assert moves[0].any() and moves[1].any() and not (moves[0] & moves[1]).any()
     assert int(steps) < 300, int(steps)
@@ -344,10 +358,10 @@ def test_start_grid_losses_are_the_pixels_sums_of_squares(tmp_path, free):
         staged = _small_problem(path, exact, free=free)
         for value in (3.0, 6.0):
             y = jnp.full((len(staged.shininess_free),), value)
-            losses, x = _texfit._material_losses(staged, y, staged.start)
-            bases = _texfit._bases(staged, _texfit._shininess(staged, y))
+            losses, x = tx_driver._material_losses(staged, y, staged.start)
+            bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
             want = np.zeros(staged.shininess.shape)
-            for view, image in zip(staged.views, _texfit._apply(staged, bases, x)):
+            for view, image in zip(staged.views, tx_operator._apply(staged, bases, x)):
                 material = np.asarray(view.terms.material.reshape(view.blend.shape)[:, 0])
                 np.add.at(want, material, np.sum(np.asarray(image - view.target) ** 2, axis=0))
             # The identity's cancellation leaves ~1e-15 of the targets' squares.
@@ -398,18 +412,18 @@ def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
     steps = []
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
-        solve = _texfit._solve
+        solve = tx_projection._solve
 
         def counted(*args, **kwargs):
             out = solve(*args, **kwargs)
             jax.debug.callback(steps[-1].append, out[1])
             return out
 
-        monkeypatch.setattr(_texfit, "_solve", counted)
+        monkeypatch.setattr(tx_projection, "_solve", counted)
         results = []
-        for settings in ({}, {"settings": _texfit.CGSettings()}):
+        for settings in ({}, {"settings": tx_projection.CGSettings()}):
             steps.append([])  # each call traces anew (its settings are static)
-            results.append(_texfit.solve_textured(staged, optx.LevenbergMarquardt(1e-10, 1e-10),
+            results.append(tx_fit.solve_textured(staged, optx.LevenbergMarquardt(1e-10, 1e-10),
                                                   max_steps=100, multistart=False, **settings))
     jax.clear_caches()  # no later solve reuses the programs that count
     (rough, y_rough, *_), (exact_x, y_exact, *_) = results
@@ -428,8 +442,8 @@ def test_outer_solve_stops_where_a_projection_runs_out_of_cg_steps():
     solver = optx.LevenbergMarquardt(1e-10, 1e-10)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
-        outs = [_texfit.solve_textured(staged, solver, max_steps=100, multistart=False,
-                                       settings=_texfit.CGSettings(max_steps=limit))
+        outs = [tx_fit.solve_textured(staged, solver, max_steps=100, multistart=False,
+                                       settings=tx_projection.CGSettings(max_steps=limit))
                 for limit in (3, 4000)]
     (_, _, _, steps, cg_steps, *_), (_, _, _, free_steps, free_cg, *_) = outs
     assert steps == 1 and cg_steps == 3, (steps, cg_steps)
@@ -483,12 +497,12 @@ def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
     with jax.enable_x64(True):
         staged = _small_problem(tmp_path, exact, smoothness=smoothness)
         v = np.random.default_rng(2).normal(size=(3, staged.size)) * np.asarray(staged.free_mask)
-        normal = _texfit._normal_at(staged, jnp.log(jnp.array([40.0])))
-        laplacian = np.asarray(_texfit._laplacian(staged, jnp.asarray(v)))
-        rows = np.asarray(_texfit._prior_rows(staged, jnp.asarray(v)))
-        prior_diagonal = np.asarray(_texfit._prior_diagonal(staged, normal)
-                                    - _texfit._diagonal(staged, normal))
-    i, j = _texfit._neighbours(staged)
+        normal = tx_normal._normal_at(staged, jnp.log(jnp.array([40.0])))
+        laplacian = np.asarray(tx_prior._laplacian(staged, jnp.asarray(v)))
+        rows = np.asarray(tx_prior._prior_rows(staged, jnp.asarray(v)))
+        prior_diagonal = np.asarray(tx_prior._prior_diagonal(staged, normal)
+                                    - tx_normal._diagonal(staged, normal))
+    i, j = tx_prior._neighbours(staged)
     d = v[:, i] - v[:, j]
     want = np.zeros_like(v)
     np.add.at(want, (slice(None), i), d)
@@ -522,11 +536,11 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
         y = jnp.log(jnp.array([40.0]))
         columns = np.asarray(_dense_normal(staged, y))
         if smoothness:
-            prior = lambda e: smoothness * _texfit._laplacian(staged, e * staged.free_mask)
+            prior = lambda e: smoothness * tx_prior._laplacian(staged, e * staged.free_mask)
             columns = columns + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        diagonal = _texfit._inverse_diagonal(staged, _texfit._normal_at(staged, y))
+        diagonal = tx_analysis._inverse_diagonal(staged, tx_normal._normal_at(staged, y))
     for c in range(3):
         normal = columns[:, c, :]
         seen = np.diag(normal) > 0
@@ -551,7 +565,7 @@ def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
     folder = dataset("textured", (16, 16))
     _, exact = _exact(folder)
     scene = data_synth.neutral_scene(folder / "scene.json")
-    monkeypatch.setattr(_texfit, "COARSE_LIMIT", 2)  # the 2x2 specular texture and ambient
+    monkeypatch.setattr(tx_analysis, "COARSE_LIMIT", 2)  # the 2x2 specular texture and ambient
     result = fitting.fit(scene, exact)
     assert result.converged, result.reason
     assert any("print.specular" in n and "probed with the fine ones" in n
@@ -565,13 +579,13 @@ def test_symmetric_inverse_is_the_pseudo_inverse():
     rng = np.random.default_rng(0)
     m = rng.normal(size=(60, 200))
     invertible = m @ m.T
-    np.testing.assert_allclose(_texfit._symmetric_inverse(invertible),
+    np.testing.assert_allclose(tx_analysis._symmetric_inverse(invertible),
                                np.linalg.pinv(invertible, hermitian=True), rtol=1e-10,
                                atol=1e-14)
     q, _ = np.linalg.qr(rng.normal(size=(60, 60)))
     for spectrum in (np.r_[np.ones(40), np.zeros(20)], np.geomspace(1.0, 1e-17, 60)):
         matrix = (q * spectrum) @ q.T
-        np.testing.assert_array_equal(_texfit._symmetric_inverse(matrix),
+        np.testing.assert_array_equal(tx_analysis._symmetric_inverse(matrix),
                                       np.linalg.pinv(matrix, hermitian=True))
 
 
@@ -695,7 +709,7 @@ def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, sea
     it repeats, to the border where it clamps): for random texels, and for a footprint
     across the corner where the edges meet."""
     rng = np.random.default_rng(count)
-    texture = _texfit.Block(0, "diffuse", shape, 1, True, wrap=wrap)
+    texture = tx_operator.Block(0, "diffuse", shape, 1, True, wrap=wrap)
     support = np.zeros(1 + texture.size, bool)
     support[0] = True
     if seam:  # a 3 x 3 footprint around the top left texel
@@ -705,9 +719,9 @@ def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, sea
         support[1 + rng.choice(texture.size, count, replace=False)] = True
     want = support.copy()
     want[1:] = scipy.ndimage.maximum_filter(
-        support[1:].reshape(shape).astype(np.uint8), size=2 * _texfit.REACH_MARGIN + 1,
+        support[1:].reshape(shape).astype(np.uint8), size=2 * tx_analysis.REACH_MARGIN + 1,
         mode="wrap" if wrap == "repeat" else "constant").reshape(-1) > 0
-    np.testing.assert_array_equal(_texfit._reach([texture], np.flatnonzero(support)),
+    np.testing.assert_array_equal(tx_analysis._reach([texture], np.flatnonzero(support)),
                                   np.flatnonzero(want))
 
 
@@ -735,17 +749,17 @@ def test_nested_dissection_factors_textures_with_less_fill():
     uv = rng.random((3 * h * w, 2))
     a = _bilinear_rows((h, w), uv, rng.uniform(0.2, 1.0, len(uv)))
     coarse = _bilinear_rows((hc, wc), uv, rng.uniform(0.0, 0.5, len(uv)))
-    blocks = (_texfit.Block(0, "diffuse", (h, w), 0, True),
-              _texfit.Block(0, "specular", (hc, wc), h * w, True),
-              _texfit.Block(1, "diffuse", (8, 8), h * w + hc * wc, True),
-              _texfit.Block(0, "ambient", None, h * w + hc * wc + 64, True))
+    blocks = (tx_operator.Block(0, "diffuse", (h, w), 0, True),
+              tx_operator.Block(0, "specular", (hc, wc), h * w, True),
+              tx_operator.Block(1, "diffuse", (8, 8), h * w + hc * wc, True),
+              tx_operator.Block(0, "ambient", None, h * w + hc * wc + 64, True))
     size = blocks[-1].offset + 1
-    staged = _texfit.TexturedProblem(
+    staged = tx_operator.TexturedProblem(
         views=(), couplings=(), fixed_entries=(), tiles=(), fixed_tile_inverses=(),
         factor_key=jnp.asarray(-1), start=jnp.zeros((3, size)), free_mask=jnp.ones((1, size)),
         shininess=jnp.ones(2), fields=("ambient", "diffuse", "specular"), shininess_free=(),
         blocks=blocks)
-    position = _texfit._positions(staged, np.arange(size))
+    position = tx_factor._positions(staged, np.arange(size))
     np.testing.assert_allclose(position[[0, h * w - 1, h * w]], [
         (0.5 / w, 0.5 / h), ((w - 0.5) / w, (h - 0.5) / h), (0.5 / wc, 0.5 / hc)])
     assert np.all(position[blocks[2].offset:blocks[3].offset, 0] > 2.0)
@@ -753,9 +767,9 @@ def test_nested_dissection_factors_textures_with_less_fill():
     for rows in (a, scipy.sparse.hstack([a, coarse])):
         matrix = (rows.T @ rows).tocsr()
         n = matrix.shape[0]
-        order = _texfit._nested_dissection(matrix, position[:n])
+        order = tx_factor._nested_dissection(matrix, position[:n])
         np.testing.assert_array_equal(np.sort(order), np.arange(n))
-        factor = _texfit._Factor(matrix, position[:n])
+        factor = tx_factor._Factor(matrix, position[:n])
         rhs = rng.standard_normal((n, 3))
         np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
         minimum_degree = scipy.sparse.linalg.splu(
@@ -768,7 +782,7 @@ def test_nested_dissection_factors_textures_with_less_fill():
     light = scipy.sparse.csr_matrix(rng.random((len(uv), 1)))
     rows = scipy.sparse.bmat([[a, coarse, None, light], [None, None, other, None]])
     matrix = (rows.T @ rows).tocsr()
-    factor = _texfit._Factor(matrix, position)
+    factor = tx_factor._Factor(matrix, position)
     rhs = rng.standard_normal(size)
     np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
 
@@ -779,13 +793,13 @@ def test_a_fit_whose_solves_ran_off_is_not_converged(monkeypatch):
     converged answer (at 1024^2 one stopped at a shininess of 5e276, RSS 3.5e22)."""
     folder = dataset("textured", SIZE)
     _, exact = _exact(folder)
-    solve = _texfit.solve_textured
+    solve = tx_fit.solve_textured
 
     def ran_off(*args, **kwargs):
         x, y, result, steps, cg_steps, residual, jacobians = solve(*args, **kwargs)
         return x * 1e6, y, result, steps, cg_steps, residual + 1e3, jacobians
 
-    monkeypatch.setattr(_texfit, "solve_textured", ran_off)
+    monkeypatch.setattr(tx_fit, "solve_textured", ran_off)
     result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)
     assert not result.converged
     assert "ran off" in result.reason

@@ -1,0 +1,265 @@
+"""The outer solve over the free log-shininess values: the start grid (`best_start`),
+Levenberg-Marquardt stepped here with warm-started projections (`_lm`), its stopping test
+(`_newton_finished`), and the Jacobians at the solution (`solve_textured`).
+"""
+
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float
+
+from .._cache import Program
+from .._params import LOG_SHININESS_LIMIT
+from .._solvers import use_block_normal
+from .normal import _normal, _normal_product
+from .operator import TexturedProblem, _apply, _bases, _moves, _pulled, _shininess
+from .precondition import _spd_inverse
+from .projection import CGSettings, _jacobians, _linearized, _project, _solve_unknowns
+
+
+COLD_DISTANCE = 1.0
+# The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
+# Its candidates' rough solves: to this tolerance, in at most this many CG steps. A limit
+# the solves stop at ranks the candidates by unconverged losses: on a random textured
+# scene at 256^2 the start was 4096 with a limit of 20, 40 or 80 (truth 11.3; the outer
+# solve settled at 187, a local minimum, RMSE 4e-4 on exact targets), 114 with 200, from
+# which it reached the truth. On the textured preset at 128^2 the grid's solves take 2-32
+# steps (109 in all; 90 with a limit of 20).
+START_TOLERANCE = 1e-3
+START_STEPS = 200
+
+# The outer solve stops at an accepted point whose Gauss-Newton step `d` is within
+# `max(t, NEWTON_FINISH sqrt(t))`, `t = atol + rtol |y|`, and takes that step to first
+# order (the point, its unknowns and residual along their Jacobians), at no further
+# projection: what that neglects is the next step, about `C d^2 <= C NEWTON_FINISH^2 t`,
+# within the tolerance for a curvature `C` below 1e4 (about 30 at the textured preset's
+# last points). On the 256^2 preset the outer solve then stops one point sooner (the last
+# one's step was 1.3e-8, against a tolerance of 4.7e-10).
+NEWTON_FINISH = 1e-2
+_START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
+
+
+def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, "3 U"]
+                     ) -> tuple[Float[Array, " M"], Float[Array, "3 U"]]:
+    """Each material's share of the projected loss (materials own disjoint pixels), from a
+    rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
+    it found."""
+    bases = _bases(problem, _shininess(problem, log_shininess))
+    normal = _normal(problem, bases)
+    left, pulled = _pulled(problem, bases)
+    x, _ = _solve_unknowns(problem, bases, normal, START_TOLERANCE, START_STEPS, warm, pulled)
+    # `|A_free x - left|^2 = x^T N x - 2 x^T A^T left + |left|^2` per material, through the
+    # normal matrix (a product, against a pass over the pixels: at 256^2 ~4 against ~24 ms);
+    # the unknowns of a block are its material's.
+    free = x * problem.free_mask
+    share = jnp.sum(free * (_normal_product(problem, normal, free) - 2.0 * pulled), axis=0)
+    losses = jnp.zeros(problem.shininess.shape, x.dtype)
+    for b in problem.blocks:
+        losses = losses.at[b.material].add(jnp.sum(share[b.offset:b.offset + b.size]))
+    for view, rest in zip(problem.views, left):
+        material = view.terms.material.reshape(view.blend.shape)[:, 0]
+        losses = losses + jax.ops.segment_sum(jnp.sum(rest ** 2, axis=0), material,
+                                              num_segments=losses.shape[0])
+    return losses, x
+
+
+@Program
+def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
+    """Per material with a free shininess, the start (its given value or one of a log grid)
+    whose projected loss is least: a lobe that starts on no pixel would not move."""
+    given = jnp.log(jnp.maximum(problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3))
+    grid = jnp.log(jnp.asarray(_START_GRID, given.dtype))
+    candidates = jnp.concatenate([given[None], jnp.broadcast_to(
+        grid[:, None], (grid.size, given.size))])
+    # Each candidate's solve starts from the one before's unknowns (the colour texture
+    # hardly moves with the shininess: at 128^2 145 CG steps in all instead of 180).
+    _, losses = jax.lax.scan(lambda x, c: _material_losses(problem, c, x)[::-1],
+                             problem.start, candidates)
+    losses = losses[:, jnp.asarray(problem.shininess_free)]
+    best = jnp.argmin(losses, axis=0)
+    start = candidates[best, jnp.arange(given.size)]
+    # A grid point between two others moves to the vertex of the parabola through the three
+    # losses (in log shininess), within half a grid step: Levenberg-Marquardt starts closer.
+    k = jnp.clip(best, 2, grid.size - 1)  # rows 1..grid.size of `losses` are the grid
+    low, mid, high = (losses[k + d, jnp.arange(given.size)] for d in (-1, 0, 1))
+    curvature = low - 2.0 * mid + high
+    step = grid[1] - grid[0]
+    offset = jnp.clip(0.5 * (low - high) / jnp.where(curvature > 0, curvature, 1.0), -0.5, 0.5)
+    inner = (best >= 2) & (best <= grid.size - 1) & (curvature > 0)
+    return jnp.where(inner, start + offset * step, start)
+
+
+def _outer_fn(solver, settings: CGSettings):
+    """The outer solver's function of the log-shininess and `(problem, warm)`: the projected
+    residual (a minimiser's: half its sum of squares), the point, the projection and the
+    residual as aux."""
+    def residual(y, args):
+        problem, warm = args
+        x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, settings)
+        return r, (y, x, jac_x, jac_r, r, steps)
+
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        return residual
+    return lambda y, args: (lambda r, aux: (0.5 * jnp.sum(r ** 2), aux))(*residual(y, args))
+
+
+@Program
+def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettings):
+    """The outer solve, stepped here with optimistix's `init`, `step` and `terminate` (as
+    `optx.least_squares` steps it) so that each point's projection and Jacobians start from
+    those at the last accepted point (`warm`): near convergence they are nearly the
+    solution, and the last steps take a few CG steps instead of a hundred. The aux a step
+    returns is the one before the last accepted point (optimistix's Gauss-Newton family
+    returns its previous state's), so the warm start is read from the state's `aux` where
+    the solver keeps one. **Returns:** `(y, result, steps, (y, x, jac_x, jac_r, residual,
+    cg_steps))`: the last accepted point (its Gauss-Newton step taken to first order where
+    `_newton_finished`) and the projection at `y` itself."""
+    fn = _outer_fn(solver, settings)
+    options, tags = {}, frozenset()
+    # The first point starts cold, as if `COLD_DISTANCE` from a warm start: solved roughly.
+    cold = (y0 - COLD_DISTANCE, problem.start,
+            jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, (problem, cold)))
+    state = solver.init(fn, y0, (problem, cold), options, f_struct, aux_struct, tags)
+    aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[3:]))
+    # The loop carries the state's arrays; the rest (its Jacobian's program) stays fixed.
+    dynamic, static = eqx.partition(state, eqx.is_array)
+
+    def cond(carry):
+        _, steps, _, _, terminate, result = carry
+        return ~terminate & (result == optx.RESULTS.successful) & (steps < max_steps)
+
+    def body(carry):
+        y, steps, dynamic, aux, _, _ = carry
+        args = (problem, aux[:3])
+        new_y, state, returned = solver.step(fn, y, args, options,
+                                             eqx.combine(static, dynamic), tags)
+        terminate, result = solver.terminate(fn, y, args, options, state, tags)
+        result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+        if hasattr(state, "aux"):  # the last accepted point's, from the first step on
+            aux = state.aux
+            # A projection whose CG ran out of steps leaves noise no further point removes
+            # (on random textured scenes near the solution, every point's 4000 steps): the
+            # result then says the CG solve did not converge, at once.
+            terminate = (terminate | _newton_finished(solver, aux)[0]
+                         | (aux[5] >= settings.max_steps))
+        else:
+            aux = returned
+        return new_y, steps + 1, eqx.filter(state, eqx.is_array), aux, terminate, result
+
+    carry = (y0, jnp.array(0), dynamic, aux, jnp.array(False), optx.RESULTS.successful)
+    y, steps, _, aux, terminate, result = jax.lax.while_loop(cond, body, carry)
+    result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
+                                optx.RESULTS.nonlinear_max_steps_reached, result)
+    if hasattr(state, "aux"):  # the returned point is the last accepted one, or its step
+        finished, step = _newton_finished(solver, aux)
+        step = jnp.where(finished & (aux[5] < settings.max_steps) & (steps > 0), step, 0.0)
+        y = jnp.where(steps > 0, aux[0] + step, y)
+        aux = (y, aux[1] + jnp.tensordot(step, aux[2], axes=1), aux[2], aux[3],
+               aux[4] + step @ aux[3], aux[5])
+    return y, result, steps, aux
+
+
+def _newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
+    """Whether the Gauss-Newton step from the last accepted point (`aux`: its log-shininess,
+    Jacobian and residual) is small enough to take to first order and stop
+    (`NEWTON_FINISH`, each component), and the step. Under variable projection the
+    residual is a function of the shininess alone, so a point the step would hardly move
+    has converged, whatever noise the projections leave in the residual; optimistix's own
+    test also wants every entry of the residual to change by less than `atol`, which that
+    noise can exceed at every point (at 512^2 the outer solve went on and on, each point's
+    solves one CG step long)."""
+    y, jac_r, residual = aux[0], aux[3], aux[4]
+    normal = jac_r @ jac_r.T
+    ridge = 1e-12 * jnp.trace(normal) + jnp.finfo(normal.dtype).tiny
+    step = -_spd_inverse(normal + ridge * jnp.eye(normal.shape[0], dtype=normal.dtype)) @ (
+        jac_r @ residual)
+    tolerance = solver.atol + solver.rtol * jnp.abs(y)
+    bound = jnp.maximum(tolerance, NEWTON_FINISH * jnp.sqrt(tolerance))
+    return jnp.all(jnp.abs(step) <= bound), step
+
+
+@Program
+def _final(problem: TexturedProblem, y):
+    return _project(y, problem)
+
+
+# A derivative solve to a tolerance `t` leaves each column of the projected residual's
+# Jacobian off by up to about `JACOBIAN_ERROR * t` of the lobe's own motion `|dA x|`
+# (measured: 4 t on a random textured scene; `CGSettings`' `J^T J` within `(75 t)^2`).
+JACOBIAN_ERROR = 75.0
+
+
+@Program
+def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool[Array, " S"]:
+    """Per free shininess, whether its column of the projected residual's Jacobian (solved
+    to `settings.derivative_tolerance`) is within its solves' error of zero
+    (`JACOBIAN_ERROR` times its lobe's own motion `|dA x|`)."""
+    moves = lambda b: _moves(problem.views, b)
+
+    def motion(unit):
+        _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)), (y,), (unit,))
+        return sum(jnp.sum(m ** 2) for m in _apply(problem, moving, x, moves))
+
+    units = jnp.eye(y.shape[0], dtype=y.dtype)
+    error = (JACOBIAN_ERROR * max(settings.derivative_tolerance, settings.tolerance)) ** 2
+    return jnp.sum(jac_r ** 2, axis=1) <= error * jax.vmap(motion)(units)
+
+
+@Program
+def _jacobians_at(problem: TexturedProblem, y, x, warm, settings: CGSettings):
+    """`_jacobians` at the solution `(y, x)`, to `settings.tolerance`, from `warm`."""
+    bases = _bases(problem, _shininess(problem, y))
+    return _jacobians(problem, y, bases, _normal(problem, bases), x, _apply(problem, bases, x),
+                      settings.tolerance, settings.max_steps, warm)
+
+
+def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
+    """The Jacobians at the solution (`_jacobians`' `(jac_x, jac_r)`, solved to
+    `settings.derivative_tolerance`), solved again to `settings.tolerance` where some
+    shininess's column is within that error of zero (`_unsure`): a shininess the targets do
+    not determine (its lobe's motion made up for exactly by the unknowns) would otherwise
+    show the solves' error as its curvature `|J_k|^2`, and be reported determined (on a
+    random textured scene 2.9e-9 at 1e-4 against 2e-24 at 1e-12, with the projected RMSE
+    below 1e-12 from a shininess of 30 to 3000). The test is a program of its own, and the
+    solves again another, compiled only where some column is unsure."""
+    jac_x, jac_r = jacobians
+    if not np.any(np.asarray(_unsure(problem, y, x, jac_r, settings))):
+        return jacobians
+    return _jacobians_at(problem, y, x, jac_x, settings)
+
+
+def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
+                   multistart: bool = True,
+                   settings: CGSettings = CGSettings(loosest=1e-6, derivative_tolerance=1e-4)):
+    """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
+    on the projected residual), then the closed-form unknowns there; the projections' CG
+    solves as `settings` says (by default the points far from the last accepted one to as
+    little as 1e-6: `CGSettings.tolerances`; the derivatives to 1e-4, where `J^T J` is
+    within 6e-5: at 128^2 the outer solve's CG steps 236 -> 162, its points as many).
+    **Returns:** `(x, y, result, steps, cg_steps, residual, jacobians)`, `jacobians` the
+    unknowns' and the residual's by the free log-shininess (`_jacobians`; `None` with no
+    free shininess)."""
+    # Levenberg-Marquardt's steps solve its normal equations as a diagonal: materials own
+    # disjoint pixels and unknowns, so each shininess's column of the projected residual's
+    # Jacobian has its own rows and `J^T J` is diagonal. optimistix's default QR of the
+    # whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on this machine's CPU it
+    # gave different steps for the same Jacobian: at 256^2, in one run of four, a first
+    # step 17x too long (to shininess 1.5 from 49.6, truth 40), which cost 250 CG steps.
+    solver = use_block_normal(solver, range(len(problem.shininess_free)))
+    if problem.shininess_free:
+        y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
+            problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
+        y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
+        y, result, steps, (_, x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
+                                                                          max_steps, settings)
+        jacobians = _settled(problem, y, x, (jac_x, jac_r), settings)
+    else:
+        y = jnp.zeros((0,), problem.start.dtype)
+        result, steps = optx.RESULTS.successful, jnp.array(0)
+        x, residual, cg_steps = _final(problem, y)
+        jacobians = None
+    return x, y, result, int(steps), int(cg_steps), residual, jacobians

@@ -1,0 +1,279 @@
+"""Host-side sparse factorizations: the normal matrix as SciPy matrices (`_sparse_normal`),
+SuperLU in a nested-dissection order (`_Factor`), and the factorizations of the textures that
+do not move with the shininess, solved from the compiled solves by a callback
+(`FixedFactors`, `_solve_factored`).
+"""
+
+import dataclasses
+import itertools
+import weakref
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg.lapack
+import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.linalg
+from jaxtyping import Array, Float
+
+from .normal import _seen
+from .operator import STENCIL, TexturedProblem
+from .prior import _neighbours, _prior_diagonal
+
+
+# Every sparse factorization holds `N + RIDGE diag(N)` (`_Factor`), and the analysis's
+# Schur complement the same ridge: an unknown's variance is then at most `1 / (RIDGE d)`,
+# and one whose variance is above RIDGE_SHARE of that bound is held by the ridge, not the
+# targets, and reported undetermined. The bound caps a standard error at the noise floor at
+# about the targets' RMS over `sqrt(d)`, below THRESHOLD for a texel a few pixels read: at
+# 512^2 from 8 views at 256^2 the worst texel of the top row (read by few pixels, with the
+# bottom row across the wrap) sat at 0.99 of the bound, its standard error at the floor
+# 0.36, its value off by 78% (15 more texels are now undetermined, 47 in all); on
+# `--random`'s scene 5 with textures, six texels the ambient colour trades with were off by
+# up to 60%.
+RIDGE = 1e-12
+
+
+class FixedFactors:
+    """The sparse LU factorizations (`_Factor`) of the normal matrix's block over the
+    factored unknowns (`TexturedProblem.factored`: the free textures whose entries do not
+    move with the shininess), per channel (one for all three with grey lights), over the
+    unknowns of that block a pixel reads (`index[c]`), held on the host: a solve with them
+    is a callback from the compiled solve (`_solve_factored`), which finds them by the
+    problem's `factor_key` (`FACTORS`). A static field of the problem that keeps them alive:
+    every one compares equal, so a problem staged anew reuses the compiled solves (and the
+    compilation cache keeps the first one it saw: `release` frees a fit's factorizations
+    when its solves are done)."""
+
+    def __init__(self, key: int, index: list[np.ndarray], factors: list):
+        self.key, self.index, self.factors = key, index, factors
+        FACTORS[key] = self
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, FixedFactors)
+
+    def __hash__(self) -> int:
+        return hash(FixedFactors)
+
+    def release(self) -> None:
+        """Free the factorizations (at 1024^2 3 GB): the solves with them are done."""
+        self.index, self.factors = [], []
+        FACTORS.pop(self.key, None)
+
+    def solve(self, v: np.ndarray) -> np.ndarray:
+        """`N_FF^-1 v` over the factored unknowns of `v` `(..., 3, U)`, zero elsewhere; a
+        single factorization solves all channels (and batch entries) at once."""
+        out = np.zeros(v.shape, np.float64)
+        flat, out_flat = v.reshape(-1, 3, v.shape[-1]), out.reshape(-1, 3, v.shape[-1])
+        if len(self.factors) == 1:
+            index = self.index[0]
+            rhs = flat[:, :, index].reshape(-1, index.size).T
+            out_flat[:, :, index] = self.factors[0].solve(np.asarray(rhs, np.float64)).T.reshape(
+                flat.shape[0], 3, index.size)
+        else:
+            for c, (index, factor) in enumerate(zip(self.index, self.factors)):
+                out_flat[:, c, index] = factor.solve(
+                    np.asarray(flat[:, c, index].T, np.float64)).T
+        return out.astype(v.dtype)
+
+
+# The live staged problems' factorizations by key (their problems hold them).
+FACTORS: "weakref.WeakValueDictionary[int, FixedFactors]" = weakref.WeakValueDictionary()
+
+_FACTOR_KEYS = itertools.count()
+
+
+def _with_factors(problem: TexturedProblem) -> TexturedProblem:
+    """The problem with its factored textures' block of the normal matrix factored
+    (`FixedFactors`) over the unknowns `_seen` counts there at the fixed entries, which it
+    counts there from then on (`factored_seen`): a solve zeroes the right-hand side of the
+    unknowns it does not count, and a factorization that held one of them solved a system
+    it no longer fitted. At 1024^2 from 8 views at 512^2 the ambient constant's diagonal
+    (a sum over every pixel) put the floor at 1.5e-6, above some read texels' diagonals:
+    their rows' zeros left a component along a direction the factorization held only by its
+    1e-12 ridge, and the factored solve came out at 1e14 (the fit's RSS at 3.5e22, at every
+    shininess)."""
+    couplings, factored = problem.couplings, problem.factored
+    mask = np.zeros(problem.size, bool)
+    for k in factored:
+        b = problem.blocks[k]
+        mask[b.offset:b.offset + b.size] = True
+    # The moving couplings' entries do not reach the factored block's rows and columns, and
+    # as zeros they leave the moving blocks out of the floor of `_seen` there.
+    normal = tuple(jnp.zeros((problem.channels, problem.blocks[c.row].size * c.width))
+                   if entries is None else entries
+                   for c, entries in zip(couplings, problem.fixed_entries))
+    matrices = _sparse_normal(problem, normal)[:problem.channels]
+    seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))[:problem.channels]
+    index = [np.flatnonzero(mask & s) for s in seen]
+    factors = [_Factor(m[i][:, i], _positions(problem, i)) for m, i in zip(matrices, index)]
+    key = next(_FACTOR_KEYS)
+    holder = FixedFactors(key, index, factors)
+    problem = eqx.tree_at(lambda p: p.factor_key, problem, jnp.asarray(key, jnp.int32))
+    return dataclasses.replace(problem, factors=holder,
+                               factored_seen=jnp.asarray(seen & mask, problem.start.dtype))
+
+
+def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
+                    ) -> Float[Array, "*batch 3 U"]:
+    """`N_FF^-1 v` over the factored unknowns (`FixedFactors.solve`), zero elsewhere: a
+    callback to the host's factorizations (batched under `vmap` into one call)."""
+    # The vector goes and comes back as bytes: JAX converts a callback's operands and result
+    # to the dtypes the thread running it canonicalizes them to, and that thread does not
+    # see a `jax.enable_x64` context of the caller's (float64 would arrive as float32).
+    dtype = np.dtype(v.dtype)
+    host = lambda k, a: FACTORS[int(np.ravel(k)[0])].solve(
+        np.ascontiguousarray(a).view(dtype)[..., 0]).view(np.uint8).reshape(a.shape)
+    solved = jax.pure_callback(host, jax.ShapeDtypeStruct((*v.shape, dtype.itemsize), jnp.uint8),
+                               problem.factor_key, jax.lax.bitcast_convert_type(v, jnp.uint8),
+                               vmap_method="expand_dims")
+    return jax.lax.bitcast_convert_type(solved, v.dtype)
+
+
+def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:
+    """The normal matrix `A^T A + lambda L` over the unknowns, one sparse `(U, U)` matrix per
+    channel (one matrix three times with grey lights), from its assembled entries
+    (`normal`, as `_normal_product` applies them): the standard errors' direct solves."""
+    rows, columns, values = [], [], []
+    transposed = {c.partner for c in problem.couplings if c.partner is not None}
+    for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
+        if coupling.partner is not None:  # its partner's transpose, added with it
+            continue
+        row, column = problem.blocks[coupling.row], problem.blocks[coupling.column]
+        if coupling.stencil:
+            (h, w), (hc, wc), (sy, sx) = row.shape, column.shape, coupling.stride
+            i, j = np.divmod(np.arange(h * w), w)
+            r = np.tile(np.arange(h * w), len(STENCIL))
+            c = np.concatenate([((i // sy + dy) % hc) * wc + (j // sx + dx) % wc
+                                for dy, dx in STENCIL])
+        else:
+            r = np.repeat(np.arange(row.size), coupling.width)
+            c = np.asarray(coupling.neighbours).reshape(-1)
+        r, c, v = r + row.offset, c + column.offset, np.asarray(entries).reshape(len(entries), -1)
+        rows.append(r), columns.append(c), values.append(v)
+        if index in transposed:
+            rows.append(c), columns.append(r), values.append(v)
+    if problem.smoothness:
+        i, j = _neighbours(problem)
+        ones = np.full((problem.channels, i.size), problem.smoothness)
+        rows += [i, j, i, j]
+        columns += [i, j, j, i]
+        values += [ones, ones, -ones, -ones]
+    r, c, v = np.concatenate(rows), np.concatenate(columns), np.concatenate(values, axis=1)
+    shape = (problem.size, problem.size)
+    out = []
+    for channel in v:  # COO sums the duplicates, as the products do
+        matrix = scipy.sparse.coo_matrix((channel, (r, c)), shape).tocsr()
+        matrix.eliminate_zeros()
+        out.append(matrix)
+    return out * (3 // problem.channels)
+
+
+class _Factor:
+    """A sparse LU factorization of a symmetric positive (semi)definite matrix in a
+    nested-dissection order (`_nested_dissection`, from the unknowns' texel positions):
+    SuperLU on the reordered matrix, in its symmetric mode with the pivots on the diagonal
+    (a positive definite matrix needs no others). Against SuperLU's own minimum-degree
+    order of `A + A^T` (half COLAMD's fill), on the textured preset's colour texture: at
+    256^2 the factorization 0.62 -> 0.32 s, fill 8.2 -> 7.0 M, solves a tenth faster; at
+    512^2 5.1 -> 1.9 s, fill 40 -> 32 M, solves a fifth faster; the order itself 0.1 and
+    0.6 s. A relative ridge (`RIDGE`) on the diagonal keeps a singular matrix (texels read
+    only in a fixed combination) factorable: their variances come out near the ridge's
+    bound, not a crash; a well-determined variance moves by about its condition number
+    times the ridge."""
+
+    def __init__(self, matrix: scipy.sparse.spmatrix, position: np.ndarray):
+        self.order = _nested_dissection(matrix, position)
+        matrix = scipy.sparse.csr_matrix(matrix + scipy.sparse.diags(RIDGE * matrix.diagonal()))
+        self.lu = scipy.sparse.linalg.splu(
+            matrix[self.order][:, self.order].tocsc(), permc_spec="NATURAL",
+            diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """The solves of `rhs`'s columns (or of `rhs`, a vector)."""
+        out = np.empty_like(rhs)
+        out[self.order] = self.lu.solve(np.ascontiguousarray(rhs[self.order]))
+        return out
+
+
+# An unknown with this many times the median count of couplings across a nested-dissection
+# cut covers its own (see `_nested_dissection`).
+HEAVY_CROSSING = 4.0
+
+
+def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
+                       ) -> np.ndarray:
+    """A fill-reducing order of a symmetric sparse matrix's unknowns from their positions
+    `(n, 2)`: each part is split at the median of its wider extent, the unknowns that
+    cover the couplings between the halves (the separator) are ordered after both, and
+    parts of at most `leaf` unknowns stay as they are. Level by level over all parts at
+    once (no recursion: at 1024^2 a million unknowns): each unknown's place is a base-3
+    number, a digit per level (first half 0, second 1, separator 2; 0 once placed)."""
+    n = matrix.shape[0]
+    coo = scipy.sparse.coo_matrix(matrix)
+    once = coo.row < coo.col  # each coupling once (the matrix is symmetric)
+    first, second = coo.row[once].astype(np.int64), coo.col[once].astype(np.int64)
+    part = np.zeros(n, np.int64)  # the part an unknown is in, -1 once placed
+    key = np.zeros(n, np.int64)
+    for _ in range(39):  # 3^39 < 2^63
+        nodes = np.flatnonzero(part >= 0)
+        if nodes.size == 0:
+            break
+        nodes = nodes[np.argsort(part[nodes], kind="stable")]
+        labels = part[nodes]
+        starts = np.flatnonzero(np.concatenate([[True], labels[1:] != labels[:-1]]))
+        sizes = np.diff(np.append(starts, nodes.size))
+        local = np.repeat(np.arange(starts.size), sizes)
+        split = sizes[local] > leaf
+        part[nodes[~split]] = -1
+        digit = np.zeros(n, np.int64)
+        if split.any():
+            xy = position[nodes]
+            extent = np.maximum.reduceat(xy, starts) - np.minimum.reduceat(xy, starts)
+            coordinate = xy[np.arange(nodes.size), np.argmax(extent, axis=1)[local]]
+            within = np.lexsort((coordinate, local))  # by part, then along its wider axis
+            rank = np.empty(nodes.size, np.int64)
+            rank[within] = np.arange(nodes.size) - starts[local[within]]
+            side = np.full(n, -1)
+            side[nodes] = np.where(split, rank >= sizes[local] // 2, -1)
+            a, b = side[first], side[second]
+            cut = (a >= 0) & (b >= 0) & (a != b) & (part[first] == part[second])
+            # The couplings across the cut are covered by their first half's ends, but for
+            # those of an unknown with far more of them than most (a coarse texel beside
+            # the cut, coupled to a wide patch of fine ones): it covers its own. With the
+            # first half's ends alone, a 64^2 specular texture beside a 512^2 colour one
+            # filled in 3.9x as much as minimum degree; with this 0.64x (factored in a
+            # quarter of its time).
+            low, high = np.where(a[cut] == 0, first[cut], second[cut]), np.where(
+                a[cut] == 0, second[cut], first[cut])
+            ends = np.concatenate([low, high])
+            crossing = np.bincount(ends, minlength=n)
+            heavy = np.zeros(n, bool)
+            if ends.size:
+                heavy = crossing > HEAVY_CROSSING * np.median(crossing[ends])
+            separator = np.zeros(n, bool)
+            separator[heavy] = True
+            separator[low[~heavy[low] & ~heavy[high]]] = True
+            halved = nodes[split]
+            digit[halved] = side[halved]
+            digit[separator] = 2
+            part[halved] = 2 * part[halved] + side[halved]
+            part[separator] = -1
+        key = 3 * key + digit
+    return np.argsort(key, kind="stable")
+
+
+def _positions(problem: TexturedProblem, unknowns: np.ndarray) -> np.ndarray:
+    """Where these unknowns sit, `(n, 2)`: a texel at its centre in its texture's UV square
+    (one square per material, side by side), a constant at the square's centre."""
+    out = np.empty((unknowns.size, 2))
+    for b in problem.blocks:
+        inside = (unknowns >= b.offset) & (unknowns < b.offset + b.size)
+        if b.shape is None:
+            out[inside] = (2.0 * b.material + 0.5, 0.5)
+            continue
+        (h, w), (rows, columns) = b.shape, np.divmod(unknowns[inside] - b.offset, b.shape[1])
+        out[inside] = np.stack([2.0 * b.material + (columns + 0.5) / w, (rows + 0.5) / h], 1)
+    return out
