@@ -756,7 +756,7 @@ def test_nested_dissection_factors_textures_with_less_fill():
     size = blocks[-1].offset + 1
     staged = tx_operator.TexturedProblem(
         views=(), couplings=(), fixed_entries=(), tiles=(), fixed_tile_inverses=(),
-        factor_key=jnp.asarray(-1), start=jnp.zeros((3, size)), free_mask=jnp.ones((1, size)),
+        start=jnp.zeros((3, size)), free_mask=jnp.ones((1, size)),
         shininess=jnp.ones(2), fields=("ambient", "diffuse", "specular"), shininess_free=(),
         blocks=blocks)
     position = tx_factor._positions(staged, np.arange(size))

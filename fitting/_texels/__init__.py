@@ -19,7 +19,7 @@ once at staging, so a CG step is a few products per coupling instead of a gather
 scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles
 (their blocks of the normal matrix inverted; about half the steps of plain Jacobi). Large
 textures whose entries do not move (`FACTOR_TEXELS`; colour textures, not a moving
-specular one) are factored once instead (SuperLU, on the host: `FixedFactors`) and
+specular one) are factored once instead (SuperLU, on the host: `HostFactors`) and
 eliminated exactly, CG running on the Schur complement over the other unknowns (`_solve`):
 with two pixels per texel the tiles leave CG hundreds of steps.
 Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected

@@ -1,14 +1,11 @@
 """Host-side sparse factorizations: the normal matrix as SciPy matrices (`_sparse_normal`),
 SuperLU in a nested-dissection order (`_Factor`), and the factorizations of the textures that
 do not move with the shininess, solved from the compiled solves by a callback
-(`FixedFactors`, `_solve_factored`).
+(`HostFactors`, `_solve_factored`).
 """
 
 import dataclasses
-import itertools
-import weakref
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,35 +33,32 @@ from .prior import _neighbours, _prior_diagonal
 RIDGE = 1e-12
 
 
-class FixedFactors:
-    """The sparse LU factorizations (`_Factor`) of the normal matrix's block over the
-    factored unknowns (`TexturedProblem.factored`: the free textures whose entries do not
-    move with the shininess), per channel (one for all three with grey lights), over the
-    unknowns of that block a pixel reads (`index[c]`), held on the host: a solve with them
-    is a callback from the compiled solve (`_solve_factored`), which finds them by the
-    problem's `factor_key` (`FACTORS`). A static field of the problem that keeps them alive:
-    every one compares equal, so a problem staged anew reuses the compiled solves (and the
-    compilation cache keeps the first one it saw: `release` frees a fit's factorizations
-    when its solves are done)."""
+class HostFactors:
+    """The sparse LU factorizations (`_Factor`) of the normal matrix's block over the factored
+    unknowns (`TexturedProblem.factored`: the free textures whose entries do not move with the
+    shininess), per channel (one for all three with grey lights), over the unknowns of that
+    block a pixel reads (`index[c]`), held on the host.
 
-    def __init__(self, key: int, index: list[np.ndarray], factors: list):
-        self.key, self.index, self.factors = key, index, factors
-        FACTORS[key] = self
+    A compiled solve reaches them through `traced_solve`, whose callback closes over this
+    object: nothing looks them up elsewhere. Lifetime: made when the problem is staged
+    (`_with_factors`) and held by that problem alone, as a static field equal only to itself,
+    so each staged problem compiles its own solves (and, holding a host object, has no name
+    across processes: `fitting._cache.Program` compiles it as `filter_jit` does);
+    `release` frees the factorizations once the solves with them are done, after which a
+    solve raises."""
 
-    def __eq__(self, other) -> bool:
-        return isinstance(other, FixedFactors)
-
-    def __hash__(self) -> int:
-        return hash(FixedFactors)
+    def __init__(self, index: list[np.ndarray], factors: list):
+        self.index, self.factors = index, factors
 
     def release(self) -> None:
         """Free the factorizations (at 1024^2 3 GB): the solves with them are done."""
-        self.index, self.factors = [], []
-        FACTORS.pop(self.key, None)
+        self.index, self.factors = None, None
 
     def solve(self, v: np.ndarray) -> np.ndarray:
         """`N_FF^-1 v` over the factored unknowns of `v` `(..., 3, U)`, zero elsewhere; a
         single factorization solves all channels (and batch entries) at once."""
+        if self.factors is None:
+            raise RuntimeError("a factored solve after its factorizations were released")
         out = np.zeros(v.shape, np.float64)
         flat, out_flat = v.reshape(-1, 3, v.shape[-1]), out.reshape(-1, 3, v.shape[-1])
         if len(self.factors) == 1:
@@ -78,16 +72,25 @@ class FixedFactors:
                     np.asarray(flat[:, c, index].T, np.float64)).T
         return out.astype(v.dtype)
 
-
-# The live staged problems' factorizations by key (their problems hold them).
-FACTORS: "weakref.WeakValueDictionary[int, FixedFactors]" = weakref.WeakValueDictionary()
-
-_FACTOR_KEYS = itertools.count()
+    def traced_solve(self, v: Float[Array, "*batch 3 U"]) -> Float[Array, "*batch 3 U"]:
+        """`solve` from traced code: a callback to this object (batched under `vmap` into
+        one call)."""
+        # The vector goes and comes back as bytes: JAX converts a callback's operands and
+        # result to the dtypes the thread running it canonicalizes them to, and that thread
+        # does not see a `jax.enable_x64` context of the caller's (float64 would arrive as
+        # float32).
+        dtype = np.dtype(v.dtype)
+        host = lambda a: self.solve(
+            np.ascontiguousarray(a).view(dtype)[..., 0]).view(np.uint8).reshape(a.shape)
+        solved = jax.pure_callback(
+            host, jax.ShapeDtypeStruct((*v.shape, dtype.itemsize), jnp.uint8),
+            jax.lax.bitcast_convert_type(v, jnp.uint8), vmap_method="expand_dims")
+        return jax.lax.bitcast_convert_type(solved, v.dtype)
 
 
 def _with_factors(problem: TexturedProblem) -> TexturedProblem:
     """The problem with its factored textures' block of the normal matrix factored
-    (`FixedFactors`) over the unknowns `_seen` counts there at the fixed entries, which it
+    (`HostFactors`) over the unknowns `_seen` counts there at the fixed entries, which it
     counts there from then on (`factored_seen`): a solve zeroes the right-hand side of the
     unknowns it does not count, and a factorization that held one of them solved a system
     it no longer fitted. At 1024^2 from 8 views at 512^2 the ambient constant's diagonal
@@ -109,27 +112,14 @@ def _with_factors(problem: TexturedProblem) -> TexturedProblem:
     seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))[:problem.channels]
     index = [np.flatnonzero(mask & s) for s in seen]
     factors = [_Factor(m[i][:, i], _positions(problem, i)) for m, i in zip(matrices, index)]
-    key = next(_FACTOR_KEYS)
-    holder = FixedFactors(key, index, factors)
-    problem = eqx.tree_at(lambda p: p.factor_key, problem, jnp.asarray(key, jnp.int32))
-    return dataclasses.replace(problem, factors=holder,
+    return dataclasses.replace(problem, factors=HostFactors(index, factors),
                                factored_seen=jnp.asarray(seen & mask, problem.start.dtype))
 
 
 def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
                     ) -> Float[Array, "*batch 3 U"]:
-    """`N_FF^-1 v` over the factored unknowns (`FixedFactors.solve`), zero elsewhere: a
-    callback to the host's factorizations (batched under `vmap` into one call)."""
-    # The vector goes and comes back as bytes: JAX converts a callback's operands and result
-    # to the dtypes the thread running it canonicalizes them to, and that thread does not
-    # see a `jax.enable_x64` context of the caller's (float64 would arrive as float32).
-    dtype = np.dtype(v.dtype)
-    host = lambda k, a: FACTORS[int(np.ravel(k)[0])].solve(
-        np.ascontiguousarray(a).view(dtype)[..., 0]).view(np.uint8).reshape(a.shape)
-    solved = jax.pure_callback(host, jax.ShapeDtypeStruct((*v.shape, dtype.itemsize), jnp.uint8),
-                               problem.factor_key, jax.lax.bitcast_convert_type(v, jnp.uint8),
-                               vmap_method="expand_dims")
-    return jax.lax.bitcast_convert_type(solved, v.dtype)
+    """`N_FF^-1 v` over the factored unknowns (`HostFactors.solve`), zero elsewhere."""
+    return problem.factors.traced_solve(v)
 
 
 def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:

@@ -128,7 +128,6 @@ class TexturedProblem(eqx.Module):
     fixed_entries: tuple[Float[Array, "_C _PK"] | None, ...]
     tiles: tuple[Tiles, ...]
     fixed_tile_inverses: tuple[Float[Array, "_C _S _S _T"] | None, ...]
-    factor_key: Int[Array, ""]
     start: Float[Array, "3 U"]
     free_mask: Float[Array, "1 U"]
     shininess: Float[Array, " M"]
@@ -138,7 +137,8 @@ class TexturedProblem(eqx.Module):
     smoothness: float = eqx.field(static=True, default=0.0)
     channels: int = eqx.field(static=True, default=3)
     factored: tuple[int, ...] = eqx.field(static=True, default=())
-    factors: object = eqx.field(static=True, default=None)  # `FixedFactors` or `None`
+    # The factored textures' `factor.HostFactors` (`None` without any), equal only to itself.
+    factors: object = eqx.field(static=True, default=None)
     # Over the factored textures, the unknowns their factorizations hold (`_with_factors`):
     # there `_seen` (1 or 3 rows, as `channels`).
     factored_seen: Float[Array, "_C U"] | None = None
