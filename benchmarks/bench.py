@@ -1,6 +1,7 @@
 """The benchmark behind `difflight bench` (and `make bench`): run time against error for every
 solver, the cost floor, and `fit_many` throughput; public names of difflight, fitting and
-data_synth only.
+data_synth only (and, for the Adam baseline on texels, the textured fit's documented internal
+interface, `fitting._texels`).
 
 Run: `python benchmarks/bench.py [--quick] [--out bench_out] [--runs 5]`.
 
@@ -714,23 +715,23 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> di
     learning rate the best of `rates` and past them while the best is at an end (4000 steps
     each): seconds to every observed texel within 1e-4, the best rate run on to 25x the
     warm fit's `warm_seconds`."""
+    import fitting._texels as tex
     from fitting._params import resolve_free
-    from fitting._texels import operator as tx_operator, staging as tx_staging
 
     free = fitting.DEFAULT_FREE
     with jax.enable_x64(True):
-        problem = build_problem(scene, exact, free=tx_staging.textured_free(scene, free))
-        staged = tx_staging.stage_textured(scene, problem, resolve_free(free, scene.material_names),
-                                        scene.gbuffers())
+        problem = build_problem(scene, exact, free=tex.textured_free(scene, free))
+        staged = tex.stage_textured(scene, problem, resolve_free(free, scene.material_names),
+                                    scene.gbuffers())
         staged = eqx.tree_at(lambda p: p.shininess, staged, jnp.asarray(
             [result.materials["print"].shininess]))
-        bases = tx_operator._bases(staged, staged.shininess)
+        bases = tex.light_bases(staged, staged.shininess)
         blocks = {b.field: b for b in staged.blocks}
         target = {f: jnp.asarray(true["print"][f].reshape(-1, 3).T) for f in true["print"]}
         seen = {f: jnp.asarray(result.observed_texels["print"][f].reshape(-1)) for f in target}
 
         def loss(x):
-            images = tx_operator._apply(staged, bases, x)
+            images = tex.apply(staged, bases, x)
             return 0.5 * sum(jnp.sum((a - v.target) ** 2) for v, a in zip(staged.views, images))
 
         def error(x):

@@ -25,7 +25,7 @@ from difflight._limits import (
     primitive_faces,
 )
 from fitting._problem import build_problem
-from fitting._texels import staging as tx_staging
+from fitting._texels import BYTES_PER_TEXEL, textured_free
 
 
 SCRIPT = Path(sys.executable).parent / "difflight"
@@ -190,15 +190,15 @@ def test_a_textured_fit_counts_its_free_texels():
     with jax.enable_x64(True):
         targets = [np.asarray(t) for t in dl.load_scene(folder / "scene.json").render()]
     pixels = dl.Budget("1T")
-    build_problem(scene, targets, free=tx_staging.textured_free(scene, fitting.DEFAULT_FREE),
+    build_problem(scene, targets, free=textured_free(scene, fitting.DEFAULT_FREE),
                   budget=pixels)
-    texels = 40 * 40 * tx_staging.BYTES_PER_TEXEL
+    texels = 40 * 40 * BYTES_PER_TEXEL
     with pytest.raises(dl.InputError, match=r"scene: materials.print.diffuse: fitting a "
                        r"40x40 texture \(1,600 texels\) needs about 15.6 MiB .* over the memory "
                        "limit"):
         fitting.fit(scene, targets, max_memory=pixels.total + texels // 2)
     # The 5x5 specular texture's 250 kB fit beside it.
-    fitting.fit(scene, targets, max_memory=pixels.total + texels + 26 * tx_staging.BYTES_PER_TEXEL,
+    fitting.fit(scene, targets, max_memory=pixels.total + texels + 26 * BYTES_PER_TEXEL,
                 max_steps=1)
 
 

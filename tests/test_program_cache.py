@@ -13,9 +13,9 @@ from helpers import dataset
 import data_synth
 import difflight as dl
 import fitting
+import fitting._texels as tex
 from fitting import _cache
 from fitting._cache import Program, _key
-from fitting._texels import driver as tx_driver, normal as tx_normal, staging as tx_staging
 
 
 class Scaled(eqx.Module):
@@ -127,8 +127,7 @@ def test_a_textured_fit_loads_its_programs_and_gives_the_traced_result(programs,
 
     traced = fit()
     kept = sorted(programs.glob("*.bin"))
-    for program in (tx_staging._texture_taps, tx_staging._view_arrays, tx_staging._still_arrays,
-                    tx_driver.best_start, tx_driver._lm, tx_normal._normal_at):
+    for program in tex.PROGRAMS:
         assert program._compiled and None not in program._compiled.values(), program.fn
 
     def no_export(*args, **kwargs):

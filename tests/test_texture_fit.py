@@ -21,19 +21,9 @@ from helpers import dataset
 import data_synth
 import difflight as dl
 import fitting
+import fitting._texels as tex
 from fitting._params import resolve_free
 from fitting._problem import build_problem
-from fitting._texels import (
-    analysis as tx_analysis,
-    driver as tx_driver,
-    factor as tx_factor,
-    fit as tx_fit,
-    normal as tx_normal,
-    operator as tx_operator,
-    prior as tx_prior,
-    projection as tx_projection,
-    staging as tx_staging,
-)
 
 
 SIZE = (40, 40)  # a 40x40 colour texture and a 5x5 specular one, four 40x40 views
@@ -114,18 +104,18 @@ def _small_problem(folder, targets, free=("diffuse", "specular", "shininess"), s
     these small ones are solved by CG, as the library does below `FACTOR_TEXELS`)."""
     scene = data_synth.neutral_scene(folder / "scene.json")
     user = resolve_free(free, scene.material_names)
-    problem = build_problem(scene, targets, free=tx_staging.textured_free(scene, free),
+    problem = build_problem(scene, targets, free=tex.textured_free(scene, free),
                             weights=weights)
-    return tx_staging.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
-                                  factor_texels=0 if factored else tx_staging.FACTOR_TEXELS)
+    return tex.stage_textured(scene, problem, user, scene.gbuffers(), smoothness,
+                                  factor_texels=0 if factored else tex.FACTOR_TEXELS)
 
 
 def _dense_normal(staged, y):
     """`A^T A` per channel `(U, 3, U)`, column by column from the pixel-wise products `A`
     and `A^T` (not from the assembled entries the solver uses), free unknowns only."""
-    bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
+    bases = tex.light_bases(staged, tex.shininess_at(staged, y))
     mask = staged.free_mask
-    mv = lambda v: tx_operator._apply_transpose(staged, bases, tx_operator._apply(staged, bases,
+    mv = lambda v: tex.apply_transpose(staged, bases, tex.apply(staged, bases,
                                                                            v * mask)) * mask
     u = staged.size
     return jax.lax.map(lambda e: mv(jnp.broadcast_to(e, (3, u))), jnp.eye(u), batch_size=256)
@@ -138,14 +128,14 @@ def _check_assembly(staged):
     with jax.enable_x64(True):
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
         dense = np.asarray(_dense_normal(staged, y))
-        normal = tx_normal._normal(staged, tx_operator._bases(
-            staged, tx_operator._shininess(staged, y)))
+        normal = tex.normal_entries(staged, tex.light_bases(
+            staged, tex.shininess_at(staged, y)))
         v = jnp.asarray(np.random.default_rng(0).normal(size=(3, staged.size)))
-        got = np.asarray(tx_normal._normal_product(staged, normal, v * staged.free_mask)
+        got = np.asarray(tex.normal_product(staged, normal, v * staged.free_mask)
                          * staged.free_mask)
-        diagonal = np.asarray(tx_normal._diagonal(staged, normal)) * np.asarray(staged.free_mask)
+        diagonal = np.asarray(tex.normal_diagonal(staged, normal)) * np.asarray(staged.free_mask)
         sparse = [m @ np.asarray(v * staged.free_mask)[c]
-                  for c, m in enumerate(tx_factor._sparse_normal(staged, normal))]
+                  for c, m in enumerate(tex.sparse_normal(staged, normal))]
     want = np.einsum("ucw,cu->cw", dense, np.asarray(v))
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     np.testing.assert_allclose(np.stack(sparse), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
@@ -183,12 +173,12 @@ def test_projection_jacobians_match_finite_differences(factored):
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, factored=factored)
         assert bool(staged.factored) == factored
-        settings = tx_projection.CGSettings()
+        settings = tex.CGSettings()
         y, h = jnp.log(jnp.array([25.0])), 1e-5
         cold = (y, staged.start, jnp.zeros((1, *staged.start.shape)))
-        linearized = lambda t, warm=cold: tx_projection._linearized(t, staged, warm, settings)
+        linearized = lambda t, warm=cold: tex.linearized(t, staged, warm, settings)
         (x, r, jac_x, jac_r, steps), (dx, dr, *_) = jax.jvp(linearized, (y,), (jnp.ones(1),))
-        plus, minus = (tx_projection._project(y + h * s, staged)[:2] for s in (1.0, -1.0))
+        plus, minus = (tex.project(y + h * s, staged)[:2] for s in (1.0, -1.0))
         there = jnp.log(jnp.array([25.5]))
         near = linearized(there, (there, *cold[1:]))
         warm = linearized(y, (there, near[0], near[2]))
@@ -228,19 +218,19 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
         staged = _small_problem(folder, exact, free, smoothness, factored)
         assert (staged.channels, bool(staged.factored)) == (3 if coloured else 1, factored)
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
-        x, _, steps = tx_projection._project(y, staged)
+        x, _, steps = tex.project(y, staged)
         x = np.asarray(x)
         dense = np.asarray(_dense_normal(staged, y))
         if smoothness:
-            prior = lambda e: smoothness * tx_prior._laplacian(staged, e * staged.free_mask)
+            prior = lambda e: smoothness * tex.laplacian(staged, e * staged.free_mask)
             dense = dense + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
+        bases = tex.light_bases(staged, tex.shininess_at(staged, y))
         fixed = staged.start * (1.0 - staged.free_mask)
         left = [v.target - a for v, a in zip(staged.views,
-                                             tx_operator._apply(staged, bases, fixed))]
-        rhs = np.asarray(tx_operator._apply_transpose(staged, bases, left) * staged.free_mask)
+                                             tex.apply(staged, bases, fixed))]
+        rhs = np.asarray(tex.apply_transpose(staged, bases, left) * staged.free_mask)
     start = np.asarray(staged.start)
     assert np.any(np.asarray(staged.free_mask) == 0) == (free == ("diffuse",))
     # With the colour texture the only free block, factored, no CG step is taken.
@@ -256,7 +246,7 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
 def test_a_factored_texture_solves_for_the_texels_the_solve_counts():
     """Texels read only by pixels weighted 1e-14 (a square of UV space in every view) have
     diagonals above zero but below `FAINT` of the ambient constant's (a sum over every
-    pixel): the solve leaves them at their start (`_seen`), so the colour texture's
+    pixel): the solve leaves them at their start (`determined`), so the colour texture's
     factorization must hold exactly the others. One that held them too solved a system
     whose right-hand side it no longer fitted: at 1024^2 from 8 views at 512^2 it came out
     at 1e14 through a direction only its ridge held. The projection is the dense solve
@@ -272,17 +262,17 @@ def test_a_factored_texture_solves_for_the_texels_the_solve_counts():
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, free, factored=True, weights=weights)
         y = jnp.log(jnp.array([30.0]))
-        normal = tx_normal._normal(staged, tx_operator._bases(
-            staged, tx_operator._shininess(staged, y)))
-        diagonal = np.asarray(tx_prior._prior_diagonal(staged, normal))
-        seen = np.asarray(tx_normal._seen(staged, jnp.asarray(diagonal)))
-        x, _, _ = tx_projection._project(y, staged)
+        normal = tex.normal_entries(staged, tex.light_bases(
+            staged, tex.shininess_at(staged, y)))
+        diagonal = np.asarray(tex.prior_diagonal(staged, normal))
+        seen = np.asarray(tex.determined(staged, jnp.asarray(diagonal)))
+        x, _, _ = tex.project(y, staged)
         dense = np.asarray(_dense_normal(staged, y))[:, 0, :]
-        bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
+        bases = tex.light_bases(staged, tex.shininess_at(staged, y))
         fixed = staged.start * (1.0 - staged.free_mask)
         left = [v.target - a for v, a in zip(staged.views,
-                                             tx_operator._apply(staged, bases, fixed))]
-        rhs = np.asarray(tx_operator._apply_transpose(staged, bases, left) * staged.free_mask)[0]
+                                             tex.apply(staged, bases, fixed))]
+        rhs = np.asarray(tex.apply_transpose(staged, bases, left) * staged.free_mask)[0]
     (k,) = staged.factored
     texture = staged.blocks[k]
     rows = slice(texture.offset, texture.offset + texture.size)
@@ -312,7 +302,7 @@ def test_outer_solve_stops_where_the_newton_step_is_within_tolerance(shift, conv
         y = jnp.log(jnp.array([40.0, 200.0]))
         solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10)
         aux = (y, None, None, jnp.asarray(jac_r), jnp.asarray(residual), None)
-        finished, step = tx_driver._newton_finished(solver, aux)
+        finished, step = tex.newton_finished(solver, aux)
     assert bool(finished) == converged
     np.testing.assert_allclose(step, [-shift, shift], rtol=1e-6)
 
@@ -339,7 +329,7 @@ def test_each_shininess_moves_its_own_pixels_and_the_solves_converge(tmp_path):
         assert len(staged.shininess_free) == 2
         y = jnp.log(jnp.array([30.0, 300.0]))
         cold = (y, staged.start, jnp.zeros((2, *staged.start.shape)))
-        *_, jac_r, steps = tx_projection._linearized(y, staged, cold, tx_projection.CGSettings())
+        *_, jac_r, steps = tex.linearized(y, staged, cold, tex.CGSettings())
     moves = np.abs(np.asarray(jac_r)) > 0
     assert moves[0].any() and moves[1].any() and not (moves[0] & moves[1]).any()
     assert int(steps) < 300, int(steps)
@@ -358,10 +348,10 @@ def test_start_grid_losses_are_the_pixels_sums_of_squares(tmp_path, free):
         staged = _small_problem(path, exact, free=free)
         for value in (3.0, 6.0):
             y = jnp.full((len(staged.shininess_free),), value)
-            losses, x = tx_driver._material_losses(staged, y, staged.start)
-            bases = tx_operator._bases(staged, tx_operator._shininess(staged, y))
+            losses, x = tex.material_losses(staged, y, staged.start)
+            bases = tex.light_bases(staged, tex.shininess_at(staged, y))
             want = np.zeros(staged.shininess.shape)
-            for view, image in zip(staged.views, tx_operator._apply(staged, bases, x)):
+            for view, image in zip(staged.views, tex.apply(staged, bases, x)):
                 material = np.asarray(view.terms.material.reshape(view.blend.shape)[:, 0])
                 np.add.at(want, material, np.sum(np.asarray(image - view.target) ** 2, axis=0))
             # The identity's cancellation leaves ~1e-15 of the targets' squares.
@@ -412,18 +402,18 @@ def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
     steps = []
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
-        solve = tx_projection._solve
+        solve = tex.solve
 
         def counted(*args, **kwargs):
             out = solve(*args, **kwargs)
             jax.debug.callback(steps[-1].append, out[1])
             return out
 
-        monkeypatch.setattr(tx_projection, "_solve", counted)
+        monkeypatch.setattr(fitting._texels.projection, "solve", counted)
         results = []
-        for settings in ({}, {"settings": tx_projection.CGSettings()}):
+        for settings in ({}, {"settings": tex.CGSettings()}):
             steps.append([])  # each call traces anew (its settings are static)
-            results.append(tx_fit.solve_textured(staged, optx.LevenbergMarquardt(1e-10, 1e-10),
+            results.append(tex.solve_textured(staged, optx.LevenbergMarquardt(1e-10, 1e-10),
                                                   max_steps=100, multistart=False, **settings))
     jax.clear_caches()  # no later solve reuses the programs that count
     (rough, y_rough, *_), (exact_x, y_exact, *_) = results
@@ -442,8 +432,8 @@ def test_outer_solve_stops_where_a_projection_runs_out_of_cg_steps():
     solver = optx.LevenbergMarquardt(1e-10, 1e-10)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact)
-        outs = [tx_fit.solve_textured(staged, solver, max_steps=100, multistart=False,
-                                       settings=tx_projection.CGSettings(max_steps=limit))
+        outs = [tex.solve_textured(staged, solver, max_steps=100, multistart=False,
+                                       settings=tex.CGSettings(max_steps=limit))
                 for limit in (3, 4000)]
     (_, _, _, steps, cg_steps, *_), (_, _, _, free_steps, free_cg, *_) = outs
     assert steps == 1 and cg_steps == 3, (steps, cg_steps)
@@ -485,7 +475,7 @@ def test_texture_couplings_by_stencil_or_ell(tmp_path, shape, wrap, filter, kind
 def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
     """The smoothness prior's Laplacian product, residual rows and diagonal (computed from
     rolls and slices of each texture) against the same from the list of 4-neighbour pairs
-    (`_neighbours`, as the standard errors' sparse matrix takes them): the 16x16 colour
+    (`prior_edges`, as the standard errors' sparse matrix takes them): the 16x16 colour
     texture repeats, the specular one is odd-sized, one texel wide or high, either wrap."""
     shutil.copytree(dataset("textured", (16, 16)), tmp_path, dirs_exist_ok=True)
     dl.write_image(tmp_path / "gloss.exr", np.random.default_rng(1).uniform(0.2, 0.8, (*shape, 3)))
@@ -497,12 +487,12 @@ def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
     with jax.enable_x64(True):
         staged = _small_problem(tmp_path, exact, smoothness=smoothness)
         v = np.random.default_rng(2).normal(size=(3, staged.size)) * np.asarray(staged.free_mask)
-        normal = tx_normal._normal_at(staged, jnp.log(jnp.array([40.0])))
-        laplacian = np.asarray(tx_prior._laplacian(staged, jnp.asarray(v)))
-        rows = np.asarray(tx_prior._prior_rows(staged, jnp.asarray(v)))
-        prior_diagonal = np.asarray(tx_prior._prior_diagonal(staged, normal)
-                                    - tx_normal._diagonal(staged, normal))
-    i, j = tx_prior._neighbours(staged)
+        normal = tex.normal_at(staged, jnp.log(jnp.array([40.0])))
+        laplacian = np.asarray(tex.laplacian(staged, jnp.asarray(v)))
+        rows = np.asarray(tex.prior_rows(staged, jnp.asarray(v)))
+        prior_diagonal = np.asarray(tex.prior_diagonal(staged, normal)
+                                    - tex.normal_diagonal(staged, normal))
+    i, j = tex.prior_edges(staged)
     d = v[:, i] - v[:, j]
     want = np.zeros_like(v)
     np.add.at(want, (slice(None), i), d)
@@ -536,11 +526,11 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
         y = jnp.log(jnp.array([40.0]))
         columns = np.asarray(_dense_normal(staged, y))
         if smoothness:
-            prior = lambda e: smoothness * tx_prior._laplacian(staged, e * staged.free_mask)
+            prior = lambda e: smoothness * tex.laplacian(staged, e * staged.free_mask)
             columns = columns + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        diagonal = tx_analysis._inverse_diagonal(staged, tx_normal._normal_at(staged, y))
+        diagonal = tex.inverse_diagonal(staged, tex.normal_at(staged, y))
     for c in range(3):
         normal = columns[:, c, :]
         seen = np.diag(normal) > 0
@@ -565,7 +555,8 @@ def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
     folder = dataset("textured", (16, 16))
     _, exact = _exact(folder)
     scene = data_synth.neutral_scene(folder / "scene.json")
-    monkeypatch.setattr(tx_analysis, "COARSE_LIMIT", 2)  # the 2x2 specular texture and ambient
+    # The 2x2 specular texture and the ambient colour.
+    monkeypatch.setattr(fitting._texels.analysis, "COARSE_LIMIT", 2)
     result = fitting.fit(scene, exact)
     assert result.converged, result.reason
     assert any("print.specular" in n and "probed with the fine ones" in n
@@ -579,13 +570,13 @@ def test_symmetric_inverse_is_the_pseudo_inverse():
     rng = np.random.default_rng(0)
     m = rng.normal(size=(60, 200))
     invertible = m @ m.T
-    np.testing.assert_allclose(tx_analysis._symmetric_inverse(invertible),
+    np.testing.assert_allclose(tex.symmetric_inverse(invertible),
                                np.linalg.pinv(invertible, hermitian=True), rtol=1e-10,
                                atol=1e-14)
     q, _ = np.linalg.qr(rng.normal(size=(60, 60)))
     for spectrum in (np.r_[np.ones(40), np.zeros(20)], np.geomspace(1.0, 1e-17, 60)):
         matrix = (q * spectrum) @ q.T
-        np.testing.assert_array_equal(tx_analysis._symmetric_inverse(matrix),
+        np.testing.assert_array_equal(tex.symmetric_inverse(matrix),
                                       np.linalg.pinv(matrix, hermitian=True))
 
 
@@ -704,12 +695,12 @@ def test_init_file_gives_the_start_textures(tmp_path):
                                           ((5, 3), 2), ((1, 7), 3)])
 @pytest.mark.parametrize("seam", [False, True])
 def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, seam):
-    """`_reach` (the texels a coarse unknown's column couples to, widened by
+    """`reach` (the texels a coarse unknown's column couples to, widened by
     `REACH_MARGIN`) as a maximum filter over the whole texture gives (across the edge where
     it repeats, to the border where it clamps): for random texels, and for a footprint
     across the corner where the edges meet."""
     rng = np.random.default_rng(count)
-    texture = tx_operator.Block(0, "diffuse", shape, 1, True, wrap=wrap)
+    texture = tex.Block(0, "diffuse", shape, 1, True, wrap=wrap)
     support = np.zeros(1 + texture.size, bool)
     support[0] = True
     if seam:  # a 3 x 3 footprint around the top left texel
@@ -719,9 +710,9 @@ def test_reach_widens_a_support_as_a_maximum_filter_does(wrap, shape, count, sea
         support[1 + rng.choice(texture.size, count, replace=False)] = True
     want = support.copy()
     want[1:] = scipy.ndimage.maximum_filter(
-        support[1:].reshape(shape).astype(np.uint8), size=2 * tx_analysis.REACH_MARGIN + 1,
+        support[1:].reshape(shape).astype(np.uint8), size=2 * tex.REACH_MARGIN + 1,
         mode="wrap" if wrap == "repeat" else "constant").reshape(-1) > 0
-    np.testing.assert_array_equal(tx_analysis._reach([texture], np.flatnonzero(support)),
+    np.testing.assert_array_equal(tex.reach([texture], np.flatnonzero(support)),
                                   np.flatnonzero(want))
 
 
@@ -749,17 +740,17 @@ def test_nested_dissection_factors_textures_with_less_fill():
     uv = rng.random((3 * h * w, 2))
     a = _bilinear_rows((h, w), uv, rng.uniform(0.2, 1.0, len(uv)))
     coarse = _bilinear_rows((hc, wc), uv, rng.uniform(0.0, 0.5, len(uv)))
-    blocks = (tx_operator.Block(0, "diffuse", (h, w), 0, True),
-              tx_operator.Block(0, "specular", (hc, wc), h * w, True),
-              tx_operator.Block(1, "diffuse", (8, 8), h * w + hc * wc, True),
-              tx_operator.Block(0, "ambient", None, h * w + hc * wc + 64, True))
+    blocks = (tex.Block(0, "diffuse", (h, w), 0, True),
+              tex.Block(0, "specular", (hc, wc), h * w, True),
+              tex.Block(1, "diffuse", (8, 8), h * w + hc * wc, True),
+              tex.Block(0, "ambient", None, h * w + hc * wc + 64, True))
     size = blocks[-1].offset + 1
-    staged = tx_operator.TexturedProblem(
+    staged = tex.TexturedProblem(
         views=(), couplings=(), fixed_entries=(), tiles=(), fixed_tile_inverses=(),
         start=jnp.zeros((3, size)), free_mask=jnp.ones((1, size)),
         shininess=jnp.ones(2), fields=("ambient", "diffuse", "specular"), shininess_free=(),
         blocks=blocks)
-    position = tx_factor._positions(staged, np.arange(size))
+    position = tex.positions(staged, np.arange(size))
     np.testing.assert_allclose(position[[0, h * w - 1, h * w]], [
         (0.5 / w, 0.5 / h), ((w - 0.5) / w, (h - 0.5) / h), (0.5 / wc, 0.5 / hc)])
     assert np.all(position[blocks[2].offset:blocks[3].offset, 0] > 2.0)
@@ -767,9 +758,9 @@ def test_nested_dissection_factors_textures_with_less_fill():
     for rows in (a, scipy.sparse.hstack([a, coarse])):
         matrix = (rows.T @ rows).tocsr()
         n = matrix.shape[0]
-        order = tx_factor._nested_dissection(matrix, position[:n])
+        order = tex.nested_dissection(matrix, position[:n])
         np.testing.assert_array_equal(np.sort(order), np.arange(n))
-        factor = tx_factor._Factor(matrix, position[:n])
+        factor = tex.Factor(matrix, position[:n])
         rhs = rng.standard_normal((n, 3))
         np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
         minimum_degree = scipy.sparse.linalg.splu(
@@ -782,7 +773,7 @@ def test_nested_dissection_factors_textures_with_less_fill():
     light = scipy.sparse.csr_matrix(rng.random((len(uv), 1)))
     rows = scipy.sparse.bmat([[a, coarse, None, light], [None, None, other, None]])
     matrix = (rows.T @ rows).tocsr()
-    factor = tx_factor._Factor(matrix, position)
+    factor = tex.Factor(matrix, position)
     rhs = rng.standard_normal(size)
     np.testing.assert_allclose(matrix @ factor.solve(rhs), rhs, atol=1e-8)
 
@@ -793,13 +784,13 @@ def test_a_fit_whose_solves_ran_off_is_not_converged(monkeypatch):
     converged answer (at 1024^2 one stopped at a shininess of 5e276, RSS 3.5e22)."""
     folder = dataset("textured", SIZE)
     _, exact = _exact(folder)
-    solve = tx_fit.solve_textured
+    solve = tex.solve_textured
 
     def ran_off(*args, **kwargs):
         x, y, result, steps, cg_steps, residual, jacobians = solve(*args, **kwargs)
         return x * 1e6, y, result, steps, cg_steps, residual + 1e3, jacobians
 
-    monkeypatch.setattr(tx_fit, "solve_textured", ran_off)
+    monkeypatch.setattr(fitting._texels.fit, "solve_textured", ran_off)
     result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)
     assert not result.converged
     assert "ran off" in result.reason

@@ -8,49 +8,121 @@ its bilinear lookup: a pixel of material `m` shows, per channel,
 over the free (or textured) colour fields `f`, `L_f` the light the field multiplies
 (`difflight.incoming_by_field`) and `(texel_t, w_t)` the lookup's taps (`texture_taps`; an
 untextured field is one "texel" with weight 1). All unknowns `x` (every texel of every
-texture, every constant colour) form one sparse linear least-squares problem: each pixel
-touches at most 4 unknowns per field and channel. It is solved by conjugate gradients on the
-normal equations `A^T A x = A^T b` (`fitting._cg`) with `A^T A` assembled: per pair of
-unknown blocks of one material (a `Coupling`), summed from the pixels' tap products: between
-two textures of one shape (a texture's own block among them) a 9-point stencil, applied as
-nine shifted copies of the texture; any other pair in ELL form, applied by a gather. The
-entries that do not depend on the shininess (all but a moving lobe's specular) are assembled
-once at staging, so a CG step is a few products per coupling instead of a gather and a
-scatter over every pixel. The preconditioner is block-Jacobi over `TILE x TILE` texel tiles
-(their blocks of the normal matrix inverted; about half the steps of plain Jacobi). Large
-textures whose entries do not move (`FACTOR_TEXELS`; colour textures, not a moving
-specular one) are factored once instead (SuperLU, on the host: `HostFactors`) and
-eliminated exactly, CG running on the Schur complement over the other unknowns (`_solve`):
-with two pixels per texel the tiles leave CG hundreds of steps.
-Levenberg-Marquardt (optimistix) moves the free log-shininess values on the projected
-residual, differentiating through the solves (variable projection, as `fitting._varpro`
-does for untextured materials). Its steps are taken here (`_lm`), so that each point's
-solves start from the last accepted point's unknowns moved along their Jacobian (and from
-its Jacobians): near convergence the start is nearly the answer, and a step costs a few CG
-steps instead of about 150. A point far from the last accepted one is solved only as
-finely as its distance warrants (`CGSettings.tolerances`): the outer solve's error after a
-step is about the square of that step, and the last points are solved to 1e-12.
+texture, every constant colour) form one sparse linear least-squares problem, `A x = b`:
+each pixel touches at most 4 unknowns per field and channel.
 
-Unknowns no pixel sees (a zero column of `A`) keep their start values and are reported as
-unobserved. With `smoothness = lambda > 0` a Laplacian prior `lambda * sum (x_i - x_j)^2` over
-neighbouring texels (4-neighbours, the texture's wrap) is added to the normal equations: it
-fills unobserved texels smoothly from their neighbours and shrinks the standard errors, which
-are then those of the posterior under that prior, not of the data alone.
+The modules, in the order a fit runs them:
 
-Standard errors: `sigma^2 (A^T A)^-1` on the diagonal, plus the shininess uncertainty carried
-into the texels (`dx/ds cov(s) dx/ds^T`: the marginal of the joint linearization), with
-`sigma^2` from the residual. The diagonal of `(A^T A)^-1` (`_inverse_diagonal`) splits the
-unknowns into fine ones (per material its largest texture and those near its size) and
-coarse ones (constants, much coarser textures), and uses the block inverse: the coarse
-variances are the inverse of the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine
-ones `diag(N_FF^-1)` plus the coarse ones carried through `N_FF^-1 N_FC`, both by solves
-with a sparse LU factorization of `N_FF` (SuperLU: at 256^2 one factorization and ~100
-solves per channel take a third of the time of the same solves by CG). `N_FF^-1`'s
-diagonal is probed: texels `d` apart in both directions (`PROBE_SPACING`) share one solve of
-the fine unknowns, whose entries at those texels are the diagonal plus the inverse's
-couplings `d` or more texels away, which decay with the distance (at `d = 8` within 0.1% of
-the exact diagonal, median, 7.5% at worst on the 256x256 textured preset; 23% at worst on a
-40x40 one under coloured lights, whose weakly lit channels couple farther). `N_FF^-1 N_FC` is
-solved exactly, coarse unknowns whose columns reach disjoint texels sharing a solve.
-Channels with one normal matrix (grey lights) share the factorization and the solves.
+- `operator`: the staged problem's types and `A` itself: lookups, their transpose (splats),
+  `A x` and `A^T r`.
+- `staging`: `stage_textured`: the unknown blocks, each view's taps and weighted light, and
+  the normal matrix's structure, per pair of blocks of one material (a `Coupling`): two
+  textures of one shape (or one a whole factor coarser) by a 9-point stencil, applied as
+  shifted copies of the texture; any other pair in ELL form. What does not move with the
+  shininess (all but a moving lobe's specular) is assembled once here.
+- `normal`: the normal matrix `A^T A` from its entries, its products and diagonal.
+- `prior`: with `smoothness = lambda > 0`, a Laplacian prior `lambda * sum (x_i - x_j)^2`
+  over 4-neighbouring texels (the texture's wrap): it fills texels no pixel sees from their
+  neighbours and shrinks the standard errors (then those of the posterior under the prior).
+- `precondition`: block-Jacobi over `TILE x TILE` texel tiles for the conjugate gradients.
+- `factor`: host-side SuperLU factorizations in a nested-dissection order. Large textures
+  whose entries do not move (`FACTOR_TEXELS`) are factored once (`HostFactors`) and
+  eliminated exactly: with two pixels per texel the tiles leave CG hundreds of steps.
+- `projection`: the inner solve, CG (`fitting._cg`) on the normal equations (on the Schur
+  complement of the factored textures), and the projection's Jacobians by the shininess.
+- `driver`: Levenberg-Marquardt (optimistix) over the free log-shininess values on the
+  projected residual (variable projection, as `fitting._varpro` does for untextured
+  materials), stepped here so that each point's solves start from the last accepted point's
+  unknowns moved along their Jacobian; a point far from it is solved only as finely as its
+  distance warrants (`CGSettings.tolerances`).
+- `analysis`: standard errors, `sigma^2 (A^T A)^-1` on the diagonal plus the shininess
+  uncertainty carried into the texels (`dx/ds cov(s) dx/ds^T`). The diagonal splits the
+  unknowns into fine ones (per material its largest texture and those near its size) and
+  coarse ones (constants, much coarser textures) and uses the block inverse: the coarse
+  variances from the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine ones
+  `diag(N_FF^-1)` (probed: texels `PROBE_SPACING` apart share a solve, as the inverse's
+  couplings decay with distance) plus the coarse ones carried through `N_FF^-1 N_FC`.
+  Unknowns no pixel sees keep their start values and are reported as unobserved.
+- `fit`: `fit_textured`, what `fitting.fit` runs for a scene with textures.
+
+**Internal interface.** The names below (each module's `__all__`) are what the tests and the
+benchmark use; everything with a leading underscore is private to its module's neighbours.
+
+- Staging: `textured_free`, `stage_textured` (a `TexturedProblem` of `Block`s and
+  `Coupling`s), `FACTOR_TEXELS`, `BYTES_PER_TEXEL`.
+- The operator at a shininess: `shininess_at`, `light_bases`; `apply` (`A x`),
+  `apply_transpose` (`A^T r`).
+- The normal matrix: `normal_entries` / `normal_at` (its assembled entries),
+  `normal_product` (`A^T A v` from them), `normal_diagonal`, `determined` (the unknowns a
+  solve determines), `sparse_normal` (as SciPy matrices); the prior's `laplacian`,
+  `prior_rows`, `prior_edges`, `prior_diagonal`.
+- Solves: `solve` (`(A^T A + lambda L)^+ rhs`), `project`, `linearized` (with its JVP),
+  `CGSettings`; host factorizations `Factor`, `HostFactors`, `nested_dissection`,
+  `positions`.
+- The outer solve: `best_start`, `material_losses`, `newton_finished`, `solve_textured`.
+- The analysis: `inverse_diagonal`, `symmetric_inverse`, `reach`, `analyse_textured`;
+  `fit_textured`.
 """
+
+from . import driver, staging  # noqa: E402 (the modules, for their programs)
+from .analysis import (
+    COARSE_LIMIT as COARSE_LIMIT,
+    REACH_MARGIN as REACH_MARGIN,
+    analyse_textured as analyse_textured,
+    inverse_diagonal as inverse_diagonal,
+    reach as reach,
+    symmetric_inverse as symmetric_inverse,
+)
+from .driver import (
+    best_start as best_start,
+    material_losses as material_losses,
+    newton_finished as newton_finished,
+    solve_textured as solve_textured,
+)
+from .factor import (
+    Factor as Factor,
+    HostFactors as HostFactors,
+    nested_dissection as nested_dissection,
+    positions as positions,
+    sparse_normal as sparse_normal,
+)
+from .fit import fit_textured as fit_textured
+from .normal import (
+    determined as determined,
+    normal_at as normal_at,
+    normal_diagonal as normal_diagonal,
+    normal_entries as normal_entries,
+    normal_product as normal_product,
+)
+from .operator import (
+    Block as Block,
+    TexturedProblem as TexturedProblem,
+    apply as apply,
+    apply_transpose as apply_transpose,
+    light_bases as light_bases,
+    shininess_at as shininess_at,
+)
+from .prior import (
+    laplacian as laplacian,
+    prior_diagonal as prior_diagonal,
+    prior_edges as prior_edges,
+    prior_rows as prior_rows,
+)
+from .projection import (
+    CGSettings as CGSettings,
+    linearized as linearized,
+    project as project,
+    solve as solve,
+)
+from .staging import (
+    BYTES_PER_TEXEL as BYTES_PER_TEXEL,
+    FACTOR_TEXELS as FACTOR_TEXELS,
+    stage_textured as stage_textured,
+    textured_free as textured_free,
+)
+
+
+# The programs a textured fit keeps on disk (`fitting._cache.Program`): staging's, the start
+# grid, the outer solve and the analysis's normal matrix.
+PROGRAMS = (staging._texture_taps, staging._view_arrays, staging._still_arrays, best_start,
+            driver._lm, normal_at)

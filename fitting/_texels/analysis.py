@@ -1,5 +1,5 @@
 """The texel standard errors: the diagonal of the inverse normal matrix by probing and exact
-elimination of the coarse unknowns (`_inverse_diagonal`), and `analyse_textured`.
+elimination of the coarse unknowns (`inverse_diagonal`), and `analyse_textured`.
 """
 
 
@@ -11,10 +11,14 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from .._identify import NOISE_FLOOR, THRESHOLD
-from .factor import RIDGE, _Factor, _positions, _sparse_normal
-from .normal import _diagonal, _normal_at, _seen
+from .factor import RIDGE, Factor, positions, sparse_normal
+from .normal import determined, normal_at, normal_diagonal
 from .operator import Block, TexturedProblem
-from .prior import _prior_diagonal
+from .prior import prior_diagonal
+
+
+__all__ = ["COARSE_LIMIT", "COARSE_RATIO", "PROBE_SPACING", "REACH_MARGIN", "RIDGE_SHARE",
+    "analyse_textured", "inverse_diagonal", "reach", "symmetric_inverse"]
 
 
 # Texels this far apart in both directions share one probing solve of the standard errors.
@@ -49,7 +53,7 @@ def _coarse_textures(problem: TexturedProblem) -> tuple[int, ...]:
 
 def _fine_blocks(problem: TexturedProblem) -> tuple[int, ...]:
     """The free textures whose diagonal is probed: all but the coarse ones. The other free
-    unknowns (constants, coarse textures) are eliminated exactly (`_inverse_diagonal`),
+    unknowns (constants, coarse textures) are eliminated exactly (`inverse_diagonal`),
     unless they are more than `COARSE_LIMIT`: then the coarse textures are probed too (and
     their couplings through the coarse texels count in the probed diagonal)."""
     coarse = _coarse_textures(problem)
@@ -96,7 +100,7 @@ def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
             and np.array_equal(a.data, b.data))
 
 
-def _reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
+def reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
     """The unknowns `support` (sorted indices) and those within `REACH_MARGIN` texels of them
     in each of these texture blocks (across the edge where it repeats), sorted. A maximum
     filter over the box the support spans, not the whole texture: at 256^2 one over the
@@ -166,7 +170,7 @@ def _quadratic_diagonal(rows: scipy.sparse.csr_matrix, inner: np.ndarray) -> np.
     return out
 
 
-def _symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
+def symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
     """The pseudo-inverse of a symmetric positive semidefinite matrix: from its Cholesky
     factor (LAPACK's `potrf`, `potri`) where it is invertible well within float64
     (`n^2 max|M| max|M^-1|`, a bound on its condition number, below 1e14: NumPy's `pinv`
@@ -185,16 +189,16 @@ def _symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
+def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
                       ) -> np.ndarray:
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
-    per channel `(3, U)` (zero elsewhere), `normal` its entries (`_normal_at`). With the
+    per channel `(3, U)` (zero elsewhere), `normal` its entries (`normal_at`). With the
     fine unknowns `F` (`_fine_blocks`) and the coarse ones `C`,
 
         (N^-1)_FF = N_FF^-1 + Y S^-1 Y^T,   (N^-1)_CC = S^-1,
         Y = N_FF^-1 N_FC,   S = N_CC - N_FC^T Y,
 
-    with `N_FF` factored (`_Factor`): `diag(N_FF^-1)` is probed (texels `spacing` apart
+    with `N_FF` factored (`Factor`): `diag(N_FF^-1)` is probed (texels `spacing` apart
     share a solve, whose entries at them are the diagonal plus inverse couplings `spacing`
     or more texels away, which decay within a few texels), and `Y` is solved column by
     column, coarse unknowns whose columns' reaches (the texels their column couples to,
@@ -203,7 +207,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
     coarse texel's over its whole footprint, several spacings wide) as part of the
     diagonal: at 64^2 on the `textured` preset 26% too high (median)."""
     free = np.asarray(problem.free_mask[0]) > 0
-    seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))
+    seen = np.asarray(determined(problem, prior_diagonal(problem, normal)))
     fine_blocks = _fine_blocks(problem)
     fine = np.zeros(problem.size, bool)
     for k in fine_blocks:
@@ -211,7 +215,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         fine[b.offset:b.offset + b.size] = True
     fine &= free
     coarse = np.flatnonzero(free & ~fine & seen.any(axis=0))
-    matrices = _sparse_normal(problem, normal)
+    matrices = sparse_normal(problem, normal)
     probes = _probes(problem, fine_blocks, spacing)
     groups, reaches = [], []
     if coarse.size:
@@ -220,7 +224,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         textures = [problem.blocks[k] for k in fine_blocks]
         for k in range(coarse.size):
             support = np.sort(pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]])
-            reaches.append(_reach(textures, support[fine[support]]))
+            reaches.append(reach(textures, support[fine[support]]))
         groups = _colour(reaches, problem.size)
     group_of = np.zeros(coarse.size, np.int64)
     for g, group in enumerate(groups):
@@ -244,7 +248,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         place[f] = np.arange(f.size)
         y_c = scipy.sparse.csc_matrix((f.size, coarse.size))
         if f.size:
-            factor = _Factor(fine_rows[:, f], _positions(problem, f))
+            factor = Factor(fine_rows[:, f], positions(problem, f))
             if len(probes):
                 out[c, f] = np.sum(_solved(factor, probes[:, f].T) * probes[:, f].T, axis=1)
             if coarse.size:
@@ -264,7 +268,7 @@ def _inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPA
         # compares against (a coarse unknown the fine texels make up for, an ambient
         # colour, then shows at it instead of being dropped by `pinv`).
         schur[np.diag_indices_from(schur)] += RIDGE * matrix.diagonal()[coarse[keep]]
-        inverse = _symmetric_inverse(schur)
+        inverse = symmetric_inverse(schur)
         out[c, coarse[keep]] = np.diag(inverse)
         out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
     return np.where(seen, out, 0.0)
@@ -274,7 +278,7 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
                      spacing: int = PROBE_SPACING):
     """`(observed, std_errors, shininess_std_errors, undetermined, shininess_undetermined)`
     at a solution (`jacobians` there, as `solve_textured` returns them): per channel and
-    unknown `(3, U)` whether a usable pixel reads it (free ones only, `_seen`), its standard
+    unknown `(3, U)` whether a usable pixel reads it (free ones only, `determined`), its standard
     error (NaN where not observed or undetermined) and whether the targets leave it
     undetermined; the free shininess values' standard errors and whether each is
     undetermined (see the module). An unknown or a shininess is undetermined, as
@@ -285,8 +289,8 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     whose highlight no pixel shows); an unknown also where the factorizations' ridge holds
     its variance (`RIDGE_SHARE`), which caps a standard error at the floor below
     `THRESHOLD` for a texel a few pixels read."""
-    normal = _normal_at(problem, jnp.asarray(y))
-    observed = np.asarray(_seen(problem, _diagonal(problem, normal)))
+    normal = normal_at(problem, jnp.asarray(y))
+    observed = np.asarray(determined(problem, normal_diagonal(problem, normal)))
     residual = np.asarray(residual)
     data_rows = sum(v.target.size for v in problem.views)
     usable = np.concatenate([np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])
@@ -294,8 +298,8 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
     unknowns = int(observed.sum()) + len(problem.shininess_free)
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(int(usable.sum()) - unknowns, 1)
     floored = max(sigma2, (NOISE_FLOOR * float(np.sqrt(np.mean(targets[usable] ** 2)))) ** 2)
-    inverse = _inverse_diagonal(problem, normal, spacing)
-    held = inverse * RIDGE * np.asarray(_prior_diagonal(problem, normal)) > RIDGE_SHARE
+    inverse = inverse_diagonal(problem, normal, spacing)
+    held = inverse * RIDGE * np.asarray(prior_diagonal(problem, normal)) > RIDGE_SHARE
     undetermined = observed & ((floored * inverse > THRESHOLD ** 2) | held)
     variance = sigma2 * inverse
     shininess_se = np.zeros(0)

@@ -1,6 +1,6 @@
 """The outer solve over the free log-shininess values: the start grid (`best_start`),
 Levenberg-Marquardt stepped here with warm-started projections (`_lm`), its stopping test
-(`_newton_finished`), and the Jacobians at the solution (`solve_textured`).
+(`newton_finished`), and the Jacobians at the solution (`solve_textured`).
 """
 
 
@@ -14,10 +14,14 @@ from jaxtyping import Array, Bool, Float
 from .._cache import Program
 from .._params import LOG_SHININESS_LIMIT
 from .._solvers import use_block_normal
-from .normal import _normal, _normal_product
-from .operator import TexturedProblem, _apply, _bases, _moves, _pulled, _shininess
+from .normal import normal_entries, normal_product
+from .operator import TexturedProblem, _moves, _pulled, apply, light_bases, shininess_at
 from .precondition import _spd_inverse
-from .projection import CGSettings, _jacobians, _linearized, _project, _solve_unknowns
+from .projection import CGSettings, _jacobians, _solve_unknowns, linearized, project
+
+
+__all__ = ["COLD_DISTANCE", "JACOBIAN_ERROR", "NEWTON_FINISH", "START_STEPS", "START_TOLERANCE",
+    "best_start", "material_losses", "newton_finished", "solve_textured"]
 
 
 COLD_DISTANCE = 1.0
@@ -42,20 +46,20 @@ NEWTON_FINISH = 1e-2
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
 
-def _material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, "3 U"]
+def material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, "3 U"]
                      ) -> tuple[Float[Array, " M"], Float[Array, "3 U"]]:
     """Each material's share of the projected loss (materials own disjoint pixels), from a
     rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
     it found."""
-    bases = _bases(problem, _shininess(problem, log_shininess))
-    normal = _normal(problem, bases)
+    bases = light_bases(problem, shininess_at(problem, log_shininess))
+    normal = normal_entries(problem, bases)
     left, pulled = _pulled(problem, bases)
     x, _ = _solve_unknowns(problem, bases, normal, START_TOLERANCE, START_STEPS, warm, pulled)
     # `|A_free x - left|^2 = x^T N x - 2 x^T A^T left + |left|^2` per material, through the
     # normal matrix (a product, against a pass over the pixels: at 256^2 ~4 against ~24 ms);
     # the unknowns of a block are its material's.
     free = x * problem.free_mask
-    share = jnp.sum(free * (_normal_product(problem, normal, free) - 2.0 * pulled), axis=0)
+    share = jnp.sum(free * (normal_product(problem, normal, free) - 2.0 * pulled), axis=0)
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
     for b in problem.blocks:
         losses = losses.at[b.material].add(jnp.sum(share[b.offset:b.offset + b.size]))
@@ -76,7 +80,7 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
         grid[:, None], (grid.size, given.size))])
     # Each candidate's solve starts from the one before's unknowns (the colour texture
     # hardly moves with the shininess: at 128^2 145 CG steps in all instead of 180).
-    _, losses = jax.lax.scan(lambda x, c: _material_losses(problem, c, x)[::-1],
+    _, losses = jax.lax.scan(lambda x, c: material_losses(problem, c, x)[::-1],
                              problem.start, candidates)
     losses = losses[:, jnp.asarray(problem.shininess_free)]
     best = jnp.argmin(losses, axis=0)
@@ -98,7 +102,7 @@ def _outer_fn(solver, settings: CGSettings):
     residual as aux."""
     def residual(y, args):
         problem, warm = args
-        x, r, jac_x, jac_r, steps = _linearized(y, problem, warm, settings)
+        x, r, jac_x, jac_r, steps = linearized(y, problem, warm, settings)
         return r, (y, x, jac_x, jac_r, r, steps)
 
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
@@ -116,7 +120,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     returns its previous state's), so the warm start is read from the state's `aux` where
     the solver keeps one. **Returns:** `(y, result, steps, (y, x, jac_x, jac_r, residual,
     cg_steps))`: the last accepted point (its Gauss-Newton step taken to first order where
-    `_newton_finished`) and the projection at `y` itself."""
+    `newton_finished`) and the projection at `y` itself."""
     fn = _outer_fn(solver, settings)
     options, tags = {}, frozenset()
     # The first point starts cold, as if `COLD_DISTANCE` from a warm start: solved roughly.
@@ -144,7 +148,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
             # A projection whose CG ran out of steps leaves noise no further point removes
             # (on random textured scenes near the solution, every point's 4000 steps): the
             # result then says the CG solve did not converge, at once.
-            terminate = (terminate | _newton_finished(solver, aux)[0]
+            terminate = (terminate | newton_finished(solver, aux)[0]
                          | (aux[5] >= settings.max_steps))
         else:
             aux = returned
@@ -155,7 +159,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
                                 optx.RESULTS.nonlinear_max_steps_reached, result)
     if hasattr(state, "aux"):  # the returned point is the last accepted one, or its step
-        finished, step = _newton_finished(solver, aux)
+        finished, step = newton_finished(solver, aux)
         step = jnp.where(finished & (aux[5] < settings.max_steps) & (steps > 0), step, 0.0)
         y = jnp.where(steps > 0, aux[0] + step, y)
         aux = (y, aux[1] + jnp.tensordot(step, aux[2], axes=1), aux[2], aux[3],
@@ -163,7 +167,7 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
     return y, result, steps, aux
 
 
-def _newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
+def newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
     """Whether the Gauss-Newton step from the last accepted point (`aux`: its log-shininess,
     Jacobian and residual) is small enough to take to first order and stop
     (`NEWTON_FINISH`, each component), and the step. Under variable projection the
@@ -184,7 +188,7 @@ def _newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
 
 @Program
 def _final(problem: TexturedProblem, y):
-    return _project(y, problem)
+    return project(y, problem)
 
 
 # A derivative solve to a tolerance `t` leaves each column of the projected residual's
@@ -201,8 +205,8 @@ def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool
     moves = lambda b: _moves(problem.views, b)
 
     def motion(unit):
-        _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)), (y,), (unit,))
-        return sum(jnp.sum(m ** 2) for m in _apply(problem, moving, x, moves))
+        _, moving = jax.jvp(lambda t: light_bases(problem, shininess_at(problem, t)), (y,), (unit,))
+        return sum(jnp.sum(m ** 2) for m in apply(problem, moving, x, moves))
 
     units = jnp.eye(y.shape[0], dtype=y.dtype)
     error = (JACOBIAN_ERROR * max(settings.derivative_tolerance, settings.tolerance)) ** 2
@@ -212,9 +216,9 @@ def _unsure(problem: TexturedProblem, y, x, jac_r, settings: CGSettings) -> Bool
 @Program
 def _jacobians_at(problem: TexturedProblem, y, x, warm, settings: CGSettings):
     """`_jacobians` at the solution `(y, x)`, to `settings.tolerance`, from `warm`."""
-    bases = _bases(problem, _shininess(problem, y))
-    return _jacobians(problem, y, bases, _normal(problem, bases), x, _apply(problem, bases, x),
-                      settings.tolerance, settings.max_steps, warm)
+    bases = light_bases(problem, shininess_at(problem, y))
+    return _jacobians(problem, y, bases, normal_entries(problem, bases), x,
+                      apply(problem, bases, x), settings.tolerance, settings.max_steps, warm)
 
 
 def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):

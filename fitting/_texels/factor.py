@@ -1,5 +1,5 @@
-"""Host-side sparse factorizations: the normal matrix as SciPy matrices (`_sparse_normal`),
-SuperLU in a nested-dissection order (`_Factor`), and the factorizations of the textures that
+"""Host-side sparse factorizations: the normal matrix as SciPy matrices (`sparse_normal`),
+SuperLU in a nested-dissection order (`Factor`), and the factorizations of the textures that
 do not move with the shininess, solved from the compiled solves by a callback
 (`HostFactors`, `_solve_factored`).
 """
@@ -15,12 +15,16 @@ import scipy.sparse
 import scipy.sparse.linalg
 from jaxtyping import Array, Float
 
-from .normal import _seen
+from .normal import determined
 from .operator import STENCIL, TexturedProblem
-from .prior import _neighbours, _prior_diagonal
+from .prior import prior_diagonal, prior_edges
 
 
-# Every sparse factorization holds `N + RIDGE diag(N)` (`_Factor`), and the analysis's
+__all__ = ["RIDGE", "Factor", "HostFactors", "factor_problem", "nested_dissection", "positions",
+    "sparse_normal"]
+
+
+# Every sparse factorization holds `N + RIDGE diag(N)` (`Factor`), and the analysis's
 # Schur complement the same ridge: an unknown's variance is then at most `1 / (RIDGE d)`,
 # and one whose variance is above RIDGE_SHARE of that bound is held by the ridge, not the
 # targets, and reported undetermined. The bound caps a standard error at the noise floor at
@@ -34,14 +38,14 @@ RIDGE = 1e-12
 
 
 class HostFactors:
-    """The sparse LU factorizations (`_Factor`) of the normal matrix's block over the factored
+    """The sparse LU factorizations (`Factor`) of the normal matrix's block over the factored
     unknowns (`TexturedProblem.factored`: the free textures whose entries do not move with the
     shininess), per channel (one for all three with grey lights), over the unknowns of that
     block a pixel reads (`index[c]`), held on the host.
 
     A compiled solve reaches them through `traced_solve`, whose callback closes over this
     object: nothing looks them up elsewhere. Lifetime: made when the problem is staged
-    (`_with_factors`) and held by that problem alone, as a static field equal only to itself,
+    (`factor_problem`) and held by that problem alone, as a static field equal only to itself,
     so each staged problem compiles its own solves (and, holding a host object, has no name
     across processes: `fitting._cache.Program` compiles it as `filter_jit` does);
     `release` frees the factorizations once the solves with them are done, after which a
@@ -88,9 +92,9 @@ class HostFactors:
         return jax.lax.bitcast_convert_type(solved, v.dtype)
 
 
-def _with_factors(problem: TexturedProblem) -> TexturedProblem:
+def factor_problem(problem: TexturedProblem) -> TexturedProblem:
     """The problem with its factored textures' block of the normal matrix factored
-    (`HostFactors`) over the unknowns `_seen` counts there at the fixed entries, which it
+    (`HostFactors`) over the unknowns `determined` counts there at the fixed entries, which it
     counts there from then on (`factored_seen`): a solve zeroes the right-hand side of the
     unknowns it does not count, and a factorization that held one of them solved a system
     it no longer fitted. At 1024^2 from 8 views at 512^2 the ambient constant's diagonal
@@ -104,14 +108,14 @@ def _with_factors(problem: TexturedProblem) -> TexturedProblem:
         b = problem.blocks[k]
         mask[b.offset:b.offset + b.size] = True
     # The moving couplings' entries do not reach the factored block's rows and columns, and
-    # as zeros they leave the moving blocks out of the floor of `_seen` there.
+    # as zeros they leave the moving blocks out of the floor of `determined` there.
     normal = tuple(jnp.zeros((problem.channels, problem.blocks[c.row].size * c.width))
                    if entries is None else entries
                    for c, entries in zip(couplings, problem.fixed_entries))
-    matrices = _sparse_normal(problem, normal)[:problem.channels]
-    seen = np.asarray(_seen(problem, _prior_diagonal(problem, normal)))[:problem.channels]
+    matrices = sparse_normal(problem, normal)[:problem.channels]
+    seen = np.asarray(determined(problem, prior_diagonal(problem, normal)))[:problem.channels]
     index = [np.flatnonzero(mask & s) for s in seen]
-    factors = [_Factor(m[i][:, i], _positions(problem, i)) for m, i in zip(matrices, index)]
+    factors = [Factor(m[i][:, i], positions(problem, i)) for m, i in zip(matrices, index)]
     return dataclasses.replace(problem, factors=HostFactors(index, factors),
                                factored_seen=jnp.asarray(seen & mask, problem.start.dtype))
 
@@ -122,10 +126,10 @@ def _solve_factored(problem: TexturedProblem, v: Float[Array, "*batch 3 U"]
     return problem.factors.traced_solve(v)
 
 
-def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:
+def sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_matrix]:
     """The normal matrix `A^T A + lambda L` over the unknowns, one sparse `(U, U)` matrix per
     channel (one matrix three times with grey lights), from its assembled entries
-    (`normal`, as `_normal_product` applies them): the standard errors' direct solves."""
+    (`normal`, as `normal_product` applies them): the standard errors' direct solves."""
     rows, columns, values = [], [], []
     transposed = {c.partner for c in problem.couplings if c.partner is not None}
     for index, (coupling, entries) in enumerate(zip(problem.couplings, normal)):
@@ -146,7 +150,7 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
         if index in transposed:
             rows.append(c), columns.append(r), values.append(v)
     if problem.smoothness:
-        i, j = _neighbours(problem)
+        i, j = prior_edges(problem)
         ones = np.full((problem.channels, i.size), problem.smoothness)
         rows += [i, j, i, j]
         columns += [i, j, j, i]
@@ -161,9 +165,9 @@ def _sparse_normal(problem: TexturedProblem, normal) -> list[scipy.sparse.csr_ma
     return out * (3 // problem.channels)
 
 
-class _Factor:
+class Factor:
     """A sparse LU factorization of a symmetric positive (semi)definite matrix in a
-    nested-dissection order (`_nested_dissection`, from the unknowns' texel positions):
+    nested-dissection order (`nested_dissection`, from the unknowns' texel positions):
     SuperLU on the reordered matrix, in its symmetric mode with the pivots on the diagonal
     (a positive definite matrix needs no others). Against SuperLU's own minimum-degree
     order of `A + A^T` (half COLAMD's fill), on the textured preset's colour texture: at
@@ -175,7 +179,7 @@ class _Factor:
     times the ridge."""
 
     def __init__(self, matrix: scipy.sparse.spmatrix, position: np.ndarray):
-        self.order = _nested_dissection(matrix, position)
+        self.order = nested_dissection(matrix, position)
         matrix = scipy.sparse.csr_matrix(matrix + scipy.sparse.diags(RIDGE * matrix.diagonal()))
         self.lu = scipy.sparse.linalg.splu(
             matrix[self.order][:, self.order].tocsc(), permc_spec="NATURAL",
@@ -189,11 +193,11 @@ class _Factor:
 
 
 # An unknown with this many times the median count of couplings across a nested-dissection
-# cut covers its own (see `_nested_dissection`).
+# cut covers its own (see `nested_dissection`).
 HEAVY_CROSSING = 4.0
 
 
-def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
+def nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
                        ) -> np.ndarray:
     """A fill-reducing order of a symmetric sparse matrix's unknowns from their positions
     `(n, 2)`: each part is split at the median of its wider extent, the unknowns that
@@ -255,7 +259,7 @@ def _nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf
     return np.argsort(key, kind="stable")
 
 
-def _positions(problem: TexturedProblem, unknowns: np.ndarray) -> np.ndarray:
+def positions(problem: TexturedProblem, unknowns: np.ndarray) -> np.ndarray:
     """Where these unknowns sit, `(n, 2)`: a texel at its centre in its texture's UV square
     (one square per material, side by side), a constant at the square's centre."""
     out = np.empty((unknowns.size, 2))

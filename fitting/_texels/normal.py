@@ -1,6 +1,6 @@
 """The normal matrix `A^T A` from its assembled entries: each coupling's entries summed from
-the pixels' tap products (`_entries`), its products (`_normal_product`), its diagonal, and the
-unknowns a solve determines (`_seen`).
+the pixels' tap products (`_entries`), its products (`normal_product`), its diagonal, and the
+unknowns a solve determines (`determined`).
 """
 
 
@@ -9,11 +9,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._cache import Program
-from .operator import STENCIL, Coupling, TexturedProblem, _bases, _joined, _shininess
+from .operator import STENCIL, Coupling, TexturedProblem, _joined, light_bases, shininess_at
+
+
+__all__ = ["FAINT", "determined", "normal_at", "normal_diagonal", "normal_entries",
+    "normal_product"]
 
 
 # An unknown whose normal-matrix diagonal is below this much of its material's largest is
-# not solved for (`_seen`). On a random textured scene at 256^2 with 1e-12 the projections'
+# not solved for (`determined`). On a random textured scene at 256^2 with 1e-12 the projections'
 # CG could not reach 1e-12 (4000 steps a point) and the outer solve never settled (256
 # steps, 9 minutes); with 1e-10, 12 steps, the shininess within 3e-9 (1e-8: within 1e-6,
 # the texels left at their start biasing it).
@@ -45,13 +49,13 @@ def _entries(problem: TexturedProblem, bases, coupling: Coupling) -> Float[Array
     return out
 
 
-def _normal(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"], ...]:
+def normal_entries(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"], ...]:
     """Every coupling's entries at these bases (the fixed ones as staged)."""
     return tuple(_entries(problem, bases, c) if fixed is None else fixed
                  for c, fixed in zip(problem.couplings, problem.fixed_entries))
 
 
-def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], only=None
+def normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], only=None
                     ) -> Float[Array, "3 U"]:
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns (entries
@@ -91,14 +95,14 @@ def _normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], on
     return _joined(problem, parts)
 
 
-def _diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
+def normal_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
     """The normal matrix's diagonal (the squared column norms of `A`; zero for an unknown
     no pixel reads, or a fixed one)."""
     return _joined(problem, {c.row: entries[:, c.diagonal] for c, entries in
                              zip(problem.couplings, normal) if c.diagonal is not None})
 
 
-def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array, "3 U"]:
+def determined(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array, "3 U"]:
     """The unknowns a solve determines: free, with a diagonal of the normal matrix (with the
     prior's, `diagonal`) above `FAINT` times the largest of its material's in its channel;
     over the factored textures, those their factorizations hold (`factored_seen`) that this
@@ -123,5 +127,5 @@ def _seen(problem: TexturedProblem, diagonal: Float[Array, "3 U"]) -> Bool[Array
 
 
 @Program
-def _normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "_C _PK"], ...]:
-    return _normal(problem, _bases(problem, _shininess(problem, y)))
+def normal_at(problem: TexturedProblem, y) -> tuple[Float[Array, "_C _PK"], ...]:
+    return normal_entries(problem, light_bases(problem, shininess_at(problem, y)))

@@ -1,6 +1,6 @@
 """The textured fit's linear operator `A` and its data: the staged problem's types, each
-pixel's bilinear lookups (`_lookup`) and their transpose (`_splat`), `A x` (`_apply`) and
-`A^T r` (`_apply_transpose`), and the weighted light per field at a shininess (`_bases`).
+pixel's bilinear lookups (`_lookup`) and their transpose (`_splat`), `A x` (`apply`) and
+`A^T r` (`apply_transpose`), and the weighted light per field at a shininess (`light_bases`).
 """
 
 import dataclasses
@@ -14,6 +14,10 @@ import difflight as dl
 from difflight._shade import blend_weights
 
 from .._params import shininess_of
+
+
+__all__ = ["CORNER", "STENCIL", "Block", "Coupling", "TexturedProblem", "TexturedView", "Tiles",
+    "apply", "apply_transpose", "light_bases", "shininess_at"]
 
 
 # A stencil coupling's texel offsets `(dy, dx)`, in the order of its entries.
@@ -139,8 +143,8 @@ class TexturedProblem(eqx.Module):
     factored: tuple[int, ...] = eqx.field(static=True, default=())
     # The factored textures' `factor.HostFactors` (`None` without any), equal only to itself.
     factors: object = eqx.field(static=True, default=None)
-    # Over the factored textures, the unknowns their factorizations hold (`_with_factors`):
-    # there `_seen` (1 or 3 rows, as `channels`).
+    # Over the factored textures, the unknowns their factorizations hold (`factor_problem`):
+    # there `determined` (1 or 3 rows, as `channels`).
     factored_seen: Float[Array, "_C U"] | None = None
     # `A^T (b - A_fixed start)` over the blocks whose light does not move (`_moves`), once;
     # `None` where a fixed block's light moves (and with it this).
@@ -245,7 +249,7 @@ def _joined(problem: TexturedProblem, parts: dict, rest=None) -> Float[Array, "3
     return _stretched(stretches, problem.size, problem.start.dtype)
 
 
-def _bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
+def light_bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list:
     """Each view's weighted light per field `(F, 3, N)` at these shininess values."""
     out = []
     for view in problem.views:
@@ -288,7 +292,7 @@ def _splat(values: Float[Array, "3 n"], corner: Int[Array, " n"], weight: Float[
     return out.reshape(h * w, 3).T
 
 
-def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -> list:
+def apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -> list:
     """`A x` per view `(3, N)`: each pixel's weighted colour from the unknowns (from the
     blocks `only` keeps, a predicate on a `Block`, if given)."""
     used = [k for k, b in enumerate(problem.blocks) if only is None or only(b)]
@@ -310,7 +314,7 @@ def _apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) -
     return out
 
 
-def _apply_transpose(problem: TexturedProblem, bases, residuals, only=None
+def apply_transpose(problem: TexturedProblem, bases, residuals, only=None
                      ) -> Float[Array, "3 U"]:
     """`A^T r`: each pixel's weighted residual onto the unknowns it reads (those of the
     blocks `only` keeps, if given; zero elsewhere)."""
@@ -330,7 +334,7 @@ def _apply_transpose(problem: TexturedProblem, bases, residuals, only=None
     return _joined(problem, parts)
 
 
-def _shininess(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
+def shininess_at(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
     if not problem.shininess_free:
         return problem.shininess
     return problem.shininess.at[jnp.asarray(problem.shininess_free)].set(
@@ -339,7 +343,7 @@ def _shininess(problem: TexturedProblem, log_shininess) -> Float[Array, " M"]:
 
 def _left(problem: TexturedProblem, bases) -> list:
     """The targets less the fixed blocks' light, `b - A_fixed start`, per view."""
-    fixed = _apply(problem, bases, problem.start, lambda b: not b.free)
+    fixed = apply(problem, bases, problem.start, lambda b: not b.free)
     return [v.target - a for v, a in zip(problem.views, fixed)]
 
 
@@ -347,7 +351,7 @@ def _pulled(problem: TexturedProblem, bases) -> tuple[list, Float[Array, "3 U"]]
     """`_left`'s and `A^T` of it."""
     left = _left(problem, bases)
     if problem.still_pulled is None:
-        return left, _apply_transpose(problem, bases, left)
+        return left, apply_transpose(problem, bases, left)
     # The still blocks' share as staged (at 256^2 ~15 ms of a pass's ~23).
-    return left, problem.still_pulled + _apply_transpose(
+    return left, problem.still_pulled + apply_transpose(
         problem, bases, left, lambda b: _moves(problem.views, b))

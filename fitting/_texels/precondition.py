@@ -12,6 +12,9 @@ from .operator import Block, Coupling, TexturedProblem, Tiles, _joined, _stencil
 from .prior import _block_edges
 
 
+__all__ = ["TILE", "TILE_SHIFT"]
+
+
 # The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
 # Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
 TILE = 4

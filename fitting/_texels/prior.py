@@ -9,11 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .normal import _diagonal
+from .normal import normal_diagonal
 from .operator import Block, TexturedProblem, _joined
 
 
-def _neighbours(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
+__all__ = ["laplacian", "prior_diagonal", "prior_edges", "prior_rows"]
+
+
+def prior_edges(problem: TexturedProblem) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of 4-neighbouring texels of every free texture (the smoothness prior's edges),
     across the edge where the texture repeats."""
     first, second = [], []
@@ -61,7 +64,7 @@ def _prior_blocks(problem: TexturedProblem):
     return [(k, b) for k, b in enumerate(problem.blocks) if b.shape is not None and b.free]
 
 
-def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array, "3 U"]:
+def laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array, "3 U"]:
     """`L v` for the graph Laplacian of the smoothness prior's texel pairs: each pair's
     difference added to its first texel and taken from its second."""
     parts = {}
@@ -79,9 +82,9 @@ def _laplacian(problem: TexturedProblem, v: Float[Array, "3 U"]) -> Float[Array,
     return _joined(problem, parts)
 
 
-def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
+def prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
     """The diagonal of `A^T A + lambda L`."""
-    diagonal = _diagonal(problem, normal)
+    diagonal = normal_diagonal(problem, normal)
     if problem.smoothness:
         # A texel's pairs: two per axis (the texture repeats).
         parts = {}
@@ -96,7 +99,7 @@ def _prior_diagonal(problem: TexturedProblem, normal) -> Float[Array, "3 U"]:
     return diagonal
 
 
-def _prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array, " E"]:
+def prior_rows(problem: TexturedProblem, x: Float[Array, "3 U"]) -> Float[Array, " E"]:
     """The smoothness prior's rows of the residual, `sqrt(lambda) (x_i - x_j)`."""
     rows = [d.reshape(3, -1) for _, b in _prior_blocks(problem) for d in _edge_differences(
         b, x[:, b.offset:b.offset + b.size].reshape(3, *b.shape))]

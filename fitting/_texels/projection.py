@@ -1,6 +1,6 @@
 """The inner solve: the least-squares unknowns at a shininess by conjugate gradients on the
-normal equations, the factored textures eliminated exactly (`_solve`), and the projection's
-Jacobians by the log-shininess with the JVP the outer solver differentiates (`_linearized`).
+normal equations, the factored textures eliminated exactly (`solve`), and the projection's
+Jacobians by the log-shininess with the JVP the outer solver differentiates (`linearized`).
 """
 
 import dataclasses
@@ -13,19 +13,22 @@ from jaxtyping import Array, Float
 
 from .._cg import conjugate_gradient
 from .factor import _solve_factored
-from .normal import _normal, _normal_product, _seen
+from .normal import determined, normal_entries, normal_product
 from .operator import (
     TexturedProblem,
-    _apply,
-    _apply_transpose,
-    _bases,
     _joined,
     _moves,
     _pulled,
-    _shininess,
+    apply,
+    apply_transpose,
+    light_bases,
+    shininess_at,
 )
 from .precondition import _precondition, _tile_inverses
-from .prior import _laplacian, _prior_diagonal, _prior_rows
+from .prior import laplacian, prior_diagonal, prior_rows
+
+
+__all__ = ["DISTANCE_TOLERANCE", "CGSettings", "linearized", "project", "solve"]
 
 
 # The outer solve's projections: a point `d` (log shininess) from the warm start's is solved
@@ -62,9 +65,9 @@ class CGSettings:
         return tolerance, jnp.maximum(tolerance, self.derivative_tolerance)
 
 
-def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, warm=None):
+def solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, warm=None):
     """`(A^T A + lambda L)^+ rhs` over the free, observed unknowns (zero elsewhere): the
-    factored textures `F` (`_with_factors`) eliminated exactly, the others `M` (the moving
+    factored textures `F` (`factor_problem`) eliminated exactly, the others `M` (the moving
     ones, constants) by conjugate gradients on the Schur complement
     `S = N_MM - N_MF N_FF^-1 N_FM` (a product: two coupling products and a factored solve),
     block-Jacobi preconditioned (texel tiles of `N_MM`, `_precondition`), from `warm` (zero
@@ -72,8 +75,8 @@ def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, war
     solve starts, so a start near the solution saves the steps it is nearer by; then
     `x_F = N_FF^-1 (rhs_F - N_FM x_M)`. **Returns:** `(solution, steps)`."""
     dtype = problem.start.dtype
-    diagonal = _prior_diagonal(problem, normal)
-    seen = _seen(problem, diagonal)
+    diagonal = prior_diagonal(problem, normal)
+    seen = determined(problem, diagonal)
     rhs = jnp.where(seen, rhs, 0.0)
     factored = set(problem.factored)
     iterated = seen & (_joined(problem, {k: jnp.zeros((1, problem.blocks[k].size), dtype)
@@ -89,11 +92,11 @@ def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, war
 
     def schur(v):
         v = jnp.where(iterated, v, 0.0)
-        out = _normal_product(problem, normal, v, into_iterated)
+        out = normal_product(problem, normal, v, into_iterated)
         if factored:
-            out = out - _normal_product(problem, normal, solve_factored(out), from_factored)
+            out = out - normal_product(problem, normal, solve_factored(out), from_factored)
         if problem.smoothness:  # the prior couples texels of one texture only
-            out = out + problem.smoothness * _laplacian(problem, v)
+            out = out + problem.smoothness * laplacian(problem, v)
         return jnp.where(iterated, out, 0.0)
 
     # The preconditioner, the start and the tolerance only steer the iteration: no
@@ -103,7 +106,7 @@ def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, war
     precondition = lambda v: jnp.where(iterated, _precondition(problem, *steer, v), 0.0)
     start = (jnp.zeros((3, problem.size), dtype) if warm is None
              else jax.lax.stop_gradient(jnp.where(iterated, warm, 0.0)))
-    reduced = jnp.where(iterated, rhs - _normal_product(problem, normal, base, from_factored)
+    reduced = jnp.where(iterated, rhs - normal_product(problem, normal, base, from_factored)
                         if factored else rhs, 0.0)
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.abs(rhs)), jnp.finfo(dtype).tiny))
     # The CG stops when every entry of the residual is below `atol + rtol |b_i|`: an
@@ -115,24 +118,24 @@ def _solve(problem: TexturedProblem, normal, rhs, tolerance, max_steps: int, war
                                          atol=tolerance * scale, max_steps=max_steps)
     moving = jnp.where(iterated, solution, 0.0)
     if factored:
-        base = base - solve_factored(_normal_product(problem, normal, moving, into_iterated))
+        base = base - solve_factored(normal_product(problem, normal, moving, into_iterated))
     return jnp.where(seen, base + moving, 0.0), steps
 
 
 def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_steps: int,
                     warm=None, pulled=None):
     """The least-squares unknowns `(3, U)` at these bases, from `warm` (the start values by
-    default), to `tolerance` (`_solve`), and the CG steps taken (`pulled`: `_pulled`'s
+    default), to `tolerance` (`solve`), and the CG steps taken (`pulled`: `_pulled`'s
     second, where known)."""
     start = problem.start
     # `A^T (b - A start)` as `A^T (b - A_fixed start) - N start`: the free blocks' share of
     # `A start` through the assembled normal matrix (a pixel reads only its own material's
     # blocks, all of whose free pairs are couplings) instead of a pass over the pixels.
     pulled = _pulled(problem, bases)[1] if pulled is None else pulled
-    rhs = pulled - _normal_product(problem, normal, start * problem.free_mask)
+    rhs = pulled - normal_product(problem, normal, start * problem.free_mask)
     if problem.smoothness:
-        rhs = rhs - problem.smoothness * _laplacian(problem, start * problem.free_mask)
-    delta, steps = _solve(problem, normal, rhs * problem.free_mask, tolerance, max_steps,
+        rhs = rhs - problem.smoothness * laplacian(problem, start * problem.free_mask)
+    delta, steps = solve(problem, normal, rhs * problem.free_mask, tolerance, max_steps,
                           None if warm is None else warm - start)
     return start + delta, steps
 
@@ -140,18 +143,18 @@ def _solve_unknowns(problem: TexturedProblem, bases, normal, tolerance, max_step
 def _residual_at(problem: TexturedProblem, bases, x, images=None) -> Float[Array, " R"]:
     """The weighted residual at the unknowns `x` (`A x - b` per view and the prior's rows;
     `images`: `A x` where known)."""
-    images = _apply(problem, bases, x) if images is None else images
+    images = apply(problem, bases, x) if images is None else images
     residual = [(a - v.target).reshape(-1) for v, a in zip(problem.views, images)]
     if problem.smoothness:  # the prior's rows, so LM minimises the same objective
-        residual.append(_prior_rows(problem, x))
+        residual.append(prior_rows(problem, x))
     return jnp.concatenate(residual)
 
 
-def _project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
+def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
     """The least-squares unknowns `(3, U)` at these shininess values, the weighted residual
     they leave (and the prior's rows, with a smoothness prior), and the CG steps taken."""
-    bases = _bases(problem, _shininess(problem, log_shininess))
-    x, steps = _solve_unknowns(problem, bases, _normal(problem, bases), settings.tolerance,
+    bases = light_bases(problem, shininess_at(problem, log_shininess))
+    x, steps = _solve_unknowns(problem, bases, normal_entries(problem, bases), settings.tolerance,
                                settings.max_steps)
     return x, _residual_at(problem, bases, x), steps
 
@@ -167,16 +170,16 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, images
     moves = lambda b: _moves(problem.views, b)
 
     def column(unit, start):
-        _, moving = jax.jvp(lambda t: _bases(problem, _shininess(problem, t)),
+        _, moving = jax.jvp(lambda t: light_bases(problem, shininess_at(problem, t)),
                             (log_shininess,), (unit,))
-        moved = _apply(problem, moving, x, moves)  # dA x
-        pulled = _apply_transpose(problem, moving, left, moves)  # dA^T (b - A x)
-        rhs = (pulled - _apply_transpose(problem, bases, moved)) * problem.free_mask
-        dx, _ = _solve(problem, normal, rhs, tolerance, max_steps, start)
-        image = _apply(problem, bases, dx)
+        moved = apply(problem, moving, x, moves)  # dA x
+        pulled = apply_transpose(problem, moving, left, moves)  # dA^T (b - A x)
+        rhs = (pulled - apply_transpose(problem, bases, moved)) * problem.free_mask
+        dx, _ = solve(problem, normal, rhs, tolerance, max_steps, start)
+        image = apply(problem, bases, dx)
         dr = [(m + a).reshape(-1) for m, a in zip(moved, image)]
         if problem.smoothness:
-            dr.append(_prior_rows(problem, dx))
+            dr.append(prior_rows(problem, dx))
         return dx, jnp.concatenate(dr)
 
     units = jnp.eye(log_shininess.shape[0], dtype=log_shininess.dtype)
@@ -184,7 +187,7 @@ def _jacobians(problem: TexturedProblem, log_shininess, bases, normal, x, images
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSettings):
+def linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSettings):
     """The projection at these shininess values and its Jacobians (`_jacobians`): `(x,
     residual, jac_x, jac_r, cg_steps)`, its solves started from `warm = (y, x, jac_x)`,
     another point's projection moved to this one along its Jacobian (to first order; `(y,
@@ -195,22 +198,22 @@ def _linearized(log_shininess, problem: TexturedProblem, warm, settings: CGSetti
     from it); the Jacobians' own tangents are zero (they are read, as the next point's warm
     start and for the standard errors, never differentiated). A CG solve's failure to
     converge is reported in the result (its steps), not raised."""
-    bases = _bases(problem, _shininess(problem, log_shininess))
-    normal = _normal(problem, bases)
+    bases = light_bases(problem, shininess_at(problem, log_shininess))
+    normal = normal_entries(problem, bases)
     warm_y, warm_x, warm_jac = warm
     shift = log_shininess - warm_y
     tolerance, derivative_tolerance = settings.tolerances(jnp.max(jnp.abs(shift), initial=0.0))
     x, steps = _solve_unknowns(problem, bases, normal, tolerance, settings.max_steps,
                                warm_x + jnp.tensordot(shift, warm_jac, axes=1))
-    images = _apply(problem, bases, x)
+    images = apply(problem, bases, x)
     jac_x, jac_r = _jacobians(problem, log_shininess, bases, normal, x, images,
                               derivative_tolerance, settings.max_steps, warm_jac)
     return x, _residual_at(problem, bases, x, images), jac_x, jac_r, steps
 
 
-@_linearized.defjvp
+@linearized.defjvp
 def _linearized_jvp(settings, primals, tangents):
-    out = _linearized(*primals, settings)
+    out = linearized(*primals, settings)
     _, _, jac_x, jac_r, steps = out
     direction = tangents[0]
     zero_steps = np.zeros(np.shape(steps), jax.dtypes.float0)

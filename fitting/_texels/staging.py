@@ -14,7 +14,7 @@ from difflight._shade import blend_weights
 
 from .._cache import Program
 from .._problem import Problem, _light_of_field
-from .factor import _with_factors
+from .factor import factor_problem
 from .normal import _entries
 from .operator import (
     _FIELDS,
@@ -23,15 +23,18 @@ from .operator import (
     Coupling,
     TexturedProblem,
     TexturedView,
-    _apply_transpose,
     _corner_taps,
     _corner_texels,
     _left,
     _moves,
     _stencil_places,
     _taps,
+    apply_transpose,
 )
 from .precondition import _tile_inverse, _tiles
+
+
+__all__ = ["BYTES_PER_TEXEL", "FACTOR_TEXELS", "stage_textured", "textured_free"]
 
 
 # The textures whose entries do not move with the shininess are factored from this many
@@ -172,7 +175,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
         factored=factored,
     )
     staged = _with_still_arrays(staged)
-    return _with_factors(staged) if factored else staged
+    return factor_problem(staged) if factored else staged
 
 
 @Program
@@ -211,7 +214,7 @@ def _still_arrays(problem: TexturedProblem):
                      _tile_inverse(problem, t, fixed[t.coupling]) for t in problem.tiles)
     pulled = None
     if not any(_moves(problem.views, b) for b in problem.blocks if not b.free):
-        pulled = _apply_transpose(problem, bases, _left(problem, bases),
+        pulled = apply_transpose(problem, bases, _left(problem, bases),
                                   lambda b: not _moves(problem.views, b))
     return fixed, inverses, pulled
 
@@ -228,7 +231,7 @@ def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
     """The free textures whose entries do not move with the shininess (their self-coupling
     fixed; they couple to each other only by fixed entries), if they hold at least
     `min_texels` texels in all: factored once, and eliminated exactly in every solve
-    (`_solve`). Constants stay out (their dense rows make the minimum-degree order slow).
+    (`solve`). Constants stay out (their dense rows make the minimum-degree order slow).
     Small textures are solved by CG instead, as a factored solve's triangular solves cost
     more than the CG steps it saves (at 128^2 on the textured preset the solve took 3.0 s
     instead of 0.9 s), while at 1024^2 from 8 views at 512^2 (two pixels per texel) CG
