@@ -10,6 +10,10 @@ from ._custom_types import float_array, values_repr
 from ._errors import InputError
 
 
+# A material's colour fields, in the order GL sums their terms (and the fits stack them).
+COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
+
+
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
@@ -43,7 +47,7 @@ class Material(eqx.Module):
 
     def __check_init__(self):
         batch = jnp.shape(self.shininess)
-        for name in ("ambient", "diffuse", "specular", "emission"):
+        for name in COLOR_FIELDS:
             shape = jnp.shape(getattr(self, name))
             if shape != (*batch, 3):
                 raise ValueError(
@@ -54,7 +58,7 @@ class Material(eqx.Module):
             s = np.asarray(self.shininess)
             if not np.all(np.isfinite(s)) or np.any(s < 0):
                 raise InputError(f"material shininess must be finite and >= 0, got {s.tolist()}")
-            for name in ("ambient", "diffuse", "specular", "emission"):
+            for name in COLOR_FIELDS:
                 value = np.asarray(getattr(self, name))
                 if not np.all(np.isfinite(value)) or np.any(value < 0):
                     raise InputError(

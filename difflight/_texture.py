@@ -17,11 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._material import COLOR_FIELDS
+
 
 WRAP_MODES = ("repeat", "clamp")
 FILTERS = ("linear", "nearest")
 # The colour fields a texture can replace (shininess stays one number per material).
-TEXTURE_FIELDS = ("ambient", "diffuse", "specular", "emission")
+TEXTURE_FIELDS = COLOR_FIELDS
 
 
 class Texture(eqx.Module):

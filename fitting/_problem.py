@@ -17,13 +17,13 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 import difflight as dl
+from difflight._material import COLOR_FIELDS
 from difflight._shade import blend_weights
 
 from ._cache import Program
 from ._params import DEFAULT_FREE, MATERIAL_FIELDS, FreeSet, resolve_free
 
 
-_COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The static skips of `build_problem` (see `Plan`): lights without a specular colour leave the
 # lobe; a specular term fixed at zero (or without a specular light) is dropped; a fixed
 # shininess stages the lobe; fixed colour fields fold into one staged constant.
@@ -288,7 +288,7 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
         len(keep) > 0 and ("specular" in free_fields or bool(np.any(fixed.specular != 0)))
     )
     lobe = has_specular and ("shininess" in free_fields or "fixed_lobe" not in skips)
-    present = tuple(f for f in _COLOR_FIELDS if f != "specular" or has_specular)
+    present = tuple(f for f in COLOR_FIELDS if f != "specular" or has_specular)
     if "fixed_fields" in skips:
         fields = tuple(f for f in present if f in free_fields or (f == "specular" and lobe))
     else:
@@ -335,7 +335,7 @@ def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
         if has_specular and not plan.lobe else zeros
     )
     constant = zeros
-    for field in _COLOR_FIELDS:
+    for field in COLOR_FIELDS:
         if field not in plan.fields and (field != "specular" or has_specular):
             constant = constant + getattr(fixed, field)[m] * _light_of_field(
                 field, light_in, specular_in)

@@ -22,6 +22,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
+from difflight._material import COLOR_FIELDS
 from difflight._shade import blend_weights
 
 from ._cache import Program
@@ -31,15 +32,12 @@ from ._solve import AbstractStrategy
 from ._solvers import use_block_normal
 
 
-_LINEAR = ("emission", "ambient", "diffuse", "specular")
-
-
 def _free_mask(problem: Problem, count: int) -> np.ndarray:
-    """`(M, 4)`: whether each material's `_LINEAR` colour field is free (static)."""
-    mask = np.zeros((count, len(_LINEAR)), bool)
+    """`(M, 4)`: whether each material's `COLOR_FIELDS` colour field is free (static)."""
+    mask = np.zeros((count, len(COLOR_FIELDS)), bool)
     for field, indices in problem.free.materials:
-        if field in _LINEAR:
-            mask[list(indices), _LINEAR.index(field)] = True
+        if field in COLOR_FIELDS:
+            mask[list(indices), COLOR_FIELDS.index(field)] = True
     return mask
 
 
@@ -134,7 +132,7 @@ def project(log_shininess, problem: Problem, static: _Static):
         jnp.concatenate([cross, square[..., None]], axis=-1)[..., None, :],
     ], axis=-2)  # (M, 3 channels, 4, 4)
     rhs = jnp.concatenate([static.rhs, spec_rhs[..., None]], axis=-1)  # (M, 3, 4)
-    known = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=-1)  # (M, 3, 4)
+    known = jnp.stack([getattr(fixed, f) for f in COLOR_FIELDS], axis=-1)  # (M, 3, 4)
     colors = _solve_colours(gram, rhs, known, jnp.asarray(_free_mask(problem, count)))
     residual = []
     losses = jnp.zeros((count,), gram.dtype)
@@ -143,7 +141,7 @@ def project(log_shininess, problem: Problem, static: _Static):
         image = jnp.einsum("nfc,ncf->nc", basis, own[..., :3]) + spec * own[..., 3]
         residual.append((image - target).reshape(-1))
         losses = losses + _per_material(view, count, 0.5 * jnp.sum((image - target)**2, axis=1))
-    return ({f: colors[..., i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual),
+    return ({f: colors[..., i] for i, f in enumerate(COLOR_FIELDS)}, jnp.concatenate(residual),
             losses)
 
 

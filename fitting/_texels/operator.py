@@ -24,8 +24,6 @@ __all__ = ["CORNER", "STENCIL", "Block", "Coupling", "TexturedProblem", "Texture
 STENCIL = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 # A lookup's taps: offsets `(down, right)` from its corner texel, in texels.
 CORNER = ((0, 0), (0, 1), (1, 0), (1, 1))
-# The colour fields in the order of a pixel's taps.
-_FIELDS = ("emission", "ambient", "diffuse", "specular")
 
 
 @dataclasses.dataclass(frozen=True)

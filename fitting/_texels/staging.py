@@ -10,6 +10,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
+from difflight._material import COLOR_FIELDS
 from difflight._shade import blend_weights
 
 from .._cache import Program
@@ -17,7 +18,6 @@ from .._problem import Problem, _light_of_field
 from .factor import factor_problem
 from .normal import _entries
 from .operator import (
-    _FIELDS,
     STENCIL,
     Block,
     Coupling,
@@ -67,7 +67,7 @@ def _blocks(scene: dl.Scene, problem: Problem, user_free) -> tuple[Block, ...]:
     textured fields too), a texture or a constant; free where the user freed it."""
     blocks, offset = [], 0
     user = dict(user_free.materials)
-    for field in _FIELDS:
+    for field in COLOR_FIELDS:
         for m in dict(problem.free.materials).get(field, ()):
             texture = scene.textures.get(m, field)
             shape = None if texture is None else texture.shape
@@ -105,7 +105,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
             except dl.InputError as e:
                 raise dl.InputError(f"{scene.path or 'scene'}: materials.{names[b.material]}"
                                     f".{b.field}: {e}") from None
-    fields = tuple(f for f in _FIELDS if any(b.field == f for b in blocks))
+    fields = tuple(f for f in COLOR_FIELDS if any(b.field == f for b in blocks))
     views = []
     for view, g, model in zip(problem.views, gbuffers, (v.model for v in scene.views)):
         n, _ = view.blend.shape
