@@ -30,9 +30,7 @@ COARSE_RATIO = 16
 COARSE_LIMIT = 4096
 
 # A coarse unknown's column solved through the fine texels is kept this many texels beyond
-# the texels its column couples to: the fine inverse's couplings decay within it (on the
-# 64x64 textured preset the coarse variances are within 2e-5 of the dense inverse's at 3,
-# 1e-6 at 8; the fine ones' error is the probing's at any margin).
+# the texels its column couples to: the fine inverse's couplings decay within it.
 REACH_MARGIN = 4
 # An unknown whose variance is above this share of the ridge's bound (`factor.RIDGE`) is held
 # by the ridge, not the targets: undetermined.
@@ -103,8 +101,7 @@ def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
 def reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
     """The unknowns `support` (sorted indices) and those within `REACH_MARGIN` texels of them
     in each of these texture blocks (across the edge where it repeats), sorted. A maximum
-    filter over the box the support spans, not the whole texture: at 256^2 one over the
-    whole texture for each of 1025 coarse unknowns took 0.5 s."""
+    filter over the box the support spans, not the whole texture (one per coarse unknown)."""
     out = [support]
     for b in textures:
         low, high = np.searchsorted(support, [b.offset, b.offset + b.size])
@@ -190,7 +187,7 @@ def symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
 
 
 def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
-                      ) -> np.ndarray:
+                     ) -> np.ndarray:
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
     per channel `(3, U)` (zero elsewhere), `normal` its entries (`normal_at`). With the
     fine unknowns `F` (`_fine_blocks`) and the coarse ones `C`,
@@ -205,7 +202,7 @@ def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPAC
     widened by `REACH_MARGIN`) are disjoint sharing a solve. Probing the whole `N` at once
     would count the couplings through a coarse texture (a fine texel's variance shares the
     coarse texel's over its whole footprint, several spacings wide) as part of the
-    diagonal: at 64^2 on the `textured` preset 26% too high (median)."""
+    diagonal, much too high."""
     free = np.asarray(problem.free_mask[0]) > 0
     seen = np.asarray(determined(problem, prior_diagonal(problem, normal)))
     fine_blocks = _fine_blocks(problem)

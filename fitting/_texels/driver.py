@@ -24,14 +24,11 @@ __all__ = ["COLD_DISTANCE", "JACOBIAN_ERROR", "NEWTON_FINISH", "START_STEPS", "S
     "best_start", "material_losses", "newton_finished", "solve_textured"]
 
 
+# A cold start counts as this far (log shininess) from a warm one: its first projection is
+# solved roughly (`CGSettings.tolerances`).
 COLD_DISTANCE = 1.0
-# The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
-# Its candidates' rough solves: to this tolerance, in at most this many CG steps. A limit
-# the solves stop at ranks the candidates by unconverged losses: on a random textured
-# scene at 256^2 the start was 4096 with a limit of 20, 40 or 80 (truth 11.3; the outer
-# solve settled at 187, a local minimum, RMSE 4e-4 on exact targets), 114 with 200, from
-# which it reached the truth. On the textured preset at 128^2 the grid's solves take 2-32
-# steps (109 in all; 90 with a limit of 20).
+# The start grid's rough solves: to this tolerance, in at most this many CG steps (a limit the
+# solves stop at ranks the candidates by unconverged losses, and can pick a local minimum).
 START_TOLERANCE = 1e-3
 START_STEPS = 200
 
@@ -39,15 +36,14 @@ START_STEPS = 200
 # `max(t, NEWTON_FINISH sqrt(t))`, `t = atol + rtol |y|`, and takes that step to first
 # order (the point, its unknowns and residual along their Jacobians), at no further
 # projection: what that neglects is the next step, about `C d^2 <= C NEWTON_FINISH^2 t`,
-# within the tolerance for a curvature `C` below 1e4 (about 30 at the textured preset's
-# last points). On the 256^2 preset the outer solve then stops one point sooner (the last
-# one's step was 1.3e-8, against a tolerance of 4.7e-10).
+# within the tolerance for a curvature `C` below 1e4.
 NEWTON_FINISH = 1e-2
+# The multi-start grid of shininess values (as `fitting._varpro.START_GRID`).
 _START_GRID = (1.0, 4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
 
 
 def material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, "3 U"]
-                     ) -> tuple[Float[Array, " M"], Float[Array, "3 U"]]:
+                    ) -> tuple[Float[Array, " M"], Float[Array, "3 U"]]:
     """Each material's share of the projected loss (materials own disjoint pixels), from a
     rougher solve started at `warm` (it only ranks the start candidates), and the unknowns
     it found."""
@@ -56,8 +52,8 @@ def material_losses(problem: TexturedProblem, log_shininess, warm: Float[Array, 
     left, pulled = _pulled(problem, bases)
     x, _ = _solve_unknowns(problem, bases, normal, START_TOLERANCE, START_STEPS, warm, pulled)
     # `|A_free x - left|^2 = x^T N x - 2 x^T A^T left + |left|^2` per material, through the
-    # normal matrix (a product, against a pass over the pixels: at 256^2 ~4 against ~24 ms);
-    # the unknowns of a block are its material's.
+    # normal matrix (a product, cheaper than a pass over the pixels); the unknowns of a
+    # block are its material's.
     free = x * problem.free_mask
     share = jnp.sum(free * (normal_product(problem, normal, free) - 2.0 * pulled), axis=0)
     losses = jnp.zeros(problem.shininess.shape, x.dtype)
@@ -79,7 +75,7 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     candidates = jnp.concatenate([given[None], jnp.broadcast_to(
         grid[:, None], (grid.size, given.size))])
     # Each candidate's solve starts from the one before's unknowns (the colour texture
-    # hardly moves with the shininess: at 128^2 145 CG steps in all instead of 180).
+    # hardly moves with the shininess).
     _, losses = jax.lax.scan(lambda x, c: material_losses(problem, c, x)[::-1],
                              problem.start, candidates)
     losses = losses[:, jnp.asarray(problem.shininess_free)]
@@ -145,9 +141,8 @@ def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettin
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
         if hasattr(state, "aux"):  # the last accepted point's, from the first step on
             aux = state.aux
-            # A projection whose CG ran out of steps leaves noise no further point removes
-            # (on random textured scenes near the solution, every point's 4000 steps): the
-            # result then says the CG solve did not converge, at once.
+            # A projection whose CG ran out of steps leaves noise no further point removes:
+            # the result then says the CG solve did not converge, at once.
             terminate = (terminate | newton_finished(solver, aux)[0]
                          | (aux[5] >= settings.max_steps))
         else:
@@ -174,8 +169,7 @@ def newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
     residual is a function of the shininess alone, so a point the step would hardly move
     has converged, whatever noise the projections leave in the residual; optimistix's own
     test also wants every entry of the residual to change by less than `atol`, which that
-    noise can exceed at every point (at 512^2 the outer solve went on and on, each point's
-    solves one CG step long)."""
+    noise can exceed at every point, so that the outer solve would not stop."""
     y, jac_r, residual = aux[0], aux[3], aux[4]
     normal = jac_r @ jac_r.T
     ridge = 1e-12 * jnp.trace(normal) + jnp.finfo(normal.dtype).tiny
@@ -193,7 +187,7 @@ def _final(problem: TexturedProblem, y):
 
 # A derivative solve to a tolerance `t` leaves each column of the projected residual's
 # Jacobian off by up to about `JACOBIAN_ERROR * t` of the lobe's own motion `|dA x|`
-# (measured: 4 t on a random textured scene; `CGSettings`' `J^T J` within `(75 t)^2`).
+# (a bound with room: `CGSettings`' `J^T J` is within `(75 t)^2`).
 JACOBIAN_ERROR = 75.0
 
 
@@ -226,10 +220,9 @@ def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
     `settings.derivative_tolerance`), solved again to `settings.tolerance` where some
     shininess's column is within that error of zero (`_unsure`): a shininess the targets do
     not determine (its lobe's motion made up for exactly by the unknowns) would otherwise
-    show the solves' error as its curvature `|J_k|^2`, and be reported determined (on a
-    random textured scene 2.9e-9 at 1e-4 against 2e-24 at 1e-12, with the projected RMSE
-    below 1e-12 from a shininess of 30 to 3000). The test is a program of its own, and the
-    solves again another, compiled only where some column is unsure."""
+    show the solves' error as its curvature `|J_k|^2`, and be reported determined. The test
+    is a program of its own, and the solves again another, compiled only where some column
+    is unsure."""
     jac_x, jac_r = jacobians
     if not np.any(np.asarray(_unsure(problem, y, x, jac_r, settings))):
         return jacobians
@@ -243,16 +236,15 @@ def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
     on the projected residual), then the closed-form unknowns there; the projections' CG
     solves as `settings` says (by default the points far from the last accepted one to as
     little as 1e-6: `CGSettings.tolerances`; the derivatives to 1e-4, where `J^T J` is
-    within 6e-5: at 128^2 the outer solve's CG steps 236 -> 162, its points as many).
+    within 6e-5: fewer CG steps for as many points).
     **Returns:** `(x, y, result, steps, cg_steps, residual, jacobians)`, `jacobians` the
     unknowns' and the residual's by the free log-shininess (`_jacobians`; `None` with no
     free shininess)."""
     # Levenberg-Marquardt's steps solve its normal equations as a diagonal: materials own
     # disjoint pixels and unknowns, so each shininess's column of the projected residual's
     # Jacobian has its own rows and `J^T J` is diagonal. optimistix's default QR of the
-    # whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on this machine's CPU it
-    # gave different steps for the same Jacobian: at 256^2, in one run of four, a first
-    # step 17x too long (to shininess 1.5 from 49.6, truth 40), which cost 250 CG steps.
+    # whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on a CPU it gave different
+    # steps for the same Jacobian from run to run (some far too long).
     solver = use_block_normal(solver, range(len(problem.shininess_free)))
     if problem.shininess_free:
         y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(

@@ -27,13 +27,8 @@ __all__ = ["RIDGE", "Factor", "HostFactors", "factor_problem", "nested_dissectio
 # Every sparse factorization holds `N + RIDGE diag(N)` (`Factor`), and the analysis's
 # Schur complement the same ridge: an unknown's variance is then at most `1 / (RIDGE d)`,
 # and one whose variance is above RIDGE_SHARE of that bound is held by the ridge, not the
-# targets, and reported undetermined. The bound caps a standard error at the noise floor at
-# about the targets' RMS over `sqrt(d)`, below THRESHOLD for a texel a few pixels read: at
-# 512^2 from 8 views at 256^2 the worst texel of the top row (read by few pixels, with the
-# bottom row across the wrap) sat at 0.99 of the bound, its standard error at the floor
-# 0.36, its value off by 78% (15 more texels are now undetermined, 47 in all); on
-# `--random`'s scene 5 with textures, six texels the ambient colour trades with were off by
-# up to 60%.
+# targets, and reported undetermined: the bound caps a standard error at the noise floor
+# below THRESHOLD for a texel a few pixels read, which would otherwise pass as determined.
 RIDGE = 1e-12
 
 
@@ -55,7 +50,8 @@ class HostFactors:
         self.index, self.factors = index, factors
 
     def release(self) -> None:
-        """Free the factorizations (at 1024^2 3 GB): the solves with them are done."""
+        """Free the factorizations (gigabytes for a large texture): the solves with them are
+        done."""
         self.index, self.factors = None, None
 
     def solve(self, v: np.ndarray) -> np.ndarray:
@@ -97,11 +93,7 @@ def factor_problem(problem: TexturedProblem) -> TexturedProblem:
     (`HostFactors`) over the unknowns `determined` counts there at the fixed entries, which it
     counts there from then on (`factored_seen`): a solve zeroes the right-hand side of the
     unknowns it does not count, and a factorization that held one of them solved a system
-    it no longer fitted. At 1024^2 from 8 views at 512^2 the ambient constant's diagonal
-    (a sum over every pixel) put the floor at 1.5e-6, above some read texels' diagonals:
-    their rows' zeros left a component along a direction the factorization held only by its
-    1e-12 ridge, and the factored solve came out at 1e14 (the fit's RSS at 3.5e22, at every
-    shininess)."""
+    it no longer fitted (along a direction only its ridge holds: the solve runs off)."""
     couplings, factored = problem.couplings, problem.factored
     mask = np.zeros(problem.size, bool)
     for k in factored:
@@ -169,14 +161,11 @@ class Factor:
     """A sparse LU factorization of a symmetric positive (semi)definite matrix in a
     nested-dissection order (`nested_dissection`, from the unknowns' texel positions):
     SuperLU on the reordered matrix, in its symmetric mode with the pivots on the diagonal
-    (a positive definite matrix needs no others). Against SuperLU's own minimum-degree
-    order of `A + A^T` (half COLAMD's fill), on the textured preset's colour texture: at
-    256^2 the factorization 0.62 -> 0.32 s, fill 8.2 -> 7.0 M, solves a tenth faster; at
-    512^2 5.1 -> 1.9 s, fill 40 -> 32 M, solves a fifth faster; the order itself 0.1 and
-    0.6 s. A relative ridge (`RIDGE`) on the diagonal keeps a singular matrix (texels read
-    only in a fixed combination) factorable: their variances come out near the ridge's
-    bound, not a crash; a well-determined variance moves by about its condition number
-    times the ridge."""
+    (a positive definite matrix needs no others): less fill and faster factorizations and
+    solves than SuperLU's own minimum-degree order of `A + A^T`. A relative ridge (`RIDGE`)
+    on the diagonal keeps a singular matrix (texels read only in a fixed combination)
+    factorable: their variances come out near the ridge's bound, not a crash; a
+    well-determined variance moves by about its condition number times the ridge."""
 
     def __init__(self, matrix: scipy.sparse.spmatrix, position: np.ndarray):
         self.order = nested_dissection(matrix, position)
@@ -198,7 +187,7 @@ HEAVY_CROSSING = 4.0
 
 
 def nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf: int = 16
-                       ) -> np.ndarray:
+                      ) -> np.ndarray:
     """A fill-reducing order of a symmetric sparse matrix's unknowns from their positions
     `(n, 2)`: each part is split at the median of its wider extent, the unknowns that
     cover the couplings between the halves (the separator) are ordered after both, and
@@ -236,10 +225,8 @@ def nested_dissection(matrix: scipy.sparse.spmatrix, position: np.ndarray, leaf:
             cut = (a >= 0) & (b >= 0) & (a != b) & (part[first] == part[second])
             # The couplings across the cut are covered by their first half's ends, but for
             # those of an unknown with far more of them than most (a coarse texel beside
-            # the cut, coupled to a wide patch of fine ones): it covers its own. With the
-            # first half's ends alone, a 64^2 specular texture beside a 512^2 colour one
-            # filled in 3.9x as much as minimum degree; with this 0.64x (factored in a
-            # quarter of its time).
+            # the cut, coupled to a wide patch of fine ones): it covers its own (the first
+            # half's ends alone fill in several times as much beside a coarse texture).
             low, high = np.where(a[cut] == 0, first[cut], second[cut]), np.where(
                 a[cut] == 0, second[cut], first[cut])
             ends = np.concatenate([low, high])

@@ -138,9 +138,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         reason = "the loss or the parameters are not finite"
     # A least-squares solution leaves no more than every free colour at zero would: with
     # every unknown block free, the (weighted) targets less the fixed light. More is a
-    # solve that ran off (at 1024^2 from 8 views at 512^2 the first projection's RSS was
-    # 3.5e22 while a factorization held texels the solves left out, `factor_problem`, and
-    # the fit stopped at a shininess of 5e276, reported converged).
+    # solve that ran off, which would otherwise be reported converged.
     if (not reason and all(b.free for b in staged.blocks)
             and rss > 1.01 * sum(float(np.sum(np.asarray(v.target) ** 2))
                                  for v in staged.views)):

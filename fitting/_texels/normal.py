@@ -17,10 +17,8 @@ __all__ = ["FAINT", "determined", "normal_at", "normal_diagonal", "normal_entrie
 
 
 # An unknown whose normal-matrix diagonal is below this much of its material's largest is
-# not solved for (`determined`). On a random textured scene at 256^2 with 1e-12 the projections'
-# CG could not reach 1e-12 (4000 steps a point) and the outer solve never settled (256
-# steps, 9 minutes); with 1e-10, 12 steps, the shininess within 3e-9 (1e-8: within 1e-6,
-# the texels left at their start biasing it).
+# not solved for (`determined`): lower, CG cannot reach 1e-12 on such unknowns; higher, the
+# texels left at their start bias the shininess.
 FAINT = 1e-10
 
 
@@ -56,7 +54,7 @@ def normal_entries(problem: TexturedProblem, bases) -> tuple[Float[Array, "C PK"
 
 
 def normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], only=None
-                    ) -> Float[Array, "3 U"]:
+                   ) -> Float[Array, "3 U"]:
     """`A^T A v` from the assembled entries: per coupling, a stencil's shifted copies, the
     block sums of a strided stencil's transpose, or an ELL gather of its columns (entries
     of one channel broadcast against `v`'s three); `only(row, column)`: the couplings
@@ -88,7 +86,7 @@ def normal_product(problem: TexturedProblem, normal, v: Float[Array, "3 U"], onl
                                          (1, 1, sy, sx))
             part = sum(jnp.roll(sums[:, k], (dy, dx), axis=(1, 2))
                        for k, (dy, dx) in enumerate(STENCIL)).reshape(3, -1)
-        else:  # at 256^2 the gather of a constant's row took 0.6 ms of a 4.8 ms product
+        else:  # a row holding every column (`whole`) needs no gather
             values = own[:, None, :] if coupling.whole else own[:, coupling.neighbours]
             part = jnp.sum(entries.reshape(-1, row.size, coupling.width) * values, axis=-1)
         parts[coupling.row] = parts[coupling.row] + part if coupling.row in parts else part

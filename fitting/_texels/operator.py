@@ -313,7 +313,7 @@ def apply(problem: TexturedProblem, bases, x: Float[Array, "3 U"], only=None) ->
 
 
 def apply_transpose(problem: TexturedProblem, bases, residuals, only=None
-                     ) -> Float[Array, "3 U"]:
+                    ) -> Float[Array, "3 U"]:
     """`A^T r`: each pixel's weighted residual onto the unknowns it reads (those of the
     blocks `only` keeps, if given; zero elsewhere)."""
     parts = {}
@@ -350,6 +350,6 @@ def _pulled(problem: TexturedProblem, bases) -> tuple[list, Float[Array, "3 U"]]
     left = _left(problem, bases)
     if problem.still_pulled is None:
         return left, apply_transpose(problem, bases, left)
-    # The still blocks' share as staged (at 256^2 ~15 ms of a pass's ~23).
+    # The still blocks' share as staged (most of a pass).
     return left, problem.still_pulled + apply_transpose(
         problem, bases, left, lambda b: _moves(problem.views, b))

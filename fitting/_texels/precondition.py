@@ -15,15 +15,11 @@ from .prior import _block_edges
 __all__ = ["TILE", "TILE_SHIFT"]
 
 
-# The block-Jacobi preconditioner's tiles: TILE x TILE texels (4: half the CG steps of
-# Jacobi's on the textured preset; the tile blocks' condition falls from 47 to 11).
+# The block-Jacobi preconditioner's tiles: TILE x TILE texels (about half Jacobi's CG steps).
 TILE = 4
-# Each tile's block is shifted by this much of its own diagonal before it is inverted. A
-# block can be singular where the whole matrix is not (texels only their sum is seen of,
-# at a pole of a UV sphere): with a shift of 1e-12 of its largest entry the preconditioner
-# then amplified those directions 1e12-fold, and CG on a random textured scene ran its
-# 4000 steps without reaching 1e-6 (with this one, 49-81 steps to 1e-12; the textured
-# preset's as many as before).
+# Each tile's block is shifted by this much of its own diagonal before it is inverted: a tile
+# can be singular where the whole matrix is not (texels seen only in sums, at a UV pole), and
+# a tiny shift would amplify those directions past what CG recovers from.
 TILE_SHIFT = 1e-3
 
 
@@ -91,8 +87,8 @@ def _tile_inverse(problem: TexturedProblem, tiles: Tiles, entries: Float[Array, 
 
 def _spd_inverse(matrix: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
     """Batched inverse of symmetric positive definite matrices by Gauss-Jordan elimination
-    (no pivoting needed): plain XLA operations. With `jnp.linalg.eigh` here instead, the
-    compiled Levenberg-Marquardt loop hung on its second call on this machine's CPU."""
+    (no pivoting needed): plain XLA operations (`jnp.linalg.eigh` here hung the compiled
+    Levenberg-Marquardt loop on its second call on a CPU)."""
     n = matrix.shape[-1]
     augmented = jnp.concatenate([matrix, jnp.broadcast_to(jnp.eye(n, dtype=matrix.dtype),
                                                           matrix.shape)], axis=-1)

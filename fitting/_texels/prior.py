@@ -47,8 +47,8 @@ def _block_edges(b: Block) -> tuple[np.ndarray, np.ndarray]:
 def _edge_differences(b: Block, texels: Float[Array, "3 h w"]) -> list:
     """A texture's differences `x_i - x_j` over its 4-neighbour pairs (`_block_edges`' pairs,
     in its order), per axis `(3, h', w')` from a roll and a slice of the texture: the
-    pairs as index arrays would be constants of the compiled program, which XLA folds (at
-    1024^2 a scatter over 2 M pairs took over 9 s to fold)."""
+    pairs as index arrays would be constants of the compiled program, which XLA folds (for
+    seconds at a large texture)."""
     h, w = b.shape
     out = []
     for axis, length in ((1, h), (2, w)):

@@ -33,8 +33,7 @@ __all__ = ["DISTANCE_TOLERANCE", "CGSettings", "linearized", "project", "solve"]
 
 # The outer solve's projections: a point `d` (log shininess) from the warm start's is solved
 # to `DISTANCE_TOLERANCE * d^2` (relative), within `CGSettings`' bounds; a cold start counts
-# as COLD_DISTANCE away. On the 256x256 textured preset a projection at 1e-6 is
-# within 1e-2 of the exact one, at 1e-10 within 6e-7 (the normal matrix's condition ~1e4).
+# as COLD_DISTANCE away.
 DISTANCE_TOLERANCE = 1e-4
 
 
@@ -44,7 +43,7 @@ class CGSettings:
     largest entry) and step limit; the derivative's solves (`_jacobians`) stop at
     `derivative_tolerance`: they only steer the outer solve and its standard errors (at an
     exact projection the gradient `J^T r` does not depend on their error, as `A^T r = 0`;
-    `J^T J` is off by about `(75 t)^2` relative at a tolerance `t`, measured at 128^2). With
+    `J^T J` is off by about `(75 t)^2` relative at a tolerance `t`). With
     `loosest` above `tolerance`, a point far from the one its solves start from is solved
     more roughly (`tolerances`)."""
 

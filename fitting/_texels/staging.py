@@ -40,10 +40,8 @@ __all__ = ["BYTES_PER_TEXEL", "FACTOR_TEXELS", "stage_textured", "textured_free"
 # The textures whose entries do not move with the shininess are factored from this many
 # texels (in all) up (`_factored_blocks`).
 FACTOR_TEXELS = 512 * 512
-# A free texture's memory per texel, counted against the fit's limit before staging (on
-# top of its pixels'): measured peaks of the textured preset from 8 views at half its
-# texture's size, less the process before staging, 9.5 kB per texel at 512^2 and 8.3 kB at
-# 1024^2 (the factorizations, of the fit and then of the analysis, most of it), rounded up.
+# A free texture's memory per texel, counted against the fit's limit before staging (on top
+# of its pixels'): measured peaks, mostly the factorizations of the fit and the analysis.
 BYTES_PER_TEXEL = 10240
 
 
@@ -181,7 +179,7 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
 @Program
 def _texture_taps(shape: tuple[int, int], uv: Float[Array, "N 2"], wrap: str, filter: str):
     """`dl.texture_taps`, compiled (and kept on disk: staging calls it per view and texture,
-    where its two dozen operations one by one cost a fresh process ~0.5 s at 256^2)."""
+    and its two dozen operations one by one cost a fresh process more)."""
     return dl.texture_taps(shape, uv, wrap=wrap, filter=filter)
 
 
@@ -207,7 +205,7 @@ def _still_arrays(problem: TexturedProblem):
     """What does not move with the shininess, staged once: the couplings' entries and the
     tiles' inverses (`None` for moving ones) and, where no fixed block's light moves,
     `still_pulled`. One compiled program (kept on disk), not a few hundred operations one
-    by one: those cost a fresh process ~2.5 s at 256^2."""
+    by one."""
     bases = [v.basis for v in problem.views]  # the staged bases hold the still light
     fixed = tuple(None if c.moving else _entries(problem, bases, c) for c in problem.couplings)
     inverses = tuple(None if problem.couplings[t.coupling].moving else
@@ -233,9 +231,8 @@ def _factored_blocks(blocks: tuple[Block, ...], couplings: tuple[Coupling, ...],
     `min_texels` texels in all: factored once, and eliminated exactly in every solve
     (`solve`). Constants stay out (their dense rows make the minimum-degree order slow).
     Small textures are solved by CG instead, as a factored solve's triangular solves cost
-    more than the CG steps it saves (at 128^2 on the textured preset the solve took 3.0 s
-    instead of 0.9 s), while at 1024^2 from 8 views at 512^2 (two pixels per texel) CG
-    needed over 600 steps of 0.55 s to 1e-6."""
+    more than the CG steps it saves; large ones, with few pixels per texel, need hundreds of
+    CG steps."""
     candidates = tuple(c.row for c in couplings if c.row == c.column and not c.moving
                        and blocks[c.row].shape is not None)
     return candidates if sum(blocks[k].size for k in candidates) >= max(min_texels, 1) else ()
@@ -294,7 +291,7 @@ def _stencil_of(views, p: int, q: int, row: Block, column: Block
 def _unique(keys: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
     """`np.unique(keys, return_inverse=True)` of keys in `[0, bound)`: by marking them in a
     table where it is no larger than a few times the keys (a constant's coupling to a
-    texture: at 256^2 a twentieth of the time of the sort), else by the sort."""
+    texture: much faster than the sort), else by the sort."""
     if bound > 4 * keys.size:
         return np.unique(keys, return_inverse=True)
     seen = np.zeros(bound, bool)
