@@ -15,7 +15,8 @@ from .._analysis import STEP_ADVICE, FitResult, solver_reason
 from .._identify import THRESHOLD
 from .._params import MATERIAL_FIELDS, resolve_free
 from .._problem import build_problem
-from .analysis import COARSE_LIMIT, _coarse_textures, _fine_blocks, analyse_textured
+from . import analysis
+from .analysis import _coarse_textures, _fine_blocks, analyse_textured
 from .driver import solve_textured
 from .factor import RIDGE
 from .normal import FAINT
@@ -155,10 +156,10 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     if probed:
         fields = ", ".join(f"{names[staged.blocks[k].material]}.{staged.blocks[k].field}"
                            for k in probed)
-        notes.append(f"texel standard errors: more than {COARSE_LIMIT} coarse unknowns, so the "
-                     f"coarse textures ({fields}) are probed with the fine ones: the fine "
-                     "texels' standard errors can be too high (on the textured preset by 13% "
-                     "median)")
+        notes.append(f"texel standard errors: more than {analysis.COARSE_LIMIT} coarse "
+                     f"unknowns, so the coarse textures ({fields}) are probed with the fine "
+                     "ones: the fine texels' standard errors can be too high (on the "
+                     "textured preset by 13% median)")
     return FitResult(
         materials=dict(zip(names, materials)),
         std_errors={n: {f: std[n][f] for f in MATERIAL_FIELDS if f in std[n]}
