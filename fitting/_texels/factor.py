@@ -40,11 +40,11 @@ class HostFactors:
 
     A compiled solve reaches them through `traced_solve`, whose callback closes over this
     object: nothing looks them up elsewhere. Lifetime: made when the problem is staged
-    (`factor_problem`) and held by that problem alone, as a static field equal only to itself,
-    so each staged problem compiles its own solves (and, holding a host object, has no name
-    across processes: `fitting._cache.Program` compiles it as `filter_jit` does);
-    `release` frees the factorizations once the solves with them are done, after which a
-    solve raises."""
+    (`factor_problem`) and held by that problem, as a static field equal only to itself (and
+    so by the programs compiled for it: each staged problem compiles its own solves, and,
+    holding a host object, has no name across processes, so `fitting._cache.Program`
+    compiles it as `filter_jit` does). `release` frees the factorizations once the solves
+    with them are done (`fit_textured` does, before its analysis); a solve after it raises."""
 
     def __init__(self, index: list[np.ndarray], factors: list):
         self.index, self.factors = index, factors
