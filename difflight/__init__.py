@@ -9,7 +9,7 @@ from ._color import (
     srgb_decode as srgb_decode,
     srgb_encode as srgb_encode,
 )
-from ._errors import InputError as InputError
+from ._errors import InputError as InputError, InputNote as InputNote
 from ._gbuffer import GBuffer as GBuffer
 from ._implicit import sphere_gbuffer as sphere_gbuffer
 from ._io import (
@@ -59,6 +59,7 @@ from ._phong import (
     stage as stage,
 )
 from ._raster import (
+    LoadedMesh as LoadedMesh,
     MeshGroups as MeshGroups,
     RasterObject as RasterObject,
     load_mesh as load_mesh,
@@ -67,6 +68,7 @@ from ._raster import (
     primitive_mesh as primitive_mesh,
     rasterize as rasterize,
     transform_mesh as transform_mesh,
+    transform_normals as transform_normals,
     welded_vertex_normals as welded_vertex_normals,
 )
 from ._safe import safe_normalize as safe_normalize

@@ -7,20 +7,20 @@ here is NumPy float64; the shading core only ever sees the resulting `GBuffer`.
 import dataclasses
 import difflib
 import inspect
-import io
 import os
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import trimesh
+from jaxtyping import Float
 
 from ._camera import Camera
 from ._errors import InputError
 from ._gbuffer import GBuffer
 from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, mesh_file_estimate, primitive_faces
+from ._obj import read_obj
 
 
 _MESH_FORMATS = ("obj", "ply", "stl", "off", "glb")
@@ -43,8 +43,9 @@ class RasterObject:
     - `back_material`: index of the material used on the back side (one, or per face);
         `None` means `material`.
     - `flat`: shade with the face normal instead of interpolated vertex normals.
-    - `vertex_normals`: `(V, 3)` vertex normals overriding trimesh's angle-weighted ones; they
-        are normalised before use. Ignored when `flat`.
+    - `vertex_normals`: `(V, 3)` vertex normals overriding trimesh's angle-weighted ones (a
+        file's, `LoadedMesh.normals` placed by `transform_normals`); they are normalised
+        before use, and a zero row takes the face normal at that corner. Ignored when `flat`.
     - `uv`: `(V, 2)` texture coordinates per vertex, or `None`. A mesh with UVs has its
         vertices split where UVs differ (a seam), and one with materials per face where the
         material changes (OBJ's loader splits its groups): their default normals are computed
@@ -74,12 +75,16 @@ def mesh_uv(mesh: trimesh.Trimesh) -> np.ndarray | None:
     return uv if uv.ndim == 2 and uv.shape[1] == 2 and np.isfinite(uv).all() else None
 
 
-def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray, *,
+                          groups: np.ndarray | None = None) -> np.ndarray:
     """Angle-weighted vertex normals of the surface with vertices at equal positions merged
     (as trimesh computes them), given back per original vertex: a UV seam, where a loader
-    splits vertices, stays smooth."""
-    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    welded = trimesh.Trimesh(vertices=unique, faces=inverse.reshape(-1)[faces], process=False)
+    splits vertices, stays smooth. With `groups` `(V,)`, only vertices of equal group merge
+    (an OBJ's smoothing groups)."""
+    keys = vertices if groups is None else np.column_stack([vertices, groups])
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    welded = trimesh.Trimesh(vertices=unique[:, :3], faces=inverse.reshape(-1)[faces],
+                             process=False)
     return np.asarray(welded.vertex_normals, np.float64)[inverse.reshape(-1)]
 
 
@@ -93,20 +98,31 @@ class MeshGroups(NamedTuple):
     libraries: tuple[Path, ...]
 
 
+class LoadedMesh(NamedTuple):
+    """A mesh file as `load_mesh_groups` reads it: the mesh, an OBJ's material groups (or
+    `None`), and the normals the file states, `(V, 3)` in the mesh's own space (an OBJ's `vn`
+    and smoothing groups, `difflight._obj.ObjMesh.normals`; a PLY's `nx ny nz`), or `None`
+    where it states none (the renderer computes them, see `RasterObject`)."""
+
+    mesh: trimesh.Trimesh
+    groups: MeshGroups | None
+    normals: np.ndarray | None
+
+
 def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trimesh.Trimesh:
     """Load a triangle mesh from an OBJ, PLY, STL, OFF or GLB file.
 
     The mesh is used as stored: no vertices are merged, dropped or reordered
-    (`process=False`), so vertex indices match the file (an OBJ with `usemtl` groups has its
-    vertices split per group, see `load_mesh_groups`). The geometry of a GLB scene is merged
-    into one mesh with its node transforms applied. STL stores unindexed triangles, so an STL
-    mesh has three vertices per face.
+    (`process=False`), so vertex indices match the file; an OBJ has one vertex per distinct
+    `v/vt/vn` corner (and smoothing group), see `difflight._obj`. The geometry of a GLB scene
+    is merged into one mesh with its node transforms applied. STL stores unindexed triangles,
+    so an STL mesh has three vertices per face.
 
     **Arguments:**
 
     - `path`: the mesh file; the format is chosen by its extension.
     - `budget`: keyword only; counts the memory the file will take (from its size and
-      header) before trimesh reads it, and refuses it over the limit.
+      header) before it is read, and refuses it over the limit.
 
     **Returns:**
 
@@ -117,13 +133,15 @@ def load_mesh(path: str | os.PathLike, *, budget: Budget | None = None) -> trime
     `InputError` naming the path if the file is missing, a directory, of an unsupported format,
     unreadable, has no faces, has NaN/inf vertices, or has face indices out of range.
     """
-    return load_mesh_groups(path, budget=budget)[0]
+    return load_mesh_groups(path, budget=budget).mesh
 
 
-def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
-                     ) -> tuple[trimesh.Trimesh, MeshGroups | None]:
-    """`load_mesh`, and for an OBJ file with `usemtl` lines its faces' material groups
-    (`None` for other files). Faces keep the file's order; UVs are the file's `vt`."""
+def load_mesh_groups(path: str | os.PathLike, *, part: str | None = None,
+                     budget: Budget | None = None) -> LoadedMesh:
+    """`load_mesh`, with an OBJ file's material groups (`usemtl`; `None` for other files)
+    and the normals the file states, as a `LoadedMesh`. Faces keep the file's order; UVs are
+    the file's `vt`. `part` (keyword only) keeps the faces of one `o` or `g` name of an OBJ
+    file (an `InputError` lists the names for one it lacks)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such mesh file")
@@ -135,18 +153,23 @@ def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
         raise InputError(
             f"{path}: unsupported mesh format {'.' + ext!r}; expected one of {expected}"
         )
+    if part is not None and ext != "obj":
+        raise InputError(f"{path}: part {part!r}: only OBJ files have named parts (o, g)")
     if budget is not None:
         estimate, what = mesh_file_estimate(Path(path))
         try:
             budget.add(what, estimate)
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
-    groups = None
+    groups = normals = None
     try:
         if ext == "obj":
-            mesh, groups = _load_obj(Path(path))
+            mesh, groups, normals = _load_obj(Path(path), part)
         else:
             mesh = trimesh.load_mesh(path, file_type=ext, process=False)
+            normals = _ply_normals(mesh) if ext == "ply" else None
+    except InputError:
+        raise
     # trimesh's loaders raise whatever their parser hits (ValueError, IndexError, KeyError,
     # struct.error, ...), so anything from here is reported as an unreadable file.
     except Exception as e:
@@ -166,65 +189,37 @@ def load_mesh_groups(path: str | os.PathLike, *, budget: Budget | None = None
             f"{path}: face indices must lie in [0, {len(vertices) - 1}], "
             f"got [{int(faces.min())}, {int(faces.max())}]"
         )
-    return mesh, groups
+    if normals is not None and (normals.shape != vertices.shape or not np.isfinite(normals).all()):
+        raise InputError(f"{path}: the file's normals must be finite, one per vertex")
+    return LoadedMesh(mesh, groups, normals)
 
 
-def _libraries(folder: Path, names: str) -> list[Path]:
-    """The MTL files an `mtllib` line names: several, space-separated, or one whose name
-    holds spaces (as Blender writes it, unquoted) where the whole line names a file."""
-    whole = folder / names.strip().replace("\\", "/")
-    if " " in names.strip() and whole.is_file():
-        return [whole]
-    return [folder / n.replace("\\", "/") for n in names.split()]
+def _ply_normals(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """A PLY's vertex normals (`nx ny nz`) as trimesh read them, or `None`."""
+    raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data", {})
+    # A dict of columns from an ASCII file, a structured array from a binary one.
+    names = raw.dtype.names or () if isinstance(raw, np.ndarray) else tuple(raw)
+    if not {"nx", "ny", "nz"} <= set(names):
+        return None
+    return np.stack([np.asarray(raw[k], np.float64).reshape(-1) for k in ("nx", "ny", "nz")], 1)
 
 
-def _load_obj(path: Path) -> tuple[trimesh.Trimesh, MeshGroups | None]:
-    """An OBJ file as one mesh, with its `usemtl` groups.
-
-    trimesh's own grouping would not do: it loses the `usemtl` names when the MTL file is
-    missing, and merging groups packs their textures into one atlas, rewriting the UVs. So
-    every `usemtl` stretch becomes an object of its own (`o`, with `split_objects`; the
-    file's own `o`/`g` lines, which only name parts, are dropped) loaded without materials,
-    and the stretches are joined here in file order."""
-    data = path.read_bytes()
-    if not re.search(rb"^[ \t]*usemtl[ \t]", data, re.MULTILINE):
-        return trimesh.load_mesh(str(path), file_type="obj", process=False), None
-    statement = lambda line, word: line.startswith(word) and line[len(word):len(word) + 1] in (
-        b" ", b"\t")
-    lines = data.replace(b"\r\n", b"\n").split(b"\n")
-    names, stretch, libraries = [""], [0], []
-    out = [b"o __stretch0"]
-    for line in lines:
-        text = line.lstrip()
-        if statement(text, b"usemtl"):
-            name = text[6:].strip().decode("utf-8", "replace")
-            if name not in names:
-                names.append(name)
-            stretch.append(names.index(name))
-            out.append(b"o __stretch%d" % (len(stretch) - 1))
-        elif statement(text, b"mtllib"):
-            libraries.extend(_libraries(path.parent, text[6:].decode("utf-8", "replace")))
-            out.append(b"#")
-        elif statement(text, b"o") or statement(text, b"g"):
-            out.append(b"#")
-        else:
-            out.append(line)
-    loaded = trimesh.load(io.BytesIO(b"\n".join(out)), file_type="obj", force="scene",
-                          process=False, split_objects=True, group_material=False,
-                          skip_materials=True)
-    parts = sorted(loaded.geometry.items(), key=lambda item: int(item[0].split("__stretch")[1]))
-    vertices, faces, uvs, group, offset = [], [], [], [], 0
-    for key, part in parts:
-        vertices.append(np.asarray(part.vertices, np.float64))
-        faces.append(np.asarray(part.faces, np.int64) + offset)
-        uvs.append(mesh_uv(part))
-        group.append(np.full(len(part.faces), stretch[int(key.split("__stretch")[1])]))
-        offset += len(part.vertices)
-    has_uv = all(uv is not None for uv in uvs)
-    mesh = trimesh.Trimesh(
-        vertices=np.concatenate(vertices), faces=np.concatenate(faces), process=False,
-        visual=trimesh.visual.TextureVisuals(uv=np.concatenate(uvs)) if has_uv else None)
-    return mesh, MeshGroups(tuple(names), np.concatenate(group), tuple(libraries))
+def _load_obj(path: Path, part: str | None
+              ) -> tuple[trimesh.Trimesh, MeshGroups | None, np.ndarray | None]:
+    """An OBJ file (or one part) as one mesh, its `usemtl` groups and its normals."""
+    obj = read_obj(path, part=part)
+    visual = None if obj.uv is None else trimesh.visual.TextureVisuals(uv=obj.uv)
+    mesh = trimesh.Trimesh(vertices=obj.vertices, faces=obj.faces, process=False,
+                           visual=visual)
+    groups = None if obj.face_material is None else MeshGroups(
+        obj.material_names, obj.face_material, obj.libraries)
+    normals = obj.normals
+    smooth = obj.faces[obj.smoothing[obj.faces[:, 0]] >= 0] if normals is not None else ()
+    if len(smooth):  # faces without `vn`, smooth within their smoothing group
+        members = np.unique(smooth)
+        welded = welded_vertex_normals(obj.vertices, smooth, groups=obj.smoothing)
+        normals[members] = welded[members]
+    return mesh, groups, normals
 
 
 def primitive_mesh(name: str, params: Mapping, *, budget: Budget | None = None
@@ -317,6 +312,16 @@ def _rotation(rotate_deg: np.ndarray) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def _placement(scale: _Numbers, rotate_deg: _Numbers) -> tuple[np.ndarray, np.ndarray]:
+    """The checked `(scale (3,), rotation (3, 3))` of `transform_mesh`."""
+    if np.ndim(scale) == 0:
+        scale = [scale] * 3
+    scale = _vector3(scale, "`transform_mesh(scale=...)`")
+    if (scale == 0.0).any():
+        raise InputError(f"`transform_mesh(scale=...)` must be non-zero, got {scale.tolist()}")
+    return scale, _rotation(_vector3(rotate_deg, "`transform_mesh(rotate_deg=...)`"))
+
+
 def transform_mesh(
     mesh: trimesh.Trimesh,
     *,
@@ -327,7 +332,8 @@ def transform_mesh(
     """Place a mesh in the world: scale, then rotate, then translate.
 
     Each vertex maps to `R @ (s * v) + t` with `R = Rz @ Ry @ Rx`: the rotation about x is
-    applied first, then about y, then about z (right-handed, degrees).
+    applied first, then about y, then about z (right-handed, degrees). `transform_normals`
+    places the normals a file gives with it.
 
     A mirroring scale (an odd number of negative factors) would turn the mesh inside out, so the
     winding of every face is flipped to keep face normals pointing outward.
@@ -344,13 +350,8 @@ def transform_mesh(
     A new `trimesh.Trimesh` (`process=False`) with the same faces, in the same order, and
     the same texture coordinates (`mesh_uv`).
     """
-    if np.ndim(scale) == 0:
-        scale = [scale] * 3
-    scale = _vector3(scale, "`transform_mesh(scale=...)`")
-    if (scale == 0.0).any():
-        raise InputError(f"`transform_mesh(scale=...)` must be non-zero, got {scale.tolist()}")
-    matrix = _rotation(_vector3(rotate_deg, "`transform_mesh(rotate_deg=...)`")) * scale
-    vertices = np.asarray(mesh.vertices, dtype=np.float64) @ matrix.T
+    scale, rotation = _placement(scale, rotate_deg)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) @ (rotation * scale).T
     vertices = vertices + _vector3(translate, "`transform_mesh(translate=...)`")
     faces = np.asarray(mesh.faces)
     if np.prod(scale) < 0.0:
@@ -358,6 +359,22 @@ def transform_mesh(
     uv = mesh_uv(mesh)
     visual = None if uv is None else trimesh.visual.TextureVisuals(uv=uv)
     return trimesh.Trimesh(vertices=vertices, faces=faces.copy(), process=False, visual=visual)
+
+
+def transform_normals(
+    normals: Float[np.ndarray, "V 3"],
+    *,
+    scale: _Numbers = 1.0,
+    rotate_deg: _Numbers = (0.0, 0.0, 0.0),
+) -> Float[np.ndarray, "V 3"]:
+    """The normals of a mesh placed by `transform_mesh` with the same `scale` and
+    `rotate_deg`: mapped by the inverse transpose of its linear part, `R @ (n / s)`, and
+    renormalised, so they stay perpendicular to the placed surface under a non-uniform scale
+    and keep the side the file gave them under a mirroring one (which flips the winding, not
+    the normals). Zero rows (the face normal, `RasterObject.vertex_normals`) stay zero."""
+    scale, rotation = _placement(scale, rotate_deg)
+    placed = (np.asarray(normals, np.float64) / scale) @ rotation.T
+    return _unit_rows(placed, np.zeros(3))
 
 
 def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:

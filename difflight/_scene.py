@@ -11,6 +11,7 @@ import functools
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import Camera
-from ._errors import InputError
+from ._errors import InputError, InputNote
 from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._limits import RENDER_BYTES_PER_PIXEL, Budget, json_depth_error
 from ._material import Material, stack_materials
@@ -52,6 +53,7 @@ _LIGHT_FIELDS = {
     },
 }
 _VIEW_FIELDS = {"camera", "lights", "global_ambient", "target"}
+_NORMAL_MODES = ("file", "smooth", "flat")
 _MATERIAL_DEFAULTS = {
     "ambient": (0.2, 0.2, 0.2), "diffuse": (0.8, 0.8, 0.8), "specular": (0.0, 0.0, 0.0),
     "emission": (0.0, 0.0, 0.0), "shininess": 0.0,
@@ -142,14 +144,17 @@ class _Reader:
 class SceneObject:
     """One object: its world-space mesh, material names and normal mode. `material` is one
     name, or with `face_group` (an OBJ whose `usemtl` groups take their materials from its
-    MTL) one name per group, face `k` showing `material[face_group[k]]`."""
+    MTL) one name per group, face `k` showing `material[face_group[k]]`. `vertex_normals`:
+    `(V, 3)` world-space normals the object is shaded with (`RasterObject.vertex_normals`),
+    or `None` for the rasterizer's own."""
 
     name: str
     mesh: Any  # trimesh.Trimesh, in world space
     material: str | tuple[str, ...]
     back_material: str | None
-    normals: str  # "smooth" or "flat"
+    normals: str  # "file", "smooth" or "flat"
     face_group: np.ndarray | None = None
+    vertex_normals: np.ndarray | None = None
 
     @property
     def material_names(self) -> tuple[str, ...]:
@@ -206,6 +211,7 @@ class Scene:
                     material=material,
                     back_material=None if back is None else self.material_index(back),
                     flat=obj.normals == "flat",
+                    vertex_normals=obj.vertex_normals,
                     uv=mesh_uv(obj.mesh),
                 )
             )
@@ -294,18 +300,39 @@ def _texture(r: _Reader, value: dict, where: str) -> Texture:
     return Texture(np.asarray(image.pixels, np.float64), wrap=wrap, filter=filter)
 
 
-def _material(r: _Reader, value, where: str) -> tuple[Material, dict[str, Texture]]:
+def _stated_fields(r: _Reader, value, where: str) -> dict:
+    """A `materials` entry's fields, checked: only those it states."""
     r.fields(value, where, _MATERIAL_FIELDS)
     fields = {}
-    for name, default in _MATERIAL_DEFAULTS.items():
+    for name in _MATERIAL_DEFAULTS:
+        if name not in value:
+            continue
         if name == "shininess":
-            fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
-        elif isinstance(value.get(name), dict):
+            fields[name] = r.number(value[name], f"{where}.shininess", low=0.0)
+        elif isinstance(value[name], dict):
             fields[name] = _texture(r, value[name], f"{where}.{name}")
         else:
-            given = value[name] if name in value else list(default)
-            fields[name] = r.color(given, f"{where}.{name}")
-    return _with_textures(fields)
+            fields[name] = r.color(value[name], f"{where}.{name}")
+    return fields
+
+
+def merge_material_fields(file_fields: dict, scene_fields: dict
+                          ) -> tuple[Material, dict[str, Texture]]:
+    """One material from what a mesh file and a scene file say of it, field by field.
+
+    **Arguments:**
+
+    - `file_fields`: the fields the mesh file's material of that name states (an MTL's `Kd`
+      as `diffuse`, ...), only those it states: field -> RGB, `Texture`, or for `shininess`
+      a number.
+    - `scene_fields`: the fields the scene file's `materials` entry of that name states, in
+      the same form; each replaces the file's.
+
+    **Returns:** the `Material` (a textured field as its texture's mean) and its textures by
+    field. A field neither states takes GL's default (ambient 0.2, diffuse 0.8, specular,
+    emission and shininess 0).
+    """
+    return _with_textures({**_MATERIAL_DEFAULTS, **file_fields, **scene_fields})
 
 
 def _with_textures(fields: dict) -> tuple[Material, dict[str, Texture]]:
@@ -318,13 +345,21 @@ def _with_textures(fields: dict) -> tuple[Material, dict[str, Texture]]:
     return Material(**{k: jnp.asarray(v) for k, v in colors.items()}), textures
 
 
-def _materials(r: _Reader, value, where: str
-               ) -> tuple[dict[str, Material], MaterialTextures]:
+def _material_entries(r: _Reader, value, where: str) -> dict[str, dict]:
+    """A `materials` block: name -> the fields its entry states (`_stated_fields`)."""
     if not isinstance(value, dict) or not value:
         r.fail(where, "must be an object naming at least one material")
+    return {name: _stated_fields(r, v, f"{where}.{name}") for name, v in value.items()}
+
+
+def _materials(stated: dict[str, dict], file_fields: dict[str, dict]
+               ) -> tuple[dict[str, Material], MaterialTextures]:
+    """The scene's materials (its own entries first, then those only mesh files give), each
+    merged field by field with the mesh file's material of its name (`file_fields`)."""
     materials, textures, slots = {}, [], []
-    for index, (name, v) in enumerate(value.items()):
-        materials[name], own = _material(r, v, f"{where}.{name}")
+    for index, name in enumerate([*stated, *(n for n in file_fields if n not in stated)]):
+        materials[name], own = merge_material_fields(file_fields.get(name, {}),
+                                                     stated.get(name, {}))
         for field, texture in own.items():
             textures.append(texture)
             slots.append((index, field))
@@ -344,7 +379,8 @@ def parse_material_textures(block: Any, *, file: str = "<materials>", folder: Pa
     """`parse_materials`, and the textures of the textured fields: `{name: {field:
     Texture}}` (only the materials that have one)."""
     with jax.enable_x64(True):
-        materials, slots = _materials(_Reader(file, folder=folder), block, "materials")
+        materials, slots = _materials(
+            _material_entries(_Reader(file, folder=folder), block, "materials"), {})
     names = list(materials)
     textures: dict[str, dict[str, Texture]] = {}
     for texture, m, field in zip(slots.textures, slots.materials, slots.fields):
@@ -411,25 +447,27 @@ def _lights(r: _Reader, value, where: str) -> tuple[AbstractLight, ...]:
 
 
 def _mesh(r: _Reader, value, where: str, folder: Path):
-    """The object's mesh and, for an OBJ with `usemtl` lines, its `MeshGroups`."""
-    from ._raster import load_mesh_groups, primitive_mesh
+    """The object's mesh as a `LoadedMesh` (a primitive has no groups and no normals)."""
+    from ._raster import LoadedMesh, load_mesh_groups, primitive_mesh
 
     if not isinstance(value, dict):
         r.fail(where, "must be an object with 'primitive' or 'file'")
     if ("primitive" in value) == ("file" in value):
         r.fail(where, "needs exactly one of 'primitive' or 'file'")
     if "file" in value:
-        r.fields(value, where, {"file"})
+        r.fields(value, where, {"file", "part"})
         path = Path(r.string(value["file"], f"{where}.file"))
         path = path if path.is_absolute() else folder / path
+        part = r.string(value["part"], f"{where}.part") if "part" in value else None
         try:
-            return load_mesh_groups(path, budget=r.budget)
+            return load_mesh_groups(path, part=part, budget=r.budget)
         except InputError as e:
-            r.fail(f"{where}.file", str(e))
+            r.fail(f"{where}.part" if part is not None and "part" in str(e) else
+                   f"{where}.file", str(e))
     params = {k: v for k, v in value.items() if k != "primitive"}
     try:
-        return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params,
-                              budget=r.budget), None
+        return LoadedMesh(primitive_mesh(r.string(value["primitive"], f"{where}.primitive"),
+                                         params, budget=r.budget), None, None)
     except InputError as e:
         r.fail(where, str(e))
 
@@ -441,9 +479,11 @@ class _MtlMaterials:
     def __init__(self, r: _Reader):
         self.r = r
         self.libraries: dict[Path, dict] = {}
-        self.used: dict[str, tuple[Material, dict[str, Texture], MtlMaterial]] = {}
+        self.used: dict[str, tuple[dict, MtlMaterial]] = {}  # name -> (fields, as read)
 
-    def get(self, name: str, libraries: tuple[Path, ...], where: str):
+    def get(self, name: str, libraries: tuple[Path, ...], where: str, *, required: bool):
+        """Look `name` up in `libraries`; `required`: it must be there (the scene's
+        `materials` do not name it)."""
         r = self.r
         for path in libraries:
             if path not in self.libraries:
@@ -455,42 +495,55 @@ class _MtlMaterials:
             if found is None:
                 continue
             if name in self.used:
-                first = self.used[name][2]
+                first = self.used[name][1]
                 if (first.colors, first.maps, first.shininess, first.illum) != (
                         found.colors, found.maps, found.shininess, found.illum):
                     r.fail(where, f"material '{name}' of {path} differs from the one of that "
                                   f"name in {first.file}: rename one (usemtl and newmtl)")
             else:
-                self.used[name] = (*self._material(found, where), found)
+                self.used[name] = (self._fields(found, where), found)
             return
-        named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
-        r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
+        if required:
+            named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
+            r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
 
-    def _material(self, m: MtlMaterial, where: str) -> tuple[Material, dict[str, Texture]]:
+    def _fields(self, m: MtlMaterial, where: str) -> dict:
+        """The material fields the MTL material states (after `illum`, see `difflight._mtl`)."""
         colors, maps = m.fields()
         where = f"{where}: {m.file} line {m.line} (newmtl {m.name})"
         fields = {}
-        for name, default in _MATERIAL_DEFAULTS.items():
-            if name == "shininess":
-                fields[name] = default if m.shininess is None else m.shininess
-            elif name in maps:
+        for name in _MATERIAL_DEFAULTS:
+            if name in maps:
                 texture = _texture(self.r, {"texture": str(maps[name].path),
                                             "wrap": maps[name].wrap}, f"{where}: map_{name}")
                 if name in colors:  # a map is multiplied by its colour statement
                     texture = texture.with_texels(np.asarray(texture.texels)
                                                   * np.asarray(colors[name]))
                 fields[name] = texture
-            else:
-                fields[name] = colors.get(name, default)
-        return _with_textures(fields)
+            elif name in colors:
+                fields[name] = colors[name]
+        if m.shininess is not None:
+            fields["shininess"] = m.shininess
+        return fields
+
+    def notes(self, stated: dict[str, dict]) -> list[str]:
+        """One line per material that takes ambient 1 from `Ka 1 1 1`, as Blender writes for
+        every material (it has no ambient colour): under GL's global ambient 0.2 it brightens
+        by 0.2 times that."""
+        return [f"{m.file} line {m.line} (newmtl {name}): ambient 1 1 1 comes from "
+                "'Ka 1 1 1' (Blender writes it for every material), so the global ambient "
+                f"adds in full; set materials.{name}.ambient in the scene to override"
+                for name, (fields, m) in self.used.items()
+                if "ambient" not in stated.get(name, {})
+                and fields.get("ambient") == (1.0, 1.0, 1.0)]
 
 
 def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             mtl: _MtlMaterials) -> SceneObject:
-    from ._raster import transform_mesh
+    from ._raster import transform_mesh, transform_normals, welded_vertex_normals
 
     r.fields(value, where, _OBJECT_FIELDS, required=("mesh",))
-    mesh, groups = _mesh(r, value["mesh"], f"{where}.mesh", folder)
+    mesh, groups, file_normals = _mesh(r, value["mesh"], f"{where}.mesh", folder)
     scale = value.get("scale", 1.0)
     if isinstance(scale, list):
         scale = r.vector(scale, f"{where}.scale")
@@ -500,12 +553,18 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
         scale = r.number(scale, f"{where}.scale")
         if scale == 0:
             r.fail(f"{where}.scale", "must not be zero")
-    mesh = transform_mesh(
-        mesh,
-        scale=scale,
-        rotate_deg=r.vector(value.get("rotate_deg", [0, 0, 0]), f"{where}.rotate_deg"),
-        translate=r.vector(value.get("translate", [0, 0, 0]), f"{where}.translate"),
-    )
+    rotate_deg = r.vector(value.get("rotate_deg", [0, 0, 0]), f"{where}.rotate_deg")
+    mesh = transform_mesh(mesh, scale=scale, rotate_deg=rotate_deg,
+                          translate=r.vector(value.get("translate", [0, 0, 0]),
+                                             f"{where}.translate"))
+    normals = r.choice(value.get("normals", "file"), f"{where}.normals", _NORMAL_MODES)
+    vertex_normals = None  # the rasterizer's: trimesh's smooth normals (or welded), or flat
+    if file_normals is not None and normals == "file":
+        vertex_normals = transform_normals(file_normals, scale=scale, rotate_deg=rotate_deg)
+    elif file_normals is not None and normals == "smooth":
+        # The loader split the vertices where the file's normals differ: weld them again.
+        vertex_normals = welded_vertex_normals(np.asarray(mesh.vertices, np.float64),
+                                               np.asarray(mesh.faces, np.int64))
     names = {}
     for key in ("material", "back_material"):
         if key in value:
@@ -526,8 +585,8 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             r.fail(f"{where}.mesh.file", f"{before} face{'s come' if before > 1 else ' comes'} "
                                          "before any usemtl: give the object a 'material'")
         for g in np.unique(groups.face):
-            if groups.names[g] not in materials:
-                mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file")
+            mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file",
+                    required=groups.names[g] not in materials)
         names["material"], face_group = groups.names, groups.face
     elif groups is not None:
         # One material over the groups, kept per group: the loader split the vertices where
@@ -539,22 +598,10 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
         mesh=mesh,
         material=names["material"],
         back_material=names.get("back_material"),
-        normals=r.choice(value.get("normals", "smooth"), f"{where}.normals", ("smooth", "flat")),
+        normals=normals,
         face_group=face_group,
+        vertex_normals=vertex_normals,
     )
-
-
-def _with_mtl(materials: dict, textures: MaterialTextures, mtl: _MtlMaterials
-              ) -> MaterialTextures:
-    """Add the MTL materials the objects use to `materials` (after the scene's own), and
-    their textures to `textures`."""
-    maps, slots = list(textures.textures), list(zip(textures.materials, textures.fields))
-    for name, (material, own, _) in mtl.used.items():
-        materials[name] = material
-        for field, texture in own.items():
-            maps.append(texture)
-            slots.append((list(materials).index(name), field))
-    return MaterialTextures(tuple(maps), tuple(m for m, _ in slots), tuple(f for _, f in slots))
 
 
 def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
@@ -575,16 +622,18 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
     # Without a materials block every object takes its materials from its OBJ's MTL.
-    materials, textures = (_materials(r, data["materials"], "materials") if "materials" in data
-                           else ({}, MaterialTextures()))
+    stated = (_material_entries(r, data["materials"], "materials") if "materials" in data
+              else {})
     if not isinstance(data["objects"], list) or not data["objects"]:
         r.fail("objects", "must be a non-empty list")
     mtl = _MtlMaterials(r)
     objects = tuple(
-        _object(r, v, f"objects[{i}]", folder, materials, mtl)
+        _object(r, v, f"objects[{i}]", folder, stated, mtl)
         for i, v in enumerate(data["objects"])
     )
-    textures = _with_mtl(materials, textures, mtl)
+    materials, textures = _materials(stated, {n: f for n, (f, _) in mtl.used.items()})
+    for note in mtl.notes(stated):
+        warnings.warn(note, InputNote, stacklevel=3)
     from ._raster import mesh_uv
 
     names = list(materials)

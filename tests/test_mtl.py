@@ -140,7 +140,7 @@ def _file_corner_uvs():
 def test_obj_groups_keep_the_files_uvs(tmp_path):
     # trimesh's own loader packs two textured materials into one atlas, rewriting the UVs.
     _write(tmp_path)
-    mesh, groups = dl.load_mesh_groups(tmp_path / "strip.obj")
+    mesh, groups, _ = dl.load_mesh_groups(tmp_path / "strip.obj")
     expected, names = _file_corner_uvs()
     uv = dl.mesh_uv(mesh)
     got = uv[np.asarray(mesh.faces)]
@@ -156,7 +156,7 @@ def test_mtllib_names_with_spaces_or_several_libraries(tmp_path):
     it unquoted) is one file where the whole line names one."""
     _write(tmp_path, obj=STRIP_OBJ.replace("mtllib strip.mtl", "mtllib strip materials.mtl"))
     (tmp_path / "strip.mtl").rename(tmp_path / "strip materials.mtl")
-    _, groups = dl.load_mesh_groups(tmp_path / "strip.obj")
+    groups = dl.load_mesh_groups(tmp_path / "strip.obj").groups
     assert groups.libraries == (tmp_path / "strip materials.mtl",)
     with jax.enable_x64(True):
         scene = dl.load_scene(tmp_path / "scene.json")
@@ -167,7 +167,7 @@ def test_mtllib_names_with_spaces_or_several_libraries(tmp_path):
     (tmp_path / "red.mtl").write_text(red)
     (tmp_path / "blue.mtl").write_text("newmtl blue" + blue)
     _write(tmp_path, obj=STRIP_OBJ.replace("mtllib strip.mtl", "mtllib red.mtl blue.mtl"))
-    _, groups = dl.load_mesh_groups(tmp_path / "strip.obj")
+    groups = dl.load_mesh_groups(tmp_path / "strip.obj").groups
     assert groups.libraries == (tmp_path / "red.mtl", tmp_path / "blue.mtl")
     with jax.enable_x64(True):
         assert dl.load_scene(tmp_path / "scene.json").material_names == ("red", "blue")
@@ -336,8 +336,10 @@ def test_groups_do_not_split_the_smooth_normals(tmp_path):
         data = json.loads(path.read_text())
         if material:
             data["objects"][0]["material"] = material
-        data["materials"] = {"red": {"diffuse": [0.5, 0.5, 0.5]},
-                             "blue": {"diffuse": [0.5, 0.5, 0.5]}}
+        # Every field stated, so nothing merges in from the MTL of the grouped file.
+        grey = {"ambient": [0.2] * 3, "diffuse": [0.5] * 3, "specular": [0] * 3,
+                "emission": [0] * 3, "shininess": 0}
+        data["materials"] = {"red": grey, "blue": grey}
         path.write_text(json.dumps(data))
         data["objects"][0]["mesh"]["file"] = "plain.obj"
         data["objects"][0]["material"] = "red"

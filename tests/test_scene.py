@@ -156,7 +156,7 @@ def test_example_objects(example):
     sphere, torus, wave = example.objects
     assert [o.material for o in example.objects] == ["red", "green", "red"]
     assert [o.back_material for o in example.objects] == [None, "inside", None]
-    assert [o.normals for o in example.objects] == ["smooth"] * 3
+    assert [o.normals for o in example.objects] == ["file", "smooth", "file"]
     assert len({o.name for o in example.objects}) == 3
 
     ico = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
@@ -280,7 +280,7 @@ def test_missing_fields_take_gl_defaults(tmp_path):
     assert (view.model.local_viewer, view.model.two_sided) == (False, False)
     assert (view.model.specular_model, view.model.shading) == ("blinn", "phong")
     assert scene.background == (0.0, 0.0, 0.0)
-    assert scene.objects[0].normals == "smooth" and scene.objects[0].back_material is None
+    assert scene.objects[0].normals == "file" and scene.objects[0].back_material is None
 
 
 def test_no_lights_is_allowed(tmp_path):
