@@ -209,10 +209,10 @@ def write_mtl(path: str | os.PathLike, materials: Mapping, *, textures: Mapping 
 
 def write_obj(path: str | os.PathLike, scene, *, mtllib: str) -> Path:
     """Write a `Scene`'s objects as one OBJ file in world space, each face under `usemtl`
-    of its (front) material, with the UVs and the vertex normals the renderer shades with
-    (`vn`; none for flat objects), referring to the material library `mtllib` (a path
-    relative to the OBJ). OBJ has no back materials: a two-sided object's back material
-    is left out. **Returns:** the path."""
+    of its (front) material, with the UVs and the normals the renderer shades with (`vn` per
+    corner, the face normal where a vertex has none; `s 0` and no `vn` for a flat object),
+    referring to the material library `mtllib` (a path relative to the OBJ). OBJ has no back
+    materials: a two-sided object's back material is left out. **Returns:** the path."""
     from ._raster import mesh_uv, object_vertex_normals
 
     path = Path(path)
@@ -222,31 +222,39 @@ def write_obj(path: str | os.PathLike, scene, *, mtllib: str) -> Path:
         vertices = np.asarray(obj.mesh.vertices, np.float64)
         faces = np.asarray(obj.mesh.faces, np.int64).reshape(-1, 3)
         uv = mesh_uv(obj.mesh)
-        normals = None if raster.flat else object_vertex_normals(raster, k)
         lines.append(f"o {'_'.join(obj.name.split()) or f'object{k}'}")
         lines += [f"v {_format(p)}" for p in vertices]
         if uv is not None:
             lines += [f"vt {_format(t)}" for t in uv]
-        if normals is not None:
+        normals, corner_normal = [], None
+        if raster.flat:
+            lines.append("s 0")
+        else:
+            corner = object_vertex_normals(raster, k)[faces]
+            face = np.asarray(obj.mesh.face_normals, np.float64)[:, None, :]
+            corner = np.where((corner == 0).all(axis=-1, keepdims=True), face, corner)
+            normals, corner_normal = np.unique(corner.reshape(-1, 3), axis=0,
+                                               return_inverse=True)
+            corner_normal = corner_normal.reshape(-1, 3)
             lines += [f"vn {_format(n)}" for n in normals]
         names = (np.full(len(faces), obj.material, object) if obj.face_group is None
                  else np.asarray(obj.material, object)[obj.face_group])
         current = None
-        for face, name in zip(faces, names):
+        for f, (face, name) in enumerate(zip(faces, names)):
             if name != current:
                 lines.append(f"usemtl {name}")
                 current = name
             corners = []
-            for i in face:  # v/vt/vn, v//vn, v/vt or v
+            for c, i in enumerate(face):  # v/vt/vn, v//vn, v/vt or v
                 parts = [str(i + 1 + v_offset)]
-                if uv is not None or normals is not None:
+                if uv is not None or corner_normal is not None:
                     parts.append("" if uv is None else str(i + 1 + vt_offset))
-                if normals is not None:
-                    parts.append(str(i + 1 + vn_offset))
+                if corner_normal is not None:
+                    parts.append(str(corner_normal[f, c] + 1 + vn_offset))
                 corners.append("/".join(parts))
             lines.append("f " + " ".join(corners))
         v_offset += len(vertices)
         vt_offset += 0 if uv is None else len(uv)
-        vn_offset += 0 if normals is None else len(normals)
+        vn_offset += len(normals)
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -132,7 +132,7 @@ def _tokens(blob: np.ndarray, separators: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
 
 
-def _per_line(positions: np.ndarray, line_starts: np.ndarray) -> np.ndarray:
+def _per_line(positions: np.ndarray | np.integer, line_starts: np.ndarray) -> np.ndarray:
     return np.searchsorted(line_starts, positions, side="right") - 1
 
 
@@ -149,7 +149,7 @@ def _numbers(lines: _Lines, which: np.ndarray, keyword: str, low: int, high: int
                    f"{keyword}: needs at least {low} numbers, got {counts[short[0]]}")
     tokens = blob.tobytes().split()
     flat = _parse(tokens, np.float64, lambda k: lines.fail(
-        np.flatnonzero(which)[_per_line(begin[k], starts)],
+        np.flatnonzero(which)[_per_line(begin[[k]], starts)[0]],
         f"{keyword}: {tokens[k].decode('utf-8', 'replace')!r} is not a number"))
     out = np.zeros((len(starts), high), np.float64)
     offsets = _offsets(counts)

@@ -11,6 +11,7 @@ import math
 import os
 import runpy
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -474,6 +475,21 @@ def main(argv: list[str] | None = None) -> int:
     use_compilation_cache()
     args = _parser().parse_args(argv)
     args.import_seconds = import_seconds
+    with warnings.catch_warnings():
+        warnings.showwarning = _print_note
+        return _run(args)
+
+
+def _print_note(message, category, filename, lineno, file=None, line=None) -> None:
+    """`warnings.showwarning` for the command line: a difflight note as one line."""
+    if issubclass(category, dl.InputNote):
+        print(f"difflight: note: {message}", file=sys.stderr)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line), end="",
+              file=sys.stderr)
+
+
+def _run(args) -> int:
     try:
         if getattr(args, "max_memory", None) is not None:
             # Every check of this process (scene, meshes, images, fits) reads it there.

@@ -98,13 +98,17 @@ def _light(GL, index: int, light: dl.AbstractLight):
 
 def _corners(obj) -> tuple[np.ndarray, np.ndarray]:
     """Each face's three corners and their normals, unrolled `(3F, 3)`: the vertex normals
-    difflight's rasterizer uses (trimesh's, welded across UV seams), or the face normal for a
-    flat-normal object."""
+    difflight's rasterizer uses (the object's own, trimesh's, welded across UV seams), or the
+    face normal for a flat-normal object."""
     mesh = obj.mesh
     faces = np.asarray(mesh.faces)
     position = np.asarray(mesh.vertices, np.float64)[faces].reshape(-1, 3)
     if obj.normals == "flat":
         normal = np.repeat(np.asarray(mesh.face_normals, np.float64), 3, axis=0)
+    elif obj.vertex_normals is not None:
+        normal = np.asarray(obj.vertex_normals, np.float64)[faces].reshape(-1, 3)
+        none = ~normal.any(axis=1)  # a zero row: the face normal
+        normal[none] = np.repeat(np.asarray(mesh.face_normals, np.float64), 3, axis=0)[none]
     elif dl.mesh_uv(mesh) is not None:  # welded across UV seams, as difflight's
         normal = dl.welded_vertex_normals(np.asarray(mesh.vertices, np.float64),
                                           faces)[faces].reshape(-1, 3)
@@ -130,13 +134,16 @@ def _texture(GL, texture: dl.Texture) -> None:
     GL.glEnable(GL.GL_TEXTURE_2D)
 
 
-def render(scene: dl.Scene, view_index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def render(scene: dl.Scene, view_index: int = 0, *, corners=None
+           ) -> tuple[np.ndarray, np.ndarray]:
     """One view drawn by GL's fixed-function pipeline, into a float buffer with vertex
     clamping as the view's model says and no fragment or read clamping (what difflight's HDR
     render computes). An object whose material has a diffuse texture is drawn with it
     modulating the lit colour (`GL_MODULATE`, the material's diffuse at 1): difflight's
-    textured diffuse where the material has no other colour. **Returns:** `(rgb (H, W, 3),
-    covered (H, W))`, top row first."""
+    textured diffuse where the material has no other colour. `corners`: per object, the
+    `(positions, normals)` `(3F, 3)` of its triangles' corners to draw instead of the scene's
+    (a test's own reading of a mesh file). **Returns:** `(rgb (H, W, 3), covered (H, W))`,
+    top row first."""
     GL, arrays, osmesa = _load()
     view = scene.views[view_index]
     camera, model = view.camera, view.model
@@ -161,7 +168,7 @@ def render(scene: dl.Scene, view_index: int = 0) -> tuple[np.ndarray, np.ndarray
         GL.glLightModeli(GL.GL_LIGHT_MODEL_TWO_SIDE, int(model.two_sided))
         GL.glLightModeli(GL.GL_LIGHT_MODEL_COLOR_CONTROL, GL.GL_SEPARATE_SPECULAR_COLOR
                          if model.separate_specular else GL.GL_SINGLE_COLOR)
-        corners = [_corners(obj) for obj in scene.objects]
+        corners = [_corners(obj) for obj in scene.objects] if corners is None else corners
         points = np.concatenate([p for p, _ in corners])
         distance = np.linalg.norm(points - np.asarray(camera.eye), axis=1)
         near, far = max(distance.min() * 0.5, 1e-3), distance.max() * 2.0

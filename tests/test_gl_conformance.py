@@ -12,7 +12,7 @@ import gl_reference
 import jax
 import numpy as np
 import pytest
-from helpers import dataset
+from helpers import dataset, interior
 
 import difflight as dl
 import fitting
@@ -58,17 +58,6 @@ def _scene(tmp_path=None, *, lights=("directional",), objects=OBJECTS, camera=CA
     return dl.load_scene(tmp_path / "scene.json")
 
 
-def _interior(mask: np.ndarray) -> np.ndarray:
-    """`mask` eroded by one pixel (4-neighbourhood): pixels away from silhouettes."""
-    inner = mask.copy()
-    inner[1:] &= mask[:-1]
-    inner[:-1] &= mask[1:]
-    inner[:, 1:] &= mask[:, :-1]
-    inner[:, :-1] &= mask[:, 1:]
-    inner[0] = inner[-1] = inner[:, 0] = inner[:, -1] = False
-    return inner
-
-
 def _agreement(scene: dl.Scene) -> list[float]:
     """Per view: the share of interior pixels where difflight and GL agree to `RTOL`."""
     with jax.enable_x64(True):
@@ -77,7 +66,7 @@ def _agreement(scene: dl.Scene) -> list[float]:
     for v, (image, gbuffer) in enumerate(zip(ours, scene.gbuffers())):
         gl, covered = gl_reference.render(scene, v)
         assert np.mean(gbuffer.mask == covered) > 0.995  # the same silhouettes
-        inner = _interior(gbuffer.mask & covered)
+        inner = interior(gbuffer.mask & covered)
         assert inner.sum() > 500
         error = np.abs(image - gl)[inner]
         close = np.all(error <= RTOL * np.maximum(np.abs(gl[inner]), FLOOR), axis=-1)
@@ -230,7 +219,7 @@ def test_textures_match_gl(tmp_path, wrap, filter):
         ours = scene.render()
     for v, (image, gbuffer) in enumerate(zip(ours, scene.gbuffers())):
         gl, covered = gl_reference.render(scene, v)
-        inner = _interior(gbuffer.mask & covered)
+        inner = interior(gbuffer.mask & covered)
         assert inner.sum() > 3000
         error = np.abs(image - gl)[inner].max(axis=-1)
         if filter == "linear":
