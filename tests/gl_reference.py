@@ -141,9 +141,10 @@ def render(scene: dl.Scene, view_index: int = 0, *, corners=None
     render computes). An object whose material has a diffuse texture is drawn with it
     modulating the lit colour (`GL_MODULATE`, the material's diffuse at 1): difflight's
     textured diffuse where the material has no other colour. `corners`: per object, the
-    `(positions, normals)` `(3F, 3)` of its triangles' corners to draw instead of the scene's
-    (a test's own reading of a mesh file). **Returns:** `(rgb (H, W, 3), covered (H, W))`,
-    top row first."""
+    `(positions, normals)` `(3F, 3)` of its triangles' corners in its own space and its
+    `(4, 4)` model matrix, to draw instead of the scene's world-space corners (a test's own
+    reading of a mesh file, placed by GL's modelview matrix: normals by its inverse
+    transpose). **Returns:** `(rgb (H, W, 3), covered (H, W))`, top row first."""
     GL, arrays, osmesa = _load()
     view = scene.views[view_index]
     camera, model = view.camera, view.model
@@ -168,8 +169,9 @@ def render(scene: dl.Scene, view_index: int = 0, *, corners=None
         GL.glLightModeli(GL.GL_LIGHT_MODEL_TWO_SIDE, int(model.two_sided))
         GL.glLightModeli(GL.GL_LIGHT_MODEL_COLOR_CONTROL, GL.GL_SEPARATE_SPECULAR_COLOR
                          if model.separate_specular else GL.GL_SINGLE_COLOR)
-        corners = [_corners(obj) for obj in scene.objects] if corners is None else corners
-        points = np.concatenate([p for p, _ in corners])
+        if corners is None:
+            corners = [(*_corners(obj), np.eye(4)) for obj in scene.objects]
+        points = np.concatenate([p @ m[:3, :3].T + m[:3, 3] for p, _, m in corners])
         distance = np.linalg.norm(points - np.asarray(camera.eye), axis=1)
         near, far = max(distance.min() * 0.5, 1e-3), distance.max() * 2.0
         GL.glMatrixMode(GL.GL_PROJECTION)
@@ -181,7 +183,7 @@ def render(scene: dl.Scene, view_index: int = 0, *, corners=None
         materials = dl.unstack_materials(scene.materials)
         GL.glEnableClientState(GL.GL_VERTEX_ARRAY)
         GL.glEnableClientState(GL.GL_NORMAL_ARRAY)
-        for obj, (position, normal) in zip(scene.objects, corners):
+        for obj, (position, normal, model) in zip(scene.objects, corners):
             front = materials[scene.material_index(obj.material)]
             back = front if obj.back_material is None else materials[
                 scene.material_index(obj.back_material)]
@@ -200,7 +202,10 @@ def render(scene: dl.Scene, view_index: int = 0, *, corners=None
             position, normal = (np.ascontiguousarray(x, np.float64) for x in (position, normal))
             GL.glVertexPointer(3, GL.GL_DOUBLE, 0, position)
             GL.glNormalPointer(GL.GL_DOUBLE, 0, normal)
+            GL.glPushMatrix()
+            GL.glMultMatrixd(np.asarray(model, np.float64).T.ravel())
             GL.glDrawArrays(GL.GL_TRIANGLES, 0, len(position))
+            GL.glPopMatrix()
         GL.glFinish()
         pixels = np.asarray(GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_FLOAT), np.float64)
         depth = np.asarray(GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT))

@@ -12,7 +12,7 @@ import gl_reference
 import jax
 import numpy as np
 import pytest
-from helpers import dataset, interior
+from helpers import BLENDER_CUBE_OBJ, dataset, interior, obj_corners, ridge
 
 import difflight as dl
 import fitting
@@ -58,13 +58,14 @@ def _scene(tmp_path=None, *, lights=("directional",), objects=OBJECTS, camera=CA
     return dl.load_scene(tmp_path / "scene.json")
 
 
-def _agreement(scene: dl.Scene) -> list[float]:
-    """Per view: the share of interior pixels where difflight and GL agree to `RTOL`."""
+def _agreement(scene: dl.Scene, corners=None) -> list[float]:
+    """Per view: the share of interior pixels where difflight and GL agree to `RTOL` (GL
+    drawing `corners`, see `gl_reference.render`, where given)."""
     with jax.enable_x64(True):
         ours = scene.render()
     shares = []
     for v, (image, gbuffer) in enumerate(zip(ours, scene.gbuffers())):
-        gl, covered = gl_reference.render(scene, v)
+        gl, covered = gl_reference.render(scene, v, corners=corners)
         assert np.mean(gbuffer.mask == covered) > 0.995  # the same silhouettes
         inner = interior(gbuffer.mask & covered)
         assert inner.sum() > 500
@@ -226,3 +227,41 @@ def test_textures_match_gl(tmp_path, wrap, filter):
             assert error.max() < 2e-5, np.quantile(error, [0.5, 0.99, 1.0])
         else:
             assert np.mean(error < 2e-5) > 0.99, np.quantile(error, [0.5, 0.99, 1.0])
+
+
+def _model(scale, rotate_deg, translate) -> np.ndarray:
+    """The `(4, 4)` matrix of a scene object's placement (README: scale, then rotate about x,
+    y, z, then translate)."""
+    cx, cy, cz = np.cos(np.radians(rotate_deg))
+    sx, sy, sz = np.sin(np.radians(rotate_deg))
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    model = np.eye(4)
+    model[:3, :3] = rz @ ry @ rx @ np.diag(scale)
+    model[:3, 3] = translate
+    return model
+
+
+@pytest.mark.parametrize("shading", ["gouraud", "flat"])
+def test_file_normals_and_hard_edges_match_gl(tmp_path, shading):
+    """Blender's flat cube (a `vn` per corner, quads) and a ridge of two smoothing groups
+    (no `vn`: smooth within each side, a crease between), placed with non-uniform scales and
+    rotations, against GL drawing the corners read from the files here (the cube's `vn`; the
+    ridge's normals from its circles, `helpers.ridge`) in their own space under its modelview
+    matrix, which places the normals by its inverse transpose."""
+    text, ridge_positions, ridge_normals = ridge()
+    # One material per object here (gl_reference draws no usemtl groups).
+    (tmp_path / "cube.obj").write_text(BLENDER_CUBE_OBJ.replace("usemtl Material\n", ""))
+    (tmp_path / "ridge.obj").write_text(text)
+    placements = [((0.4, 0.6, 0.5), (20, 35, 10), (-0.8, 0.1, 0.0)),
+                  ((0.7, 0.5, 0.9), (50, -20, 15), (0.7, -0.2, 0.2))]
+    objects = [{"mesh": {"file": name}, "material": material, "scale": list(scale),
+                "rotate_deg": list(rotate), "translate": list(translate)}
+               for name, material, (scale, rotate, translate)
+               in zip(("cube.obj", "ridge.obj"), ("clay", "glaze"), placements)]
+    scene = _scene(tmp_path, objects=objects, lights=("directional", "point"),
+                   shading=shading, local_viewer=True)
+    corners = [(*obj_corners(BLENDER_CUBE_OBJ), _model(*placements[0])),
+               (ridge_positions, ridge_normals, _model(*placements[1]))]
+    assert min(_agreement(scene, corners)) >= AGREE[shading]
