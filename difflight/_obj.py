@@ -148,7 +148,7 @@ def _numbers(lines: _Lines, which: np.ndarray, keyword: str, low: int, high: int
         lines.fail(np.flatnonzero(which)[short[0]],
                    f"{keyword}: needs at least {low} numbers, got {counts[short[0]]}")
     tokens = blob.tobytes().split()
-    flat = _parse(tokens, np.float64, lambda k: lines.fail(
+    flat = _parse(tokens, lambda k: lines.fail(
         np.flatnonzero(which)[_per_line(begin[[k]], starts)[0]],
         f"{keyword}: {tokens[k].decode('utf-8', 'replace')!r} is not a number"))
     out = np.zeros((len(starts), high), np.float64)
@@ -159,19 +159,35 @@ def _numbers(lines: _Lines, which: np.ndarray, keyword: str, low: int, high: int
     return out
 
 
-def _parse(tokens: list[bytes], dtype, fail) -> np.ndarray:
-    """`tokens` as numbers, or `fail(k)` with the first that is not one."""
+def _parse(tokens: list[bytes], fail) -> np.ndarray:
+    """`tokens` as float64 numbers, or `fail(k)` with the first that is not one."""
     try:
-        return np.array(tokens, dtype=dtype)
+        return np.array(tokens, dtype=np.float64)
     except ValueError:
-        convert = float if dtype is np.float64 else int
         for k, token in enumerate(tokens):
             try:
-                convert(token)
+                float(token)
             except ValueError:
                 fail(k)
         raise
 
+
+def _integers(blob: np.ndarray, begin: np.ndarray, end: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The tokens `[begin, end)` of `blob` as int64 (an optional sign, then digits), and
+    which are not such: one digit position of all tokens at a time (faces have short
+    indices; 4x sooner than Python's int per token)."""
+    sign = (blob[begin] == ord("-")) | (blob[begin] == ord("+"))
+    start = begin + sign
+    length = end - start
+    value = np.zeros(len(begin), np.int64)
+    bad = (length < 1) | (length > 18)
+    for k in range(int(length.max(initial=0))):
+        has = np.flatnonzero(length > k)
+        digit = blob[start[has] + k].astype(np.int64) - ord("0")
+        bad[has] |= (digit < 0) | (digit > 9)
+        value[has] = value[has] * 10 + digit
+    return np.where(blob[begin] == ord("-"), -value, value), bad
 
 class _Statements(NamedTuple):
     """The state lines of the file (all but `v`, `vt`, `vn`, `f`), as changes by line."""
@@ -310,7 +326,7 @@ def _corners(lines: _Lines, face_lines: np.ndarray):
     doubled = np.add.reduceat(np.r_[slash[:-1] & slash[1:], False], begin, dtype=np.int32)
     # Forms: 0 `v`, 1 `v/vt`, 2 `v//vn`, 3 `v/vt/vn`.
     form = np.where(count == 2, np.where(doubled > 0, 2, 3), count)
-    number_begin, _ = _tokens(blob, slash | blank)
+    number_begin, number_end = _tokens(blob, slash | blank)
     corner_of_number = np.searchsorted(begin, number_begin, side="right") - 1
     numbers = np.bincount(corner_of_number, minlength=len(begin))
     wrong = (count > 2) | (numbers != np.array([1, 2, 2, 3])[np.minimum(form, 3)])
@@ -320,10 +336,12 @@ def _corners(lines: _Lines, face_lines: np.ndarray):
         text = blob[begin[k]:finish[k]].tobytes().decode("utf-8", "replace")
         lines.fail(face_lines[corner_line[k]], f"f: corner {text!r} is not v, v/vt, v//vn or "
                                                "v/vt/vn in the form of the face's first")
-    tokens = np.where(slash, _SPACE, blob).astype(np.uint8).tobytes().split()
-    flat = _parse(tokens, np.int64, lambda k: lines.fail(
-        face_lines[corner_line[corner_of_number[k]]],
-        f"f: {tokens[k].decode('utf-8', 'replace')!r} is not a whole number"))
+    flat, bad = _integers(blob, number_begin, number_end)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        text = blob[number_begin[k]:number_end[k]].tobytes().decode("utf-8", "replace")
+        lines.fail(face_lines[corner_line[corner_of_number[k]]],
+                   f"f: {text!r} is not a whole number")
     present = np.array([[1, 0, 0], [1, 1, 0], [1, 0, 1], [1, 1, 1]], bool)[form]
     column = np.cumsum(present, axis=1) - 1 + _offsets(numbers)[:, None]
     corners = np.where(present, flat[np.where(present, column, 0)], 0)
