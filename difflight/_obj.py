@@ -3,12 +3,11 @@
 (`usemtl`, `mtllib`).
 
 Polygons are fan-triangulated in file order (quads as `(a, b, c), (c, d, a)`, n-gons as
-`(a, b, c), (a, c, d), ...`, the triangles trimesh made of them, so meshes read before
-render unchanged); indices may be negative (relative to the statements above the face, as
-the OBJ text allows). A vertex of the mesh is one distinct `(v, vt, vn)` of the file's
-corners, or `(v, vt, smoothing group)` where a face has no `vn`, so a position with other
-normals on other faces is split there (a hard edge) and kept where they agree. Vectorised
-in NumPy: a million faces read in a few seconds.
+`(a, b, c), (a, c, d), ...`: the corner order trimesh gave them); indices may be negative
+(relative to the statements above the face, as the OBJ text allows). A vertex of the mesh is
+one distinct `(v, vt, vn)` of the file's corners, or `(v, vt, smoothing group)` where a face
+has no `vn`, so a position with other normals on other faces is split there (a hard edge)
+and kept where they agree. Vectorised in NumPy: a million faces read in seconds.
 """
 
 import os
@@ -32,7 +31,7 @@ class ObjMesh(NamedTuple):
 
     - `vertices`, `faces`: `(V, 3)` positions and `(F, 3)` triangles, in file order.
     - `uv`: `(V, 2)` the file's `vt` where every face has them, else `None`.
-    - `normals`, `smoothing`: where the file states normals at all (`vn` or `s` lines), the
+    - `normals`, `smoothing`: where the file states normals at all (a corner's `vn`, or `s`), the
       corner's `vn` `(V, 3)` (zero rows elsewhere), and `(V,)` the smoothing group whose faces
       a vertex's normal is to be computed over (welded at equal positions, `0` for faces
       before any `s` line), `-1` where it has none: a `vn`, or a flat face (`s 0`, `s off`:
@@ -189,6 +188,7 @@ def _integers(blob: np.ndarray, begin: np.ndarray, end: np.ndarray
         value[has] = value[has] * 10 + digit
     return np.where(blob[begin] == ord("-"), -value, value), bad
 
+
 class _Statements(NamedTuple):
     """The state lines of the file (all but `v`, `vt`, `vn`, `f`), as changes by line."""
 
@@ -274,11 +274,11 @@ def read_obj(path: str | os.PathLike, *, part: str | None = None) -> ObjMesh:
     has_uv = bool(present[:, 1].all())
     if not has_uv:  # UVs on some faces only are no texture mapping: drop them
         vt_index = np.full_like(vt_index, -1)
-    stated = bool(len(vn) or statements.lines["s"])
-    smoothing = np.r_[np.asarray(statements.values["s"], np.int64), _UNGROUPED][
+    stated = bool(present[:, 2].any() or statements.lines["s"])
+    corner_group = np.r_[np.asarray(statements.values["s"], np.int64), _UNGROUPED][
         _governing(statements, "s", face_lines)][corner_line]
     # One vertex per distinct corner: a `vn` names its normal, else its smoothing group does.
-    group = np.where(vn_index >= 0, 0, smoothing) if stated else np.zeros_like(smoothing)
+    group = np.where(vn_index >= 0, 0, corner_group) if stated else np.zeros_like(corner_group)
     unique, vertex_of_corner = _distinct(v_index, vt_index, vn_index, group)
     vertices = v[unique[:, 0]]
     triangles, triangle_line = _fan(corner_line, len(face_lines))
@@ -291,12 +291,13 @@ def read_obj(path: str | os.PathLike, *, part: str | None = None) -> ObjMesh:
         smoothing = np.where(given, _FLAT, unique[:, 3])
     names, face_material = (), None
     if statements.lines["usemtl"]:
-        names = tuple(dict.fromkeys(["", *statements.values["usemtl"]]))
-        index = np.array([names.index(n) for n in statements.values["usemtl"]] + [0])
+        lookup = {name: k for k, name in enumerate(dict.fromkeys(["", *statements.values[
+            "usemtl"]]))}
+        names = tuple(lookup)
+        index = np.array([lookup[n] for n in statements.values["usemtl"]] + [0])
         face_material = index[_governing(statements, "usemtl", face_lines)][triangle_line]
     mesh = ObjMesh(vertices, faces, vt[unique[:, 1]] if has_uv else None, normals, smoothing,
-                   names,
-                   face_material, tuple(statements.libraries), tuple(statements.parts))
+                   names, face_material, tuple(statements.libraries), tuple(statements.parts))
     if part is None:
         return mesh
     named = np.zeros(len(face_lines), bool)

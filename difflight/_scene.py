@@ -462,8 +462,8 @@ def _mesh(r: _Reader, value, where: str, folder: Path):
         try:
             return load_mesh_groups(path, part=part, budget=r.budget)
         except InputError as e:
-            r.fail(f"{where}.part" if part is not None and "part" in str(e) else
-                   f"{where}.file", str(e))
+            about_part = any(f": {m}" in str(e) for m in ("no part named", f"part {part!r}"))
+            r.fail(f"{where}.part" if about_part else f"{where}.file", str(e))
     params = {k: v for k, v in value.items() if k != "primitive"}
     try:
         return LoadedMesh(primitive_mesh(r.string(value["primitive"], f"{where}.primitive"),

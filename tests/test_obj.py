@@ -308,3 +308,23 @@ def test_blender_ambient_is_kept_with_a_note(tmp_path):
                           "-o", str(tmp_path / "out.exr")], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert run.stderr.count("difflight: note: ") == 1 and run.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("textured", [False, True])
+def test_plain_obj_reads_as_trimesh_reads_it(tmp_path, textured):
+    """An OBJ of triangles without `vn` or `s`: the corners, UVs and vertex count trimesh's
+    own loader gives, and no file normals (the renderer computes them as before)."""
+    from data_synth._meshes import obj_text
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    uv = sphere.vertices[:, :2] * 0.5 + 0.5 if textured else None
+    (tmp_path / "ball.obj").write_text(obj_text(sphere.vertices, sphere.faces, uv=uv))
+    ours = dl.load_mesh_groups(tmp_path / "ball.obj")
+    theirs = trimesh.load(tmp_path / "ball.obj", process=False)
+    assert ours.normals is None and ours.groups is None
+    assert len(ours.mesh.vertices) == len(theirs.vertices)
+    np.testing.assert_array_equal(ours.mesh.vertices[ours.mesh.faces],
+                                  theirs.vertices[theirs.faces])
+    if textured:
+        np.testing.assert_array_equal(dl.mesh_uv(ours.mesh)[ours.mesh.faces],
+                                      theirs.visual.uv[theirs.faces])
