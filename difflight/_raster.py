@@ -374,7 +374,10 @@ def transform_normals(
     the normals). Zero rows (the face normal, `RasterObject.vertex_normals`) stay zero."""
     scale, rotation = _placement(scale, rotate_deg)
     placed = (np.asarray(normals, np.float64) / scale) @ rotation.T
-    return _unit_rows(placed, np.zeros(3))
+    # Each row over its largest component first, so a scale of 1e20 leaves no row too short
+    # to normalise.
+    peak = np.abs(placed).max(axis=1, keepdims=True)
+    return _unit_rows(placed / np.where(peak > 0, peak, 1.0), np.zeros(3))
 
 
 def _unit_rows(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:

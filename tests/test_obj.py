@@ -328,3 +328,15 @@ def test_plain_obj_reads_as_trimesh_reads_it(tmp_path, textured):
     if textured:
         np.testing.assert_array_equal(dl.mesh_uv(ours.mesh)[ours.mesh.faces],
                                       theirs.visual.uv[theirs.faces])
+
+
+def test_transform_normals_by_hand():
+    """The plane x + y = 0 scaled by (1, 2, 1) is 2x + y = 0: its normal (2, 1, 0)/sqrt(5);
+    a uniform scale of 1e20 leaves normals as they were (turned with the rotation); zero
+    rows stay zero."""
+    np.testing.assert_allclose(dl.transform_normals(np.array([[1.0, 1.0, 0.0]]),
+                                                    scale=(1, 2, 1)),
+                               [[2 / np.sqrt(5), 1 / np.sqrt(5), 0]], atol=1e-15)
+    placed = dl.transform_normals(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]), scale=1e20,
+                                  rotate_deg=(90, 0, 0))
+    np.testing.assert_allclose(placed, [[0, -1, 0], [0, 0, 0]], atol=1e-15)
