@@ -60,6 +60,7 @@ from ._phong import (
     stage as stage,
 )
 from ._raster import (
+    LoadedMesh as LoadedMesh,
     MeshGroups as MeshGroups,
     RasterObject as RasterObject,
     load_mesh as load_mesh,
@@ -68,6 +69,7 @@ from ._raster import (
     primitive_mesh as primitive_mesh,
     rasterize as rasterize,
     transform_mesh as transform_mesh,
+    transform_normals as transform_normals,
     welded_vertex_normals as welded_vertex_normals,
 )
 from ._safe import safe_normalize as safe_normalize

@@ -39,6 +39,7 @@ from ._camera import Camera
 from ._errors import InputError
 from ._light import AbstractLight, DirectionalLight, PointLight, SpotLight
 from ._limits import BYTES_PER_FACE, BYTES_PER_VERTEX, Budget, json_depth_error
+from ._texture import Texture
 
 
 FORMATS = ("glb", "gltf")
@@ -78,16 +79,6 @@ class GltfPrimitive:
 
 
 @dataclasses.dataclass(frozen=True)
-class GltfImage:
-    """A `baseColorTexture`: its image (`texels`, linear RGB `(H, W, 3)`, row 0 the top)
-    multiplied by `baseColorFactor`, and GL's sampling state for it."""
-
-    texels: np.ndarray
-    wrap: str
-    filter: str
-
-
-@dataclasses.dataclass(frozen=True)
 class GltfCamera:
     """A camera node in world space. `fov_y_deg` is `yfov` in degrees (perspective),
     `ortho_height` twice `ymag` (orthographic); `aspect` the file's `aspectRatio` (or
@@ -118,7 +109,8 @@ class GltfScene:
     - `primitives`: every mesh primitive the scene's nodes place, in node order.
     - `materials`: by unique name (`materials[i].name`; `material_i` when missing, `_i` added
       when taken), the fields the file gives in a scene file's terms: `diffuse` (an RGB, or a
-      `GltfImage`) and, when not black, `emission`. `default`, glTF's default material (white),
+      `Texture`: `baseColorTexture` times `baseColorFactor`) and, when not black,
+      `emission`. `default`, glTF's default material (white),
       is there when a primitive names none.
     - `cameras`: the camera nodes in node order (depth first from the scene's roots).
     - `lights`: the nodes' `KHR_lights_punctual` lights as GL lights, in node order.
@@ -623,7 +615,7 @@ class _Reader:
         if "baseColorTexture" in pbr:
             image = self._texture(pbr["baseColorTexture"],
                                   f"{where}.pbrMetallicRoughness.baseColorTexture")
-            fields["diffuse"] = dataclasses.replace(image, texels=image.texels * factor)
+            fields["diffuse"] = image.with_texels(np.asarray(image.texels) * factor)
         emission = self.numbers(material.get("emissiveFactor", [0, 0, 0]),
                                 f"{where}.emissiveFactor", 3)
         extensions = material.get("extensions")
@@ -637,7 +629,7 @@ class _Reader:
             fields["emission"] = tuple(float(x) for x in emission)
         return fields
 
-    def _texture(self, info: Any, where: str) -> GltfImage:
+    def _texture(self, info: Any, where: str) -> Texture:
         from ._io import read_image
 
         if not isinstance(info, dict):
@@ -693,7 +685,7 @@ class _Reader:
                 self.budget.add(f"a {w}x{h} texture", w * h * 3 * 8 * 4)
             except InputError as e:
                 self.fail(image_at, str(e))
-        return GltfImage(np.asarray(pixels, np.float64), wrap, filter)
+        return Texture(np.asarray(pixels, np.float64), wrap=wrap, filter=filter)
 
     # Cameras and lights.
 

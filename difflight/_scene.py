@@ -54,6 +54,7 @@ _LIGHT_FIELDS = {
 }
 _VIEW_FIELDS = {"camera", "lights", "global_ambient", "target"}
 _GLTF_FIELDS = {"file", "camera", "light_scale"}
+_NORMAL_MODES = ("file", "smooth", "flat")
 _MATERIAL_DEFAULTS = {
     "ambient": (0.2, 0.2, 0.2), "diffuse": (0.8, 0.8, 0.8), "specular": (0.0, 0.0, 0.0),
     "emission": (0.0, 0.0, 0.0), "shininess": 0.0,
@@ -145,13 +146,14 @@ class SceneObject:
     """One object: its world-space mesh, material names and normal mode. `material` is one
     name, or with `face_group` (an OBJ whose `usemtl` groups take their materials from its
     MTL) one name per group, face `k` showing `material[face_group[k]]`. `vertex_normals`:
-    the file's own `(V, 3)` normals (a glTF's `NORMAL`), else `None` (computed smooth)."""
+    `(V, 3)` world-space normals the object is shaded with (`RasterObject.vertex_normals`),
+    or `None` for the rasterizer's own."""
 
     name: str
     mesh: Any  # trimesh.Trimesh, in world space
     material: str | tuple[str, ...]
     back_material: str | None
-    normals: str  # "smooth" or "flat"
+    normals: str  # "file", "smooth" or "flat"
     face_group: np.ndarray | None = None
     vertex_normals: np.ndarray | None = None
 
@@ -299,18 +301,39 @@ def _texture(r: _Reader, value: dict, where: str) -> Texture:
     return Texture(np.asarray(image.pixels, np.float64), wrap=wrap, filter=filter)
 
 
-def _material(r: _Reader, value, where: str) -> tuple[Material, dict[str, Texture]]:
+def _stated_fields(r: _Reader, value, where: str) -> dict:
+    """A `materials` entry's fields, checked: only those it states."""
     r.fields(value, where, _MATERIAL_FIELDS)
     fields = {}
-    for name, default in _MATERIAL_DEFAULTS.items():
+    for name in _MATERIAL_DEFAULTS:
+        if name not in value:
+            continue
         if name == "shininess":
-            fields[name] = r.number(value.get(name, default), f"{where}.shininess", low=0.0)
-        elif isinstance(value.get(name), dict):
+            fields[name] = r.number(value[name], f"{where}.shininess", low=0.0)
+        elif isinstance(value[name], dict):
             fields[name] = _texture(r, value[name], f"{where}.{name}")
         else:
-            given = value[name] if name in value else list(default)
-            fields[name] = r.color(given, f"{where}.{name}")
-    return _with_textures(fields)
+            fields[name] = r.color(value[name], f"{where}.{name}")
+    return fields
+
+
+def merge_material_fields(file_fields: dict, scene_fields: dict
+                          ) -> tuple[Material, dict[str, Texture]]:
+    """One material from what a mesh file and a scene file say of it, field by field.
+
+    **Arguments:**
+
+    - `file_fields`: the fields the mesh file's material of that name states (an MTL's `Kd`
+      as `diffuse`, ...), only those it states: field -> RGB, `Texture`, or for `shininess`
+      a number.
+    - `scene_fields`: the fields the scene file's `materials` entry of that name states, in
+      the same form; each replaces the file's.
+
+    **Returns:** the `Material` (a textured field as its texture's mean) and its textures by
+    field. A field neither states takes GL's default (ambient 0.2, diffuse 0.8, specular,
+    emission and shininess 0).
+    """
+    return _with_textures({**_MATERIAL_DEFAULTS, **file_fields, **scene_fields})
 
 
 def _with_textures(fields: dict) -> tuple[Material, dict[str, Texture]]:
@@ -323,13 +346,21 @@ def _with_textures(fields: dict) -> tuple[Material, dict[str, Texture]]:
     return Material(**{k: jnp.asarray(v) for k, v in colors.items()}), textures
 
 
-def _materials(r: _Reader, value, where: str
-               ) -> tuple[dict[str, Material], MaterialTextures]:
+def _material_entries(r: _Reader, value, where: str) -> dict[str, dict]:
+    """A `materials` block: name -> the fields its entry states (`_stated_fields`)."""
     if not isinstance(value, dict) or not value:
         r.fail(where, "must be an object naming at least one material")
+    return {name: _stated_fields(r, v, f"{where}.{name}") for name, v in value.items()}
+
+
+def _materials(stated: dict[str, dict], file_fields: dict[str, dict]
+               ) -> tuple[dict[str, Material], MaterialTextures]:
+    """The scene's materials (its own entries first, then those only mesh files give), each
+    merged field by field with the mesh file's material of its name (`file_fields`)."""
     materials, textures, slots = {}, [], []
-    for index, (name, v) in enumerate(value.items()):
-        materials[name], own = _material(r, v, f"{where}.{name}")
+    for index, name in enumerate([*stated, *(n for n in file_fields if n not in stated)]):
+        materials[name], own = merge_material_fields(file_fields.get(name, {}),
+                                                     stated.get(name, {}))
         for field, texture in own.items():
             textures.append(texture)
             slots.append((index, field))
@@ -349,7 +380,8 @@ def parse_material_textures(block: Any, *, file: str = "<materials>", folder: Pa
     """`parse_materials`, and the textures of the textured fields: `{name: {field:
     Texture}}` (only the materials that have one)."""
     with jax.enable_x64(True):
-        materials, slots = _materials(_Reader(file, folder=folder), block, "materials")
+        materials, slots = _materials(
+            _material_entries(_Reader(file, folder=folder), block, "materials"), {})
     names = list(materials)
     textures: dict[str, dict[str, Texture]] = {}
     for texture, m, field in zip(slots.textures, slots.materials, slots.fields):
@@ -416,25 +448,27 @@ def _lights(r: _Reader, value, where: str) -> tuple[AbstractLight, ...]:
 
 
 def _mesh(r: _Reader, value, where: str, folder: Path):
-    """The object's mesh and, for an OBJ with `usemtl` lines, its `MeshGroups`."""
-    from ._raster import load_mesh_groups, primitive_mesh
+    """The object's mesh as a `LoadedMesh` (a primitive has no groups and no normals)."""
+    from ._raster import LoadedMesh, load_mesh_groups, primitive_mesh
 
     if not isinstance(value, dict):
         r.fail(where, "must be an object with 'primitive' or 'file'")
     if ("primitive" in value) == ("file" in value):
         r.fail(where, "needs exactly one of 'primitive' or 'file'")
     if "file" in value:
-        r.fields(value, where, {"file"})
+        r.fields(value, where, {"file", "part"})
         path = Path(r.string(value["file"], f"{where}.file"))
         path = path if path.is_absolute() else folder / path
+        part = r.string(value["part"], f"{where}.part") if "part" in value else None
         try:
-            return load_mesh_groups(path, budget=r.budget)
+            return load_mesh_groups(path, part=part, budget=r.budget)
         except InputError as e:
-            r.fail(f"{where}.file", str(e))
+            about_part = any(f": {m}" in str(e) for m in ("no part named", f"part {part!r}"))
+            r.fail(f"{where}.part" if about_part else f"{where}.file", str(e))
     params = {k: v for k, v in value.items() if k != "primitive"}
     try:
-        return primitive_mesh(r.string(value["primitive"], f"{where}.primitive"), params,
-                              budget=r.budget), None
+        return LoadedMesh(primitive_mesh(r.string(value["primitive"], f"{where}.primitive"),
+                                         params, budget=r.budget), None, None)
     except InputError as e:
         r.fail(where, str(e))
 
@@ -446,9 +480,11 @@ class _MtlMaterials:
     def __init__(self, r: _Reader):
         self.r = r
         self.libraries: dict[Path, dict] = {}
-        self.used: dict[str, tuple[Material, dict[str, Texture], MtlMaterial]] = {}
+        self.used: dict[str, tuple[dict, MtlMaterial]] = {}  # name -> (fields, as read)
 
-    def get(self, name: str, libraries: tuple[Path, ...], where: str):
+    def get(self, name: str, libraries: tuple[Path, ...], where: str, *, required: bool):
+        """Look `name` up in `libraries`; `required`: it must be there (the scene's
+        `materials` do not name it)."""
         r = self.r
         for path in libraries:
             if path not in self.libraries:
@@ -460,7 +496,7 @@ class _MtlMaterials:
             if found is None:
                 continue
             if name in self.used:
-                first = self.used[name][2]
+                first = self.used[name][1]
                 if not isinstance(first, MtlMaterial) or (
                         first.colors, first.maps, first.shininess, first.illum) != (
                         found.colors, found.maps, found.shininess, found.illum):
@@ -468,44 +504,58 @@ class _MtlMaterials:
                                   f"name in {getattr(first, 'file', first)}: rename one "
                                   "(usemtl and newmtl)")
             else:
-                self.used[name] = (*self._material(found, where), found)
+                self.used[name] = (self._fields(found, where), found)
             return
-        named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
-        r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
+        if required:
+            named = ", ".join(str(p) for p in libraries) if libraries else "no MTL file (mtllib)"
+            r.fail(where, f"usemtl '{name}' is in neither the scene's materials nor {named}")
 
     def add(self, name: str, fields: dict, source: Path, where: str):
-        """A material a mesh file gives by its fields (a glTF's), under `name`."""
+        """A material a mesh file gives by its fields (a glTF's, `GltfScene.materials`)."""
         if name not in self.used:
-            self.used[name] = (*merge_material(self.r, fields, {}, where), source)
-        elif self.used[name][2] != source:
+            self.used[name] = (fields, source)
+        elif self.used[name][1] != source:
             self.r.fail(where, f"material '{name}' of {source} has the name of one in "
-                               f"{self.used[name][2]}: rename one")
+                               f"{getattr(self.used[name][1], 'file', self.used[name][1])}: "
+                               "rename one")
 
-    def _material(self, m: MtlMaterial, where: str) -> tuple[Material, dict[str, Texture]]:
+    def _fields(self, m: MtlMaterial, where: str) -> dict:
+        """The material fields the MTL material states (after `illum`, see `difflight._mtl`)."""
         colors, maps = m.fields()
         where = f"{where}: {m.file} line {m.line} (newmtl {m.name})"
         fields = {}
-        for name, default in _MATERIAL_DEFAULTS.items():
-            if name == "shininess":
-                fields[name] = default if m.shininess is None else m.shininess
-            elif name in maps:
+        for name in _MATERIAL_DEFAULTS:
+            if name in maps:
                 texture = _texture(self.r, {"texture": str(maps[name].path),
                                             "wrap": maps[name].wrap}, f"{where}: map_{name}")
                 if name in colors:  # a map is multiplied by its colour statement
                     texture = texture.with_texels(np.asarray(texture.texels)
                                                   * np.asarray(colors[name]))
                 fields[name] = texture
-            else:
-                fields[name] = colors.get(name, default)
-        return _with_textures(fields)
+            elif name in colors:
+                fields[name] = colors[name]
+        if m.shininess is not None:
+            fields["shininess"] = m.shininess
+        return fields
+
+    def notes(self, stated: dict[str, dict]) -> list[str]:
+        """One line per material that takes ambient 1 from `Ka 1 1 1`, as Blender writes for
+        every material (it has no ambient colour): under GL's global ambient 0.2 it brightens
+        by 0.2 times that."""
+        return [f"{m.file} line {m.line} (newmtl {name}): ambient 1 1 1 comes from "
+                "'Ka 1 1 1' (Blender writes it for every material), so the global ambient "
+                f"adds in full; set materials.{name}.ambient in the scene to override"
+                for name, (fields, m) in self.used.items()
+                if isinstance(m, MtlMaterial) and "ambient" not in stated.get(name, {})
+                and fields.get("ambient") == (1.0, 1.0, 1.0)]
 
 
 def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             mtl: _MtlMaterials) -> SceneObject:
-    from ._raster import transform_mesh
+    from ._raster import transform_mesh, transform_normals, welded_vertex_normals
 
     r.fields(value, where, _OBJECT_FIELDS, required=("mesh",))
-    mesh, groups = _mesh(r, value["mesh"], f"{where}.mesh", folder)
+    mesh, groups, file_normals = _mesh(r, value["mesh"], f"{where}.mesh", folder)
     scale = value.get("scale", 1.0)
     if isinstance(scale, list):
         scale = r.vector(scale, f"{where}.scale")
@@ -515,12 +565,18 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
         scale = r.number(scale, f"{where}.scale")
         if scale == 0:
             r.fail(f"{where}.scale", "must not be zero")
-    mesh = transform_mesh(
-        mesh,
-        scale=scale,
-        rotate_deg=r.vector(value.get("rotate_deg", [0, 0, 0]), f"{where}.rotate_deg"),
-        translate=r.vector(value.get("translate", [0, 0, 0]), f"{where}.translate"),
-    )
+    rotate_deg = r.vector(value.get("rotate_deg", [0, 0, 0]), f"{where}.rotate_deg")
+    mesh = transform_mesh(mesh, scale=scale, rotate_deg=rotate_deg,
+                          translate=r.vector(value.get("translate", [0, 0, 0]),
+                                             f"{where}.translate"))
+    normals = r.choice(value.get("normals", "file"), f"{where}.normals", _NORMAL_MODES)
+    vertex_normals = None  # the rasterizer's: trimesh's smooth normals (or welded), or flat
+    if file_normals is not None and normals == "file":
+        vertex_normals = transform_normals(file_normals, scale=scale, rotate_deg=rotate_deg)
+    elif file_normals is not None and normals == "smooth":
+        # The loader split the vertices where the file's normals differ: weld them again.
+        vertex_normals = welded_vertex_normals(np.asarray(mesh.vertices, np.float64),
+                                               np.asarray(mesh.faces, np.int64))
     names = {}
     for key in ("material", "back_material"):
         if key in value:
@@ -541,13 +597,12 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
             r.fail(f"{where}.mesh.file", f"{before} face{'s come' if before > 1 else ' comes'} "
                                          "before any usemtl: give the object a 'material'")
         for g in np.unique(groups.face):
-            if groups.names[g] in materials:
-                continue
-            if groups.names[g] in groups.materials:
-                mtl.add(groups.names[g], groups.materials[groups.names[g]], groups.source,
-                        f"{where}.mesh.file")
+            name = groups.names[g]
+            if name in groups.materials:
+                mtl.add(name, groups.materials[name], groups.source, f"{where}.mesh.file")
             else:
-                mtl.get(groups.names[g], groups.libraries, f"{where}.mesh.file")
+                mtl.get(name, groups.libraries, f"{where}.mesh.file",
+                        required=name not in materials)
         names["material"], face_group = groups.names, groups.face
     elif groups is not None:
         # One material over the groups, kept per group: the loader split the vertices where
@@ -559,22 +614,10 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
         mesh=mesh,
         material=names["material"],
         back_material=names.get("back_material"),
-        normals=r.choice(value.get("normals", "smooth"), f"{where}.normals", ("smooth", "flat")),
+        normals=normals,
         face_group=face_group,
+        vertex_normals=vertex_normals,
     )
-
-
-def _with_mtl(materials: dict, textures: MaterialTextures, mtl: _MtlMaterials
-              ) -> MaterialTextures:
-    """Add the MTL materials the objects use to `materials` (after the scene's own), and
-    their textures to `textures`."""
-    maps, slots = list(textures.textures), list(zip(textures.materials, textures.fields))
-    for name, (material, own, _) in mtl.used.items():
-        materials[name] = material
-        for field, texture in own.items():
-            maps.append(texture)
-            slots.append((list(materials).index(name), field))
-    return MaterialTextures(tuple(maps), tuple(m for m, _ in slots), tuple(f for _, f in slots))
 
 
 def parse_scene(data: Any, *, file: str = "<scene>", folder: Path | None = None,
@@ -597,22 +640,24 @@ def _parse_scene(data: Any, *, file: str, folder: Path | None, budget: Budget) -
     gltf = _gltf(r, data["gltf"], folder) if given else None
     if "version" in data and (type(data["version"]) is not int or data["version"] != 1):
         r.fail("version", f"unsupported scene version {json.dumps(data['version'])} (expected 1)")
-    if gltf is not None:
-        materials, textures = _gltf_materials(r, gltf, data.get("materials"))
-    else:  # without a materials block every object takes its materials from its OBJ's MTL
-        materials, textures = (_materials(r, data["materials"], "materials")
-                               if "materials" in data else ({}, MaterialTextures()))
+    # Without a materials block every object takes its materials from its mesh files.
+    stated = (_material_entries(r, data["materials"], "materials") if "materials" in data
+              else {})
     if not isinstance(data.get("objects", []), list) or not (gltf or data["objects"]):
         r.fail("objects", "must be a non-empty list")
     mtl = _MtlMaterials(r)
+    for name, fields in ({} if gltf is None else gltf.materials).items():
+        mtl.add(name, fields, gltf.path, "gltf.file")
     file_objects = () if gltf is None else _gltf_objects(gltf)
     objects = file_objects + tuple(
-        _object(r, v, f"objects[{i}]", folder, materials, mtl)
+        _object(r, v, f"objects[{i}]", folder, stated, mtl)
         for i, v in enumerate(data.get("objects", []))
     )
     if not objects:
         r.fail("gltf.file", "the file places no mesh and the scene has no objects")
-    textures = _with_mtl(materials, textures, mtl)
+    materials, textures = _materials(stated, {n: f for n, (f, _) in mtl.used.items()})
+    for note in mtl.notes(stated):
+        warnings.warn(note, InputNote, stacklevel=3)
     from ._raster import mesh_uv
 
     names = list(materials)
@@ -766,7 +811,7 @@ def _gltf_objects(gltf) -> tuple[SceneObject, ...]:
 
     return tuple(
         SceneObject(name=p.name, mesh=gltf_mesh(p), material=p.material, back_material=None,
-                    normals="smooth", vertex_normals=p.normals)
+                    normals="file", vertex_normals=p.normals)
         for p in gltf.primitives
     )
 
@@ -795,42 +840,3 @@ def _gltf_camera(r: _Reader, gltf, block) -> Camera:
         block = {**block, "width": max(round(height * aspect), 1)}
     fields.update(width=640, height=max(round(640 / aspect), 1))
     return _camera(r, {**fields, **block}, "camera")
-
-
-def _gltf_materials(r: _Reader, gltf, block) -> tuple[dict[str, Material], MaterialTextures]:
-    """The glTF file's materials, each with the scene's entry of its name over it field by
-    field (`merge_material`), then the scene's other materials."""
-    if block is not None and not isinstance(block, dict):
-        r.fail("materials", "must be an object naming materials")
-    block = block or {}
-    materials, own = {}, {}
-    for name, fields in gltf.materials.items():
-        materials[name], own[name] = merge_material(r, fields, block.get(name, {}),
-                                                    f"materials.{name}")
-    others = {k: v for k, v in block.items() if k not in gltf.materials}
-    if others:
-        scene_materials, scene_textures = _materials(r, others, "materials")
-        materials.update(scene_materials)
-        for texture, m, field in zip(scene_textures.textures, scene_textures.materials,
-                                     scene_textures.fields):
-            own.setdefault(list(scene_materials)[m], {})[field] = texture
-    names = list(materials)
-    slots = [(names.index(name), field, texture) for name, maps in own.items()
-             for field, texture in maps.items()]
-    return materials, MaterialTextures(tuple(t for _, _, t in slots),
-                                       tuple(m for m, _, _ in slots),
-                                       tuple(f for _, f, _ in slots))
-
-
-def merge_material(r: _Reader, file_fields: dict, entry: Any, where: str
-                   ) -> tuple[Material, dict[str, Texture]]:
-    """A material from the fields a mesh file gives it (an RGB, a `GltfImage`, or a number
-    for `shininess`, by field) with the scene's `entry` over them: an entry overrides only
-    the fields it names; the rest come from the file, then GL's defaults."""
-    from ._gltf import GltfImage
-
-    parsed, textures = _material(r, entry, where)
-    named = {k: textures.get(k, getattr(parsed, k)) for k in entry}
-    given = {k: Texture(v.texels, wrap=v.wrap, filter=v.filter) if isinstance(v, GltfImage)
-             else v for k, v in file_fields.items()}
-    return _with_textures({**_MATERIAL_DEFAULTS, **given, **named})

@@ -17,12 +17,13 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 import difflight as dl
+from difflight._material import COLOR_FIELDS
+from difflight._shade import blend_weights
 
 from ._cache import Program
 from ._params import DEFAULT_FREE, MATERIAL_FIELDS, FreeSet, resolve_free
 
 
-_COLOR_FIELDS = ("emission", "ambient", "diffuse", "specular")
 # The static skips of `build_problem` (see `Plan`): lights without a specular colour leave the
 # lobe; a specular term fixed at zero (or without a specular light) is dropped; a fixed
 # shininess stages the lobe; fixed colour fields fold into one staged constant.
@@ -67,7 +68,8 @@ class Plan:
     def union(self, other: "Plan") -> "Plan":
         """The plan that computes everything either does (for a batch of problems, which
         share their colour path: `fit_many` groups them by `clamp` and `separate`)."""
-        assert (self.clamp, self.separate) == (other.clamp, other.separate)
+        if (self.clamp, self.separate) != (other.clamp, other.separate):
+            raise ValueError("plans of different colour paths (clamp, separate) have no union")
         return Plan(
             tuple(f for f in MATERIAL_FIELDS if f in self.fields or f in other.fields),
             self.lobe or other.lobe, self.constant or other.constant,
@@ -150,8 +152,7 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
             color = color + getattr(materials, field)[m] * light
         if plan.constant:
             color = color + view.constant
-    n, k = view.blend.shape
-    return jnp.sum(color.reshape(n, k, 3) * view.blend[:, :, None], axis=1)
+    return blend_weights(view.blend, color)
 
 
 def residuals_natural(theta: Float[Array, " P"], problem: Problem) -> Float[Array, " R"]:
@@ -287,7 +288,7 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
         len(keep) > 0 and ("specular" in free_fields or bool(np.any(fixed.specular != 0)))
     )
     lobe = has_specular and ("shininess" in free_fields or "fixed_lobe" not in skips)
-    present = tuple(f for f in _COLOR_FIELDS if f != "specular" or has_specular)
+    present = tuple(f for f in COLOR_FIELDS if f != "specular" or has_specular)
     if "fixed_fields" in skips:
         fields = tuple(f for f in present if f in free_fields or (f == "specular" and lobe))
     else:
@@ -334,7 +335,7 @@ def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
         if has_specular and not plan.lobe else zeros
     )
     constant = zeros
-    for field in _COLOR_FIELDS:
+    for field in COLOR_FIELDS:
         if field not in plan.fields and (field != "specular" or has_specular):
             constant = constant + getattr(fixed, field)[m] * _light_of_field(
                 field, light_in, specular_in)

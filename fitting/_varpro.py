@@ -22,6 +22,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 import difflight as dl
+from difflight._material import COLOR_FIELDS
+from difflight._shade import blend_weights
 
 from ._cache import Program
 from ._params import LOG_SHININESS_LIMIT, shininess_of
@@ -30,23 +32,13 @@ from ._solve import AbstractStrategy
 from ._solvers import use_block_normal
 
 
-_LINEAR = ("emission", "ambient", "diffuse", "specular")
-
-
 def _free_mask(problem: Problem, count: int) -> np.ndarray:
-    """`(M, 4)`: whether each material's `_LINEAR` colour field is free (static)."""
-    mask = np.zeros((count, len(_LINEAR)), bool)
+    """`(M, 4)`: whether each material's `COLOR_FIELDS` colour field is free (static)."""
+    mask = np.zeros((count, len(COLOR_FIELDS)), bool)
     for field, indices in problem.free.materials:
-        if field in _LINEAR:
-            mask[list(indices), _LINEAR.index(field)] = True
+        if field in COLOR_FIELDS:
+            mask[list(indices), COLOR_FIELDS.index(field)] = True
     return mask
-
-
-def _blend(view, per_sample):
-    n, k = view.blend.shape
-    x = per_sample.reshape(n, k, *per_sample.shape[1:])
-    w = view.blend.reshape(n, k, *([1] * (per_sample.ndim - 1)))
-    return jnp.sum(x * w, axis=1)
 
 
 def _per_material(view, count: int, values):
@@ -74,7 +66,7 @@ def _static(problem: Problem, count: int) -> _Static:
     for view in problem.views:
         ambient_in, diffuse_in = view.light_in
         per_sample = jnp.stack([jnp.ones_like(ambient_in), ambient_in, diffuse_in], axis=1)
-        basis = _blend(view, per_sample) * view.sqrt_weight[:, None, :]
+        basis = blend_weights(view.blend, per_sample) * view.sqrt_weight[:, None, :]
         target = view.target * view.sqrt_weight
         gram = gram + _per_material(view, count, jnp.einsum("nfc,ngc->ncfg", basis, basis))
         rhs = rhs + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, target))
@@ -128,7 +120,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     specular = []
     for view, basis, target in zip(problem.views, static.bases, static.targets):
         terms = view.terms
-        spec = _blend(view, dl.incoming_specular(
+        spec = blend_weights(view.blend, dl.incoming_specular(
             terms, shininess[terms.material], view.light_colors[2]
         )) * view.sqrt_weight
         cross = cross + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, spec))
@@ -140,7 +132,7 @@ def project(log_shininess, problem: Problem, static: _Static):
         jnp.concatenate([cross, square[..., None]], axis=-1)[..., None, :],
     ], axis=-2)  # (M, 3 channels, 4, 4)
     rhs = jnp.concatenate([static.rhs, spec_rhs[..., None]], axis=-1)  # (M, 3, 4)
-    known = jnp.stack([getattr(fixed, f) for f in _LINEAR], axis=-1)  # (M, 3, 4)
+    known = jnp.stack([getattr(fixed, f) for f in COLOR_FIELDS], axis=-1)  # (M, 3, 4)
     colors = _solve_colours(gram, rhs, known, jnp.asarray(_free_mask(problem, count)))
     residual = []
     losses = jnp.zeros((count,), gram.dtype)
@@ -149,7 +141,7 @@ def project(log_shininess, problem: Problem, static: _Static):
         image = jnp.einsum("nfc,ncf->nc", basis, own[..., :3]) + spec * own[..., 3]
         residual.append((image - target).reshape(-1))
         losses = losses + _per_material(view, count, 0.5 * jnp.sum((image - target)**2, axis=1))
-    return ({f: colors[..., i] for i, f in enumerate(_LINEAR)}, jnp.concatenate(residual),
+    return ({f: colors[..., i] for i, f in enumerate(COLOR_FIELDS)}, jnp.concatenate(residual),
             losses)
 
 

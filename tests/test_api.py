@@ -145,7 +145,8 @@ SMOKE = {
     "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
     "dl.mesh_uv": lambda w: dl.mesh_uv(trimesh.creation.box()) is None,
-    "dl.load_mesh_groups": lambda w: dl.load_mesh_groups(_box_file(w))[1] is None,
+    "dl.load_mesh_groups": lambda w: dl.load_mesh_groups(_box_file(w)).groups is None,
+    "dl.LoadedMesh": lambda w: dl.LoadedMesh(trimesh.creation.box(), None, None).normals is None,
     "dl.MeshGroups": lambda w: dl.MeshGroups(("", "a"), np.ones(2, int), ()).names[1] == "a",
     "dl.read_gltf": lambda w: len(dl.read_gltf(_glb_file(w)).primitives) == 1,
     "dl.GltfScene": lambda w: isinstance(dl.read_gltf(_glb_file(w)), dl.GltfScene),
@@ -196,6 +197,8 @@ SMOKE = {
     "dl.stage": lambda w: dl.stage(w["frags"].samples, w["lights"], w["model"]),
     "dl.to_image": lambda w: dl.to_image(w["frags"], jnp.ones((w["frags"].weights.shape[0], 3))),
     "dl.transform_mesh": lambda w: dl.transform_mesh(trimesh.creation.box(), scale=2.0),
+    "dl.transform_normals": lambda w: dl.transform_normals(np.eye(3), scale=(1, 2, 3)).shape
+    == (3, 3),
     "dl.unstack_materials": lambda w: dl.unstack_materials(w["materials"]),
     "dl.vertex_normals": lambda w: dl.vertex_normals(np.eye(3), np.array([[0, 1, 2]])),
     "dl.write_image": lambda w: dl.write_image(_tmp(w, "x.exr"), np.ones((2, 2, 3))) or True,

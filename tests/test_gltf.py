@@ -191,6 +191,9 @@ def test_normals_under_nonuniform_scale_and_mirror(tmp_path):
     assert (np.einsum("nd,nd->n", mirrored.normals, centre) > 0).all()
     mesh = trimesh.Trimesh(mirrored.vertices, mirrored.faces, process=False)
     assert mesh.volume > 0
+    # As a mesh file: the same normals, joined.
+    np.testing.assert_array_equal(dl.load_mesh_groups(tmp_path / "s.glb").normals,
+                                  np.concatenate([stretched.normals, mirrored.normals]))
 
 
 def test_strip_and_fan_become_triangles(tmp_path):
@@ -394,7 +397,8 @@ def test_multi_mesh_keeps_materials_and_uvs(tmp_path):
     np.testing.assert_allclose(np.asarray(loaded.materials.diffuse[loaded.material_index(
         "blue")]), [0.1, 0.1, 0.8], rtol=1e-6)
     # As a plain mesh file: one mesh, the UVs as above, the parts' materials as groups.
-    mesh, groups = dl.load_mesh_groups(path)
+    mesh, groups, normals = dl.load_mesh_groups(path)
+    assert normals is None  # the file gives none
     np.testing.assert_allclose(dl.mesh_uv(mesh), np.concatenate(
         [p.uv for p in scene.primitives]))
     assert groups.names == ("", "red", "blue", "material_2", "red_3")

@@ -13,7 +13,8 @@ from helpers import dataset
 import data_synth
 import difflight as dl
 import fitting
-from fitting import _cache, _texfit
+import fitting._texels as tex
+from fitting import _cache
 from fitting._cache import Program, _key
 
 
@@ -126,8 +127,7 @@ def test_a_textured_fit_loads_its_programs_and_gives_the_traced_result(programs,
 
     traced = fit()
     kept = sorted(programs.glob("*.bin"))
-    for program in (_texfit._texture_taps, _texfit._view_arrays, _texfit._still_arrays,
-                    _texfit.best_start, _texfit._lm, _texfit._normal_at):
+    for program in tex.PROGRAMS:
         assert program._compiled and None not in program._compiled.values(), program.fn
 
     def no_export(*args, **kwargs):
