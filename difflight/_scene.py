@@ -589,8 +589,8 @@ def _object(r: _Reader, value, where: str, folder: Path, materials: dict,
                     required=groups.names[g] not in materials)
         names["material"], face_group = groups.names, groups.face
     elif groups is not None:
-        # One material over the groups, kept per group: the loader split the vertices where
-        # groups meet, and per-face materials weld the smooth normals there.
+        # One material over the groups, kept per group: per-face materials weld the computed
+        # normals at equal positions, as with the groups' own materials.
         names["material"] = (names["material"],) * len(groups.names)
         face_group = groups.face
     return SceneObject(
