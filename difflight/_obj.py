@@ -254,7 +254,7 @@ def read_obj(path: str | os.PathLike, *, part: str | None = None) -> ObjMesh:
     vn = _numbers(lines, is_vn, "vn", 3, 3)
     face_lines = np.flatnonzero(is_f)
     if not len(face_lines):
-        raise InputError(f"{path}: the file holds no faces")
+        raise InputError(f"{path}: the file holds no triangle faces")
     corners, present, corner_line = _corners(lines, face_lines)
 
     # OBJ indices count from 1; a negative one counts back from the statements above.
