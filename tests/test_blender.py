@@ -6,6 +6,7 @@ Blender runs as the `bpy` module in an environment of its own (it pins numpy bel
 `.ci/run` makes. Elsewhere these tests skip, saying so.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -152,3 +153,62 @@ def test_a_fit_of_a_blender_obj_reads_back_into_blender(blender_obj, tmp_path, c
     observed = dl.read_image(tmp_path / "result.tiles.diffuse.observed.png").pixels[..., 0] > 0.5
     assert observed.mean() > 0.5
     assert np.abs(texels - truth)[observed].max() < 2e-3
+
+
+@pytest.fixture(scope="module")
+def blender_gltf(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("blender_gltf")
+    _blender("gltf", folder)
+    return folder
+
+
+def _blender_to_gl(v) -> np.ndarray:
+    """Blender's Z-up world to glTF's (and difflight's) Y-up: (x, y, z) -> (x, z, -y)."""
+    x, y, z = v
+    return np.array([x, z, -y])
+
+
+@pytest.mark.filterwarnings("ignore::difflight.InputNote")  # the spot exponent's fit
+def test_a_blender_gltf_scene_loads_in_one_line_with_its_camera_and_lights(blender_gltf,
+                                                                           tmp_path):
+    """Blender's GLB (camera, sun, point and spot, unitless strengths) as `"gltf": FILE`:
+    objects land on the pixels Blender's own projection gives, the lights are Blender's, and
+    the flat cube keeps its hard edges."""
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps({"gltf": str(blender_gltf / "scene.glb"),
+                                "camera": {"width": 160, "height": 120}}))
+    scene = dl.load_scene(path)
+    facts = json.loads((blender_gltf / "blender.json").read_text())
+    gbuffer = scene.gbuffers()[0]
+    for name, (x, y) in facts["pixels"].items():
+        hit = gbuffer.object[int(y), int(x)]
+        assert hit >= 0 and scene.objects[hit].name.startswith(name), (name, hit)
+    lights = {type(light).__name__: light for light in scene.views[0].lights}
+    assert sorted(lights) == ["DirectionalLight", "PointLight", "SpotLight"]
+    sun, point, spot = (facts["lights"][k] for k in ("SUN", "POINT", "SPOT"))
+    # COMPAT export: a sun's strength as it is, a point or spot light's watts over 4 pi
+    assert np.allclose(lights["DirectionalLight"].diffuse, np.multiply(sun["color"], 2.0),
+                       rtol=1e-6)
+    assert np.allclose(lights["PointLight"].diffuse,
+                       np.multiply(point["color"], 2.0 / (4 * np.pi)), rtol=1e-6)
+    assert np.allclose(lights["PointLight"].attenuation, [0, 0, 1])
+    assert np.allclose(lights["DirectionalLight"].direction,
+                       _blender_to_gl(sun["direction"]), atol=1e-6)
+    assert np.allclose(lights["PointLight"].position, _blender_to_gl(point["location"]),
+                       atol=1e-6)
+    assert np.allclose(lights["SpotLight"].position, _blender_to_gl(spot["location"]),
+                       atol=1e-6)
+    assert np.allclose(lights["SpotLight"].direction, _blender_to_gl(spot["direction"]),
+                       atol=1e-6)
+    assert np.isclose(float(lights["SpotLight"].cutoff_deg), np.degrees(spot["spot_size"]) / 2,
+                      atol=1e-4)
+    # one light at a time: under the sun alone every face of the cube has one colour
+    only_sun = dataclasses.replace(scene.views[0], lights=(lights["DirectionalLight"],))
+    scene = dataclasses.replace(scene, views=(only_sun,))
+    image = scene.render()[0]
+    cube = gbuffer.mask & (gbuffer.material == scene.material_index("jade"))
+    faces = np.round(gbuffer.face_normal[cube], 6)
+    for side in np.unique(faces, axis=0):
+        colors = image[cube][(faces == side).all(axis=1)]
+        if len(colors) > 20:
+            assert np.ptp(colors, axis=0).max() < 1e-6, side
