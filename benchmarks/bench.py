@@ -246,8 +246,8 @@ def _bench_naive(full, theta0, problem, truth, steps: int = 1000):
         r = _full_frame_residual(theta, full)
         return 0.5 * jnp.sum(r * r)
 
-    def raw_to(params, colour):
-        return free.join({b: jnp.exp(p) if b == "shininess" else colour(p)
+    def raw_to(params, color):
+        return free.join({b: jnp.exp(p) if b == "shininess" else color(p)
                           for b, p in free.split(params).items()})
 
     def run(rate):

@@ -63,10 +63,10 @@ class Texture(eqx.Module):
         """The same sampling state over other texels (a fitted texture)."""
         return Texture(texels, wrap=self.wrap, filter=self.filter)
 
-    def filled(self, colour) -> "Texture":
+    def filled(self, color) -> "Texture":
         """The same size and sampling state, every texel at `colour` (RGB; a flat start)."""
-        colour = np.asarray(colour, np.float64)
-        return self.with_texels(np.broadcast_to(colour, np.shape(self.texels)).copy())
+        color = np.asarray(color, np.float64)
+        return self.with_texels(np.broadcast_to(color, np.shape(self.texels)).copy())
 
 
 def _wrap_index(index: Array, size: int, wrap: str) -> Array:

@@ -207,7 +207,7 @@ def fit(
         strategy = VariableProjection() if method == "varpro" else Joint()
         solved = solve(strategy, solver, y0, problem, max_steps=steps, history=recorder)
         if method == "varpro":
-            solved, polished = _polish_negative_colours(solved, solver, problem, steps)
+            solved, polished = _polish_negative_colors(solved, solver, problem, steps)
             label = ("varpro" if label == "lm" else f"varpro({label})") + (
                 f"+{label}" if polished else "")
         clock.add(compile=solved.compile_seconds, solve=solved.seconds)
@@ -298,17 +298,17 @@ def _diagnose(scene: dl.Scene, result: FitResult, gbuffers, targets) -> list[str
     return notes
 
 
-def _polish_negative_colours(solved: Solved, solver, problem: Problem,
+def _polish_negative_colors(solved: Solved, solver, problem: Problem,
                              max_steps: int) -> tuple[Solved, bool]:
     """Variable projection's colours are unconstrained: where one came out below zero (noise
     on a near-zero truth), a joint solve from the projected point, the colours clipped at 0.
     Its steps and seconds add to the projection's; the flag says whether it ran."""
     theta = np.asarray(solved.theta)
-    colours = np.array([block != "shininess" for block, _, _ in problem.free.slots()], bool)
+    colors = np.array([block != "shininess" for block, _, _ in problem.free.slots()], bool)
     # A projection that stopped short (its step limit) is reported as it is.
-    if optx.RESULTS[solved.result] or not np.any(theta[colours] < 0):
+    if optx.RESULTS[solved.result] or not np.any(theta[colors] < 0):
         return solved, False
-    clipped = np.where(colours, np.maximum(theta, 0.0), theta)
+    clipped = np.where(colors, np.maximum(theta, 0.0), theta)
     start = problem.free.unconstrained(jnp.asarray(clipped))
     polished = solve(Joint(), solver, start, problem, max_steps=max_steps)
     return Solved(

@@ -75,7 +75,7 @@ def _static(problem: Problem, count: int) -> _Static:
     return _Static(tuple(bases), tuple(targets), gram, rhs)
 
 
-def _solve_colours(gram: Float[Array, "M 3 4 4"], rhs: Float[Array, "M 3 4"],
+def _solve_colors(gram: Float[Array, "M 3 4 4"], rhs: Float[Array, "M 3 4"],
                    known: Float[Array, "M 3 4"], free: Bool[Array, "M 4"]):
     """Per material and channel, the least-squares colours of the free fields given the
     others (`known`): the normal equations restricted to the free fields, as one batch of
@@ -133,7 +133,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     ], axis=-2)  # (M, 3 channels, 4, 4)
     rhs = jnp.concatenate([static.rhs, spec_rhs[..., None]], axis=-1)  # (M, 3, 4)
     known = jnp.stack([getattr(fixed, f) for f in COLOR_FIELDS], axis=-1)  # (M, 3, 4)
-    colors = _solve_colours(gram, rhs, known, jnp.asarray(_free_mask(problem, count)))
+    colors = _solve_colors(gram, rhs, known, jnp.asarray(_free_mask(problem, count)))
     residual = []
     losses = jnp.zeros((count,), gram.dtype)
     for view, basis, target, spec in zip(problem.views, static.bases, static.targets, specular):

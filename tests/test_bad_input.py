@@ -496,7 +496,7 @@ def test_constructors_reject_bad_values(make):
     lambda: dl.Material(diffuse=(-0.1, 0.5, 0.5)),
     lambda: dl.DirectionalLight(direction=(0, 0, -1), diffuse=(1.0, -1.0, 1.0)),
 ], ids=["material", "light"])
-def test_constructors_reject_negative_colours(make):
+def test_constructors_reject_negative_colors(make):
     """A negative material or light colour raises `InputError`, as it does in a scene file."""
     with pytest.raises(dl.InputError):
         make()

@@ -164,7 +164,7 @@ def test_gray_replicated_to_rgb(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["a.exr", "a.png", "a.tif"])
-def test_alpha_round_trip_keeps_colour_under_zero_alpha(tmp_path, name):
+def test_alpha_round_trip_keeps_color_under_zero_alpha(tmp_path, name):
     x = _pixels(seed=4)
     alpha = np.zeros((H, W), np.float32)
     alpha[:, W // 2 :] = 1.0

@@ -130,7 +130,7 @@ def test_flat_is_the_provoking_vertex(variant):
 
 @pytest.mark.parametrize("shading", ["gouraud", "flat"])
 @pytest.mark.parametrize("separate", [False, True])
-def test_vertex_colours_are_clamped_before_blending(shading, separate):
+def test_vertex_colors_are_clamped_before_blending(shading, separate):
     """GL_CLAMP_VERTEX_COLOR (on by default): each vertex colour is clamped to [0, 1], the
     primary and the secondary apart with GL_SEPARATE_SPECULAR_COLOR, then blended; off,
     the unclamped blend. Under a light bright enough to take most vertices past 1."""

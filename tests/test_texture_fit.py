@@ -85,7 +85,7 @@ def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
         np.testing.assert_allclose(a, b, atol=2e-6)  # float32 EXR texels
 
 
-def _coloured(folder, out):
+def _colored(folder, out):
     """A copy of a `textured` dataset in `out` with coloured lights (the preset's are grey):
     diffuse and specular colours differing by channel and by view."""
     shutil.copytree(folder, out, dirs_exist_ok=True)
@@ -146,17 +146,17 @@ def _check_assembly(staged):
                                   ("ambient", "diffuse", "specular", "emission", "shininess"),
                                   ("diffuse",)])
 @pytest.mark.parametrize("coloured", [False, True])
-def test_assembled_normal_matrix_is_a_transpose_a(free, coloured, tmp_path):
+def test_assembled_normal_matrix_is_a_transpose_a(free, colored, tmp_path):
     """The assembled entries (moving lobe or not, constants and textures coupled) against
     the pixel-wise operator (`_check_assembly`): one channel's under the preset's grey
     lights, each channel's own under coloured ones."""
     folder = dataset("textured", SIZE)
-    if coloured:
-        folder = _coloured(folder, tmp_path)
+    if colored:
+        folder = _colored(folder, tmp_path)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, free)
-    assert staged.channels == (3 if coloured else 1)
+    assert staged.channels == (3 if colored else 1)
     _check_assembly(staged)
 
 
@@ -203,7 +203,7 @@ def test_projection_jacobians_match_finite_differences(factored):
     (("diffuse",), False, False, 0.0),
     (("diffuse",), True, False, 0.0),
 ])
-def test_projection_is_the_dense_least_squares_solution(free, factored, coloured, smoothness,
+def test_projection_is_the_dense_least_squares_solution(free, factored, colored, smoothness,
                                                         tmp_path):
     """The projection (CG on the assembled normal matrix, the free blocks' share of `A
     start` taken through it) against a dense solve built from the pixel-wise `A`, the
@@ -212,11 +212,11 @@ def test_projection_is_the_dense_least_squares_solution(free, factored, coloured
     left to iterate: one factored solve), under grey lights (one factorization) and
     coloured ones (one per channel), with a smoothness prior."""
     folder = dataset("textured", (16, 16))
-    folder = _coloured(folder, tmp_path) if coloured else folder
+    folder = _colored(folder, tmp_path) if colored else folder
     _, exact = _exact(folder)
     with jax.enable_x64(True):
         staged = _small_problem(folder, exact, free, smoothness, factored)
-        assert (staged.channels, bool(staged.factored)) == (3 if coloured else 1, factored)
+        assert (staged.channels, bool(staged.factored)) == (3 if colored else 1, factored)
         y = jnp.log(jnp.array([30.0]))[:len(staged.shininess_free)]
         x, _, steps = tex.project(y, staged)
         x = np.asarray(x)
@@ -507,7 +507,7 @@ def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
 @pytest.mark.parametrize("size, smoothness, coloured", [((64, 64), 0.0, False),
                                                      ((40, 40), 1e-3, False),
                                                      ((40, 40), 0.0, True)])
-def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, tmp_path):
+def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, colored, tmp_path):
     """The diagonal of `(A^T A + lambda L)^-1` (the colour texture probed, the ambient colour
     and the 8x coarser specular texture eliminated exactly) against the inverse of the dense
     normal matrix built column by column from the pixel-wise operator: the colour texels
@@ -518,7 +518,7 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
     lights each channel has its own, and the approximations are coarser there (weakly lit
     channels couple texels farther apart): the worst colour texel within 30%, the coarse
     unknowns within 1e-3."""
-    folder = _coloured(dataset("textured", size), tmp_path) if coloured else dataset(
+    folder = _colored(dataset("textured", size), tmp_path) if colored else dataset(
         "textured", size)
     _, exact = _exact(folder)
     with jax.enable_x64(True):
@@ -542,11 +542,11 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, coloured, 
             if b.field == "diffuse":
                 # Under the coloured lights the probing's worst texel is 23% off (median
                 # 0.09%): a channel lit weakly in some views couples texels farther apart.
-                worst = 0.3 if coloured else 0.05
+                worst = 0.3 if colored else 0.05
                 assert np.median(error) < 0.005 and error.max() < worst, np.quantile(
                     error, [0.5, 1])
             else:  # (under the coloured lights the coarse texels' worst is 1.8e-4)
-                assert error.max() < (1e-3 if coloured else 1e-4), (b.field, error.max())
+                assert error.max() < (1e-3 if colored else 1e-4), (b.field, error.max())
 
 
 def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):

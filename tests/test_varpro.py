@@ -39,7 +39,7 @@ def test_separable_jacobian_equals_autodiff(preset, free):
     assert np.count_nonzero(np.abs(np.asarray(plain)).sum(axis=0)) == y.size  # each moves
 
 
-def test_projected_colours_are_the_least_squares_colours():
+def test_projected_colors_are_the_least_squares_colors():
     """At fixed shininess the projection's colours minimise the residual: the joint residual's
     gradient with respect to every free colour vanishes there."""
     scene, targets, _, _ = preset_problem("default", (24, 24))
@@ -47,11 +47,11 @@ def test_projected_colours_are_the_least_squares_colours():
         staged = fitting.build_problem(scene, targets)
         static = _static(staged, staged.fixed.shininess.shape[0])
         log_s = jnp.log(jnp.asarray([30.0, 90.0]))
-        colours, _, _ = project(log_s, staged, static)
-        blocks = {f: colours[f][jnp.asarray(ix)] for f, ix in staged.free.materials
+        colors, _, _ = project(log_s, staged, static)
+        blocks = {f: colors[f][jnp.asarray(ix)] for f, ix in staged.free.materials
                   if f != "shininess"} | {"shininess": jnp.exp(log_s)}
         theta = staged.free.join(blocks)
         gradient = eqx.filter_jit(jax.grad(
             lambda t, p: 0.5 * jnp.sum(residuals_natural(t, p) ** 2)))(theta, staged)
-    colour_slots = [i for i, (b, _, _) in enumerate(staged.free.slots()) if b != "shininess"]
-    assert np.max(np.abs(np.asarray(gradient)[colour_slots])) < 1e-9
+    color_slots = [i for i, (b, _, _) in enumerate(staged.free.slots()) if b != "shininess"]
+    assert np.max(np.abs(np.asarray(gradient)[color_slots])) < 1e-9

@@ -129,7 +129,7 @@ def reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
     return out[np.concatenate([[True], out[1:] != out[:-1]])] if out.size else out
 
 
-def _colour(reaches: list[np.ndarray], size: int) -> list[list[int]]:
+def _color(reaches: list[np.ndarray], size: int) -> list[list[int]]:
     """Groups of the coarse unknowns whose reaches (index arrays) are disjoint, greedily,
     the widest first."""
     groups, taken = [], []
@@ -222,7 +222,7 @@ def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPAC
         for k in range(coarse.size):
             support = np.sort(pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]])
             reaches.append(reach(textures, support[fine[support]]))
-        groups = _colour(reaches, problem.size)
+        groups = _color(reaches, problem.size)
     group_of = np.zeros(coarse.size, np.int64)
     for g, group in enumerate(groups):
         group_of[group] = g
