@@ -145,7 +145,7 @@ def _check_assembly(staged):
 @pytest.mark.parametrize("free", [("diffuse", "specular", "shininess"),
                                   ("ambient", "diffuse", "specular", "emission", "shininess"),
                                   ("diffuse",)])
-@pytest.mark.parametrize("coloured", [False, True])
+@pytest.mark.parametrize("colored", [False, True])
 def test_assembled_normal_matrix_is_a_transpose_a(free, colored, tmp_path):
     """The assembled entries (moving lobe or not, constants and textures coupled) against
     the pixel-wise operator (`_check_assembly`): one channel's under the preset's grey
@@ -195,7 +195,7 @@ def test_projection_jacobians_match_finite_differences(factored):
     assert int(warm[4]) < int(steps), (int(warm[4]), int(steps))
 
 
-@pytest.mark.parametrize("free, factored, coloured, smoothness", [
+@pytest.mark.parametrize("free, factored, colored, smoothness", [
     (("diffuse", "specular", "shininess"), False, False, 0.0),
     (("diffuse", "specular", "shininess"), True, False, 0.0),
     (("diffuse", "specular", "shininess"), True, True, 0.0),
@@ -504,7 +504,7 @@ def test_smoothness_prior_against_its_pair_list(tmp_path, shape, wrap):
                                atol=1e-14)
 
 
-@pytest.mark.parametrize("size, smoothness, coloured", [((64, 64), 0.0, False),
+@pytest.mark.parametrize("size, smoothness, colored", [((64, 64), 0.0, False),
                                                      ((40, 40), 1e-3, False),
                                                      ((40, 40), 0.0, True)])
 def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, colored, tmp_path):
