@@ -728,7 +728,7 @@ def _textured_adam(scene, exact, result, true, warm_seconds: float, rates) -> di
         bases = tex.light_bases(staged, staged.shininess)
         blocks = {b.field: b for b in staged.blocks}
         target = {f: jnp.asarray(true["print"][f].reshape(-1, 3).T) for f in true["print"]}
-        seen = {f: jnp.asarray(result.observed_texels["print"][f].reshape(-1)) for f in target}
+        seen = {f: jnp.asarray(result.textures["print"][f].observed.reshape(-1)) for f in target}
 
         def loss(x):
             images = tex.apply(staged, bases, x)
@@ -808,9 +808,9 @@ def _texture_picture(result, true, path: Path) -> None:
     """target | fit | log10 relative error of the colour texture (unobserved texels gray)."""
     from matplotlib.figure import Figure
 
-    fitted = np.asarray(result.textures["print"]["diffuse"].texels)
+    fitted = np.asarray(result.textures["print"]["diffuse"].texture.texels)
     truth = true["print"]["diffuse"]
-    seen = result.observed_texels["print"]["diffuse"]
+    seen = result.textures["print"]["diffuse"].observed
     error = np.where(seen, np.log10(np.max(np.abs(fitted - truth) / np.maximum(truth, 1e-3),
                                            axis=-1) + 1e-17), np.nan)
     fig = Figure(figsize=(11, 3.6), layout="constrained")

@@ -2,7 +2,7 @@
 
 import importlib.metadata
 
-from ._analysis import FitResult as FitResult
+from ._analysis import FitResult as FitResult, TextureFit as TextureFit
 from ._batch import BatchTiming as BatchTiming, fit_many as fit_many
 from ._fit import METHODS as METHODS, fit as fit
 from ._params import DEFAULT_FREE as DEFAULT_FREE, FreeSet as FreeSet

@@ -24,6 +24,19 @@ from ._shard import on_host
 
 
 @dataclasses.dataclass(frozen=True)
+class TextureFit:
+    """One textured field's outcome: `texture`, the fitted (or, for a field not free, the
+    given) `difflight.Texture`; for a free field `std_errors`, an `(H, W, 3)` image of
+    standard errors (NaN where not observed or not determined), and `observed`, `(H, W)`,
+    the texels some usable pixel reads in every channel (the others keep their start values,
+    or a prior's fill)."""
+
+    texture: dl.Texture
+    std_errors: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    observed: np.ndarray | None = dataclasses.field(default=None, repr=False)
+
+
+@dataclasses.dataclass(frozen=True)
 class FitResult:
     """The outcome of `fit`.
 
@@ -37,7 +50,8 @@ class FitResult:
     - `loss`: `0.5 * sum(r^2)`; `rmse`: RMS of the usable residuals.
     - `iterations`; `result`: optimistix's `RESULTS` item (`message` is its text, "" for
       success); `solver`: the solver and strategy that ran; `seconds` (run, after compile),
-      `compile_seconds` (NaN for a textured fit, whose `seconds` include compiling); `dtype`.
+      `compile_seconds` (the solver's program; a textured fit's start grid and analysis
+      compile in their own stages); `dtype`.
     - `timings`: seconds per stage of the call, in order: `staging` (reading the targets and
       staging the problem), `geometry` (rasterizing; part of staging's wall time in `fit_many`),
       `multistart`, `compile` (the solver's), `solve`, `history` (with `history`: the
@@ -52,11 +66,10 @@ class FitResult:
       (target values left out as clipped, materials no pixel shows, mostly back faces), and
       per view the pixels covered, used, clipped, masked and back-facing; `pixel_use` per
       view an `(H, W)` map: 0 no object, 1 in the fit, 2 left out (not in `to_dict`).
-    - `textures`: per material and textured field, the fitted (or fixed) `difflight.Texture`;
-      the field's colour in `materials` is its mean. `texture_std_errors`: per free textured
-      field, an `(H, W, 3)` image of standard errors (NaN where not observed);
-      `observed_texels`: `(H, W)`, the texels some usable pixel reads (the others keep their
-      start values). `save` writes them as EXR (and PNG) files beside the JSON.
+    - `textures`: per material and textured field, a `TextureFit`: the fitted (or fixed)
+      `difflight.Texture`, and for a free field its standard errors and observed texels;
+      the field's colour in `materials` is the texture's mean. `save` writes them as EXR
+      (and PNG) files beside the JSON.
     - `saturated_pixels`: with vertex colours clamped (Gouraud or flat shading with
       `clamp_vertex_color`), how many usable pixels have a vertex clamped at the solution
       (those vertices pass no gradient); 0 otherwise.
@@ -84,11 +97,7 @@ class FitResult:
     notes: list[str] = dataclasses.field(default_factory=list)
     pixels: list[dict] = dataclasses.field(default_factory=list)
     pixel_use: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
-    textures: dict[str, dict[str, dl.Texture]] = dataclasses.field(default_factory=dict)
-    texture_std_errors: dict[str, dict[str, np.ndarray]] = dataclasses.field(
-        default_factory=dict, repr=False)
-    observed_texels: dict[str, dict[str, np.ndarray]] = dataclasses.field(
-        default_factory=dict, repr=False)
+    textures: dict[str, dict[str, TextureFit]] = dataclasses.field(default_factory=dict)
 
     @property
     def message(self) -> str:
@@ -103,15 +112,15 @@ class FitResult:
         materials = {}
         for name, material in self.materials.items():
             materials[name] = dl.material_to_dict(material)
-            for field, texture in self.textures.get(name, {}).items():
+            for field, fitted in self.textures.get(name, {}).items():
                 if field in texture_files.get(name, {}):
                     materials[name][field] = {"texture": texture_files[name][field]["texture"],
-                                              "wrap": texture.wrap, "filter": texture.filter}
+                                              "wrap": fitted.texture.wrap,
+                                              "filter": fitted.texture.filter}
         textures = {}
         for name, fields in self.textures.items():
-            for field, texture in fields.items():
-                observed = self.observed_texels.get(name, {}).get(field)
-                errors = self.texture_std_errors.get(name, {}).get(field)
+            for field, fitted in fields.items():
+                texture, observed, errors = fitted.texture, fitted.observed, fitted.std_errors
                 entry = {"size": [texture.shape[1], texture.shape[0]], "texels": int(
                     np.prod(texture.shape)), **texture_files.get(name, {}).get(field, {})}
                 if observed is not None:
@@ -151,16 +160,15 @@ class FitResult:
             raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
         files: dict[str, dict[str, dict]] = {}
         for name, fields in self.textures.items():
-            for field, texture in fields.items():
+            for field, fitted in fields.items():
                 stem = f"{path.stem}.{name}.{field}"
                 entry = {"texture": f"{stem}.exr"}
-                dl.write_image(path.parent / entry["texture"], np.asarray(texture.texels))
-                errors = self.texture_std_errors.get(name, {}).get(field)
+                dl.write_image(path.parent / entry["texture"], np.asarray(fitted.texture.texels))
+                errors, observed = fitted.std_errors, fitted.observed
                 if errors is not None:
                     entry["std_error"] = f"{stem}.std_error.exr"
                     dl.write_image(path.parent / entry["std_error"],
                                    np.nan_to_num(errors, nan=0.0))
-                observed = self.observed_texels.get(name, {}).get(field)
                 if observed is not None:
                     entry["observed"] = f"{stem}.observed.png"
                     dl.write_image(path.parent / entry["observed"],

@@ -62,7 +62,7 @@ def _starts(problems, started: bool):
 def _solve_batch(y0, problems, solver, max_steps, sequential: bool):
     """Solve a `(devices, per_device)` batch: `vmap` over the leading (sharded) axis, which
     GSPMD splits one slice per device; within a device `lax.map` (`sequential`) or `vmap`."""
-    one = lambda y0, problem: solve_problem(Joint(), solver, y0, problem, max_steps)
+    one = lambda y0, problem: solve_problem(Joint(), solver, y0, problem, max_steps)[:3]
 
     def on_device(y0, problems):
         if sequential:

@@ -7,7 +7,6 @@ not converge exits with status 1 and its reason.
 import argparse
 import dataclasses
 import json
-import math
 import os
 import runpy
 import sys
@@ -239,11 +238,10 @@ def _fit(args) -> int:
     truth = load_truth(paths)
     print(parameter_table(result, truth, truth_textures=load_truth_textures(paths)
                           if result.textures else None))
-    compiled = (f"+{result.compile_seconds:.2f} s compile" if math.isfinite(
-        result.compile_seconds) else "compile included")
     print(
         f"{result.solver}: {result.iterations} steps, loss {result.loss:.3e}, "
-        f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms ({compiled})"
+        f"RMSE {result.rmse:.3e}, {result.seconds * 1e3:.1f} ms "
+        f"(+{result.compile_seconds:.2f} s compile)"
     )
     for counts in result.pixels:
         print(f"views[{counts['view']}]: {counts['used']} of {counts['covered']} covered pixels "
@@ -260,7 +258,9 @@ def _fit(args) -> int:
     print(f"wrote {out}" + (" and its textures beside it" if result.textures else ""))
     if args.mtl is not None:
         mtl = Path(args.mtl)
-        written = dl.write_mtl(mtl, result.materials, textures=result.textures)
+        written = dl.write_mtl(mtl, result.materials, textures={
+            name: {field: t.texture for field, t in fields.items()}
+            for name, fields in result.textures.items()})
         obj = dl.write_obj(mtl.with_suffix(".obj"), scene, mtllib=mtl.name)
         print(f"wrote {mtl} and {obj}" + (f" ({len(written) - 1} textures beside them)"
                                           if len(written) > 1 else ""))

@@ -29,13 +29,16 @@ from ._solvers import (
     check_options,
     make_solver,
     solver_name,
-    with_history,
 )
 from ._texels.fit import fit_textured
 from ._varpro import VariableProjection, multistart as best_start, use_multistart
 
 
 METHODS = ("auto", "joint", "varpro")
+# What float32 texel solves reach: the textured preset's normal equations at 64², by CG in
+# float32 (the normal matrix formed in float32, or cast), against 3e-14 in float64.
+FLOAT32_TEXELS = ("stall at 1e-4 relative error (median; 5e-3 at worst) where float64 "
+                  "reaches 3e-14")
 # Variable projection's outer problem has one unknown per material: LM's step limit.
 _VARPRO_MAX_STEPS = 256
 
@@ -228,23 +231,31 @@ def fit(
 def _fit_textured(scene: dl.Scene, targets, *, free, free_lights, init, weights, clip_level,
                   solver, label, steps, method, dtype, multistart, noise_sigma, recorder,
                   devices, max_memory, smoothness, clock) -> FitResult:
-    """`fit` of a scene with textures: the options that cannot apply are errors."""
+    """`fit` of a scene with textures: the options that cannot apply are errors, each with
+    the reason (the README's options table)."""
     if free_lights:
-        raise dl.InputError("free_lights: a textured fit solves texels in closed form with the "
-                            "light colours fixed")
+        raise dl.InputError(
+            "free_lights: a texel's colour and the light colour that lights it enter the image "
+            "as a product, so with both free the texels are not the closed-form solution of "
+            "one linear least-squares problem; fix the light colours (fit them on an "
+            "untextured scene of the same lights first)")
     if dtype != "float64":
-        raise dl.InputError("dtype: a textured fit runs in float64 (its conjugate-gradient "
-                            "solves need the digits)")
+        raise dl.InputError(
+            f"dtype: a textured fit runs in float64: in {dtype} its texel solves "
+            f"{FLOAT32_TEXELS}")
     if method == "joint":
-        raise dl.InputError("method: a textured fit projects the texels in closed form "
-                            "(variable projection): use method='auto' or 'varpro'")
+        raise dl.InputError(
+            "method: joint would hand the solver every texel, and Levenberg-Marquardt's "
+            "normal matrix over them is dense (3 x texels squared entries: 3e11 bytes at "
+            "256x256); use method='auto' or 'varpro' (the texels in closed form)")
     if devices is not None and len(devices) > 1:
-        raise dl.InputError("devices: a textured fit runs on one device")
+        raise dl.InputError(
+            "devices: a textured fit's solves work on the normal matrix over the texels, "
+            "assembled once from every pixel; splitting the pixels over devices would split "
+            "only that assembly, not the solves")
     if not (math.isfinite(smoothness) and smoothness >= 0):
         raise dl.InputError(f"texture_smoothness: must be a finite number >= 0, got "
                             f"{smoothness}")
-    if recorder is not None:
-        solver = with_history(solver, recorder)
     with jax.enable_x64(True):
         gbuffers = clock.time("geometry", scene.gbuffers)
         result = fit_textured(
@@ -252,7 +263,7 @@ def _fit_textured(scene: dl.Scene, targets, *, free, free_lights, init, weights,
             solver=solver, solver_name="varpro" if label == "lm" else f"varpro({label})",
             max_steps=steps, multistart=multistart, noise_sigma=noise_sigma,
             smoothness=smoothness, gbuffers=gbuffers, budget=dl.Budget(max_memory),
-            report=Report(), clock=clock)
+            report=Report(), clock=clock, history=recorder)
     history = {} if recorder is None else {"history": list(recorder.rows)}
     return dataclasses.replace(result, timings=clock.seconds, **history)
 

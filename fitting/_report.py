@@ -38,12 +38,13 @@ def texture_errors(result: FitResult, truth_textures: Mapping[str, Mapping[str, 
     """Per fitted texture (`material.field`), the relative error `|fit - truth| / max(|truth|,
     1e-3)` over its observed texels: `max`, `median`, `p99`, and `observed` (the count)."""
     out = {}
-    for name, fields in result.observed_texels.items():
-        for field, seen in fields.items():
+    for name, fields in result.textures.items():
+        for field, texture_fit in fields.items():
+            seen = texture_fit.observed
             true = truth_textures.get(name, {}).get(field)
-            if true is None or not seen.any():
+            if true is None or seen is None or not seen.any():
                 continue
-            fitted = np.asarray(result.textures[name][field].texels, np.float64)
+            fitted = np.asarray(texture_fit.texture.texels, np.float64)
             error = (np.abs(fitted - true) / np.maximum(np.abs(true), 1e-3))[seen]
             out[f"{name}.{field}"] = {"max": float(error.max()),
                                       "median": float(np.median(error)),
@@ -77,10 +78,12 @@ def parameter_table(result: FitResult, truth: dict | None = None, *,
                 t = f"  {true[k]:.6f}" if true is not None else ""
                 lines.append(f"{name + '.' + label:28s} {v:9.6f} ± {_fmt(e)}{t}{flag}")
     errors = texture_errors(result, truth_textures) if truth_textures else {}
-    for name, fields in result.observed_texels.items():
-        for field, seen in fields.items():
+    for name, fields in result.textures.items():
+        for field, texture_fit in fields.items():
+            seen, se = texture_fit.observed, texture_fit.std_errors
+            if seen is None:  # a field not free
+                continue
             h, w = seen.shape
-            se = result.texture_std_errors[name][field]
             line = (f"{name}.{field}: {w}x{h} texture, {int(seen.sum())} of {h * w} texels "
                     f"observed, median std err "
                     f"{_fmt(float(np.nanmedian(se)) if np.isfinite(se).any() else None)}")

@@ -2,14 +2,16 @@
 
 A strategy says what the solver's unknowns are. `Joint` hands it every free parameter;
 variable projection (`fitting._varpro.VariableProjection`) only the shininess values, the
-colours being solved in closed form inside its residual. Either way the driver returns the
-physical values `theta` of every free parameter (see `FreeSet`), so the analysis downstream
-does not know which strategy ran.
+colours being solved in closed form inside its residual; for a scene with textures
+`fitting._texels.TexelProjection` likewise, every texel in closed form. The driver returns
+the physical values `theta` of the solver's free parameters (see `FreeSet`) and, for a
+strategy whose residual has aux (`has_aux`), that aux at the solution.
 """
 
 import abc
 import dataclasses
 import time
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -26,6 +28,8 @@ class AbstractStrategy(eqx.Module):
     """What the solver's unknowns `y` are, and how they give the free parameters."""
 
     name: eqx.AbstractClassVar[str]
+    # Whether `residual` returns `(residual, aux)`; the aux at the solution is `Solved.aux`.
+    has_aux: ClassVar[bool] = False
 
     @abc.abstractmethod
     def prepare(self, problem: Problem):
@@ -33,7 +37,7 @@ class AbstractStrategy(eqx.Module):
 
     @abc.abstractmethod
     def residual(self, y, args) -> Float[Array, " R"]:
-        """The optimistix residual `fn(y, args)`."""
+        """The optimistix residual `fn(y, args)` (with `has_aux`, `(residual, aux)`)."""
 
     @abc.abstractmethod
     def theta(self, y, args) -> Float[Array, " P"]:
@@ -78,17 +82,20 @@ class Joint(AbstractStrategy):
                                 kind_of_slot)
 
 
-def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: Problem,
+def solve_problem(strategy: AbstractStrategy, solver: Solver, y0, problem: eqx.Module,
                   max_steps: int):
-    """`(theta, result, steps)` of one solve: traced inside the caller's program (`fit_many`
-    maps it over a batch); `solve` compiles and times it alone."""
+    """`(theta, result, steps, aux)` of one solve (`aux`: `None` for a strategy without),
+    traced inside the caller's program (`fit_many` maps it over a batch); `solve` compiles
+    and times it alone."""
     args = strategy.prepare(problem)
     solver = strategy.adapt(solver, problem)
     if jnp.size(y0) == 0:  # nothing for the solver: the strategy's closed form is the fit
-        return strategy.theta(y0, args), optx.RESULTS.successful, jnp.array(0, jnp.int32)
+        aux = strategy.residual(y0, args)[1] if strategy.has_aux else None
+        return strategy.theta(y0, args), optx.RESULTS.successful, jnp.array(0, jnp.int32), aux
     solution = optx.least_squares(strategy.residual, solver, y0, args=args,
-                                  max_steps=max_steps, throw=False)
-    return strategy.theta(solution.value, args), solution.result, solution.stats["num_steps"]
+                                  has_aux=strategy.has_aux, max_steps=max_steps, throw=False)
+    return (strategy.theta(solution.value, args), solution.result,
+            solution.stats["num_steps"], solution.aux if strategy.has_aux else None)
 
 
 _solve_jit = Program(solve_problem)
@@ -114,18 +121,21 @@ def compile_and_run(jitted, *args, before_run=None):
 @dataclasses.dataclass(frozen=True)
 class Solved:
     """One solve's outcome: physical `theta` of every free parameter, optimistix's `result`,
-    the solver's step count, and its run and compile seconds."""
+    the solver's step count, its run and compile seconds, and the strategy's aux at the
+    solution (`None` for a strategy without)."""
 
     theta: Float[Array, " P"]
     result: optx.RESULTS
     steps: int
     seconds: float
     compile_seconds: float
+    aux: Any = None
 
 
 def solve(strategy: AbstractStrategy, solver: Solver, y0: Float[Array, " P"],
-          problem: Problem, *, max_steps: int, history: History | None = None) -> Solved:
-    """Solve `problem` from the unconstrained start `y0` of every free parameter.
+          problem: eqx.Module, *, max_steps: int, history: History | None = None) -> Solved:
+    """Solve `problem` (a `Problem`, or the staged problem of the strategy's own kind) from
+    the unconstrained start `y0` of every free parameter.
 
     With `history`, the solver reports every step to it (see `with_history`)."""
     if history is not None:
@@ -135,7 +145,7 @@ def solve(strategy: AbstractStrategy, solver: Solver, y0: Float[Array, " P"],
         if history is not None:
             history.start = time.perf_counter()
 
-    (theta, result, steps), compile_seconds, seconds = compile_and_run(
+    (theta, result, steps, aux), compile_seconds, seconds = compile_and_run(
         _solve_jit, strategy, solver, strategy.start(problem, y0), problem, max_steps,
         before_run=restart_clock)
-    return Solved(theta, result, int(steps), seconds, compile_seconds)
+    return Solved(theta, result, int(steps), seconds, compile_seconds, aux)

@@ -209,6 +209,8 @@ SMOKE = {
     "fitting.FreeSet": lambda w: fitting.FreeSet((("diffuse", (0,)),)).size == 3,
     "fitting.History": lambda w: fitting.History().rows == [],
     "fitting.Joint": lambda w: fitting.Joint().name == "joint",
+    "fitting.TextureFit": lambda w: fitting.TextureFit(dl.Texture(np.ones((2, 3, 3)))).observed
+    is None,
     "fitting.Problem": lambda w: isinstance(w["problem"], fitting.Problem),
     "fitting.Solved": lambda w: isinstance(fitting.solve(
         fitting.Joint(), fitting.make_solver("lm"), w["problem"].start(), w["problem"],

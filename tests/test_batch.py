@@ -252,8 +252,9 @@ def test_batch_with_a_textured_scene_fits_it_alone():
     alone = fitting.fit(textured, exact)
     assert "textured, alone" in results[1].solver and timing.groups == 1
     for field in ("diffuse", "specular"):
-        np.testing.assert_allclose(results[1].textures["print"][field].texels,
-                                   alone.textures["print"][field].texels, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(results[1].textures["print"][field].texture.texels,
+                                   alone.textures["print"][field].texture.texels,
+                                   rtol=1e-9, atol=1e-12)
     assert _max_difference(results[0], fitting.fit(scenes[0], targets[0])) < 1e-5
     with pytest.raises(dl.InputError, match=r"^scenes\[1\]: dtype: a textured fit"):
         fitting.fit_many([scenes[0], textured], [targets[0], exact], dtype="float32")

@@ -121,13 +121,13 @@ def test_a_textured_fit_loads_its_programs_and_gives_the_traced_result(programs,
         for program in _fit_programs():
             program._compiled.clear()
         result = fitting.fit(scene, exact)
-        return [np.asarray(t.texels) for t in jax.tree.leaves(
-            result.textures, is_leaf=lambda t: isinstance(t, dl.Texture))] + [
+        return [np.asarray(t.texture.texels) for fields in result.textures.values()
+                for t in fields.values()] + [
             np.asarray(result.materials["print"].shininess), result.std_errors["print"]]
 
     traced = fit()
     kept = sorted(programs.glob("*.bin"))
-    for program in tex.PROGRAMS:
+    for program in (*tex.PROGRAMS, fitting._solve._solve_jit):
         assert program._compiled and None not in program._compiled.values(), program.fn
 
     def no_export(*args, **kwargs):

@@ -54,7 +54,7 @@ def test_fit_recovers_a_known_texture(fitted):
     assert set(errors) == {"print.diffuse", "print.specular"}
     for name, e in errors.items():
         assert e["max"] < 1e-6, (name, e)
-        assert e["observed"] > 0.9 * np.prod(result.textures["print"][name[6:]].shape)
+        assert e["observed"] > 0.9 * np.prod(result.textures["print"][name[6:]].texture.shape)
     np.testing.assert_allclose(result.materials["print"].shininess, 40.0, rtol=1e-6)
     np.testing.assert_allclose(result.materials["print"].ambient, 0.05, rtol=1e-6)
     table = fitting.parameter_table(result, None, truth_textures=truth_textures)
@@ -384,13 +384,13 @@ def test_a_random_textured_scene_fits_what_it_shows_and_names_what_it_cannot(tmp
     assert np.isfinite(result.std_errors["m1"]["shininess"])
     names = truth.material_names
     for name, fields in result.textures.items():
-        for field, texture in fields.items():
+        for field, fitted in fields.items():
             want = np.asarray(truth.textures.get(names.index(name), field).texels)
-            reported = np.isfinite(result.texture_std_errors[name][field])
-            np.testing.assert_allclose(np.asarray(texture.texels)[reported], want[reported],
+            reported = np.isfinite(fitted.std_errors)
+            np.testing.assert_allclose(np.asarray(fitted.texture.texels)[reported], want[reported],
                                        rtol=1e-6, atol=1e-9)
-    assert not np.isfinite(result.texture_std_errors["m0"]["diffuse"]).any()
-    assert np.isfinite(result.texture_std_errors["m1"]["diffuse"]).sum() > 50
+    assert not np.isfinite(result.textures["m0"]["diffuse"].std_errors).any()
+    assert np.isfinite(result.textures["m1"]["diffuse"].std_errors).sum() > 50
 
 
 def test_rough_far_points_reach_the_exact_schedule_answer(monkeypatch):
@@ -591,10 +591,10 @@ def test_texel_standard_errors_are_calibrated():
     scene = data_synth.neutral_scene(folder / "scene.json")
     result = fitting.fit(scene, noisy, noise_sigma=sigma)
     assert result.converged, result.reason
-    fitted = np.asarray(result.textures["print"]["diffuse"].texels)
+    fitted = np.asarray(result.textures["print"]["diffuse"].texture.texels)
     true = np.asarray(truth.textures.get(0, "diffuse").texels)
-    se = result.texture_std_errors["print"]["diffuse"]
-    seen = result.observed_texels["print"]["diffuse"]
+    se = result.textures["print"]["diffuse"].std_errors
+    seen = result.textures["print"]["diffuse"].observed
     z = ((fitted - true) / se)[seen]
     coverage = float(np.mean(np.abs(z) < 1.96))
     assert 0.92 < coverage < 0.975, coverage
@@ -614,22 +614,23 @@ def test_unseen_texels_keep_their_start_and_a_prior_fills_them():
         weights.append(w)
     free = {"print": ["diffuse"]}
     result = fitting.fit(scene, exact, free=free, weights=weights)
-    seen = result.observed_texels["print"]["diffuse"]
+    seen = result.textures["print"]["diffuse"].observed
     assert 0 < seen.sum() < seen.size
-    texels = np.asarray(result.textures["print"]["diffuse"].texels)
+    texels = np.asarray(result.textures["print"]["diffuse"].texture.texels)
     np.testing.assert_array_equal(texels[~seen], 0.5)  # NEUTRAL's diffuse
-    assert np.all(np.isnan(result.texture_std_errors["print"]["diffuse"][~seen]))
+    assert np.all(np.isnan(result.textures["print"]["diffuse"].std_errors[~seen]))
     assert any("texels of print's diffuse texture are read by no usable pixel" in
                u["description"] for u in result.undetermined)
     smooth = fitting.fit(scene, exact, free=free, weights=weights, texture_smoothness=1e-3)
-    filled = np.asarray(smooth.textures["print"]["diffuse"].texels)
+    filled = np.asarray(smooth.textures["print"]["diffuse"].texture.texels)
     assert np.all(np.isfinite(filled)) and not np.allclose(filled[~seen], 0.5)
 
 
 @pytest.mark.parametrize("options, match", [
-    ({"free_lights": ["diffuse"]}, "free_lights: a textured fit"),
+    ({"free_lights": ["diffuse"]}, "free_lights: a texel's colour and the light colour"),
     ({"dtype": "float32"}, "dtype: a textured fit runs in float64"),
-    ({"method": "joint"}, "method: a textured fit"),
+    ({"method": "joint"}, "method: joint would hand the solver every texel"),
+    ({"devices": jax.devices() * 2}, "devices: a textured fit's solves work on the normal"),
     ({"texture_smoothness": -1.0}, "texture_smoothness: must be"),
 ])
 def test_options_that_cannot_apply_are_errors(options, match):
@@ -787,8 +788,8 @@ def test_a_fit_whose_solves_ran_off_is_not_converged(monkeypatch):
     solve = tex.solve_textured
 
     def ran_off(*args, **kwargs):
-        x, y, result, steps, cg_steps, residual, jacobians = solve(*args, **kwargs)
-        return x * 1e6, y, result, steps, cg_steps, residual + 1e3, jacobians
+        solved = solve(*args, **kwargs)
+        return solved._replace(x=solved.x * 1e6, residual=solved.residual + 1e3)
 
     monkeypatch.setattr(fitting._texels.fit, "solve_textured", ran_off)
     result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)

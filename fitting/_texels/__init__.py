@@ -30,11 +30,12 @@ The modules, in the order a fit runs them:
   eliminated exactly: with two pixels per texel the tiles leave CG hundreds of steps.
 - `projection`: the inner solve, CG (`fitting._cg`) on the normal equations (on the Schur
   complement of the factored textures), and the projection's Jacobians by the shininess.
-- `driver`: Levenberg-Marquardt (optimistix) over the free log-shininess values on the
-  projected residual (variable projection, as `fitting._varpro` does for untextured
-  materials), stepped here so that each point's solves start from the last accepted point's
-  unknowns moved along their Jacobian; a point far from it is solved only as finely as its
-  distance warrants (`CGSettings.tolerances`).
+- `driver`: the strategy `TexelProjection`, which `fitting._solve.solve` (the driver of
+  every fit) runs: Levenberg-Marquardt (optimistix) over the free log-shininess values on
+  the projected residual (variable projection, as `fitting._varpro` does for untextured
+  materials), made a `ProjectedGaussNewton` so that each point's solves start from the last
+  accepted point's unknowns moved along their Jacobian; a point far from it is solved only
+  as finely as its distance warrants (`CGSettings.tolerances`).
 - `analysis`: standard errors, `sigma^2 (A^T A)^-1` on the diagonal plus the shininess
   uncertainty carried into the texels (`dx/ds cov(s) dx/ds^T`). The diagonal splits the
   unknowns into fine ones (per material its largest texture and those near its size) and
@@ -59,12 +60,14 @@ benchmark use; everything with a leading underscore is private to its module's n
 - Solves: `solve` (`(A^T A + lambda L)^+ rhs`), `project`, `linearized` (with its JVP),
   `CGSettings`; host factorizations `Factor`, `HostFactors`, `nested_dissection`,
   `positions`.
-- The outer solve: `best_start`, `material_losses`, `newton_finished`, `solve_textured`.
+- The outer solve: `best_start`, `material_losses`, `TexelProjection`,
+  `ProjectedGaussNewton`, `newton_finished`, `textured_start`, `solve_textured` (a
+  `TexelSolve`).
 - The analysis: `inverse_diagonal`, `symmetric_inverse`, `reach`, `analyse_textured`;
   `fit_textured`.
 """
 
-from . import driver, staging  # noqa: E402 (the modules, for their programs)
+from . import staging  # noqa: E402 (the module, for its programs)
 from .analysis import (
     COARSE_LIMIT as COARSE_LIMIT,
     REACH_MARGIN as REACH_MARGIN,
@@ -74,10 +77,14 @@ from .analysis import (
     symmetric_inverse as symmetric_inverse,
 )
 from .driver import (
+    ProjectedGaussNewton as ProjectedGaussNewton,
+    TexelProjection as TexelProjection,
+    TexelSolve as TexelSolve,
     best_start as best_start,
     material_losses as material_losses,
     newton_finished as newton_finished,
     solve_textured as solve_textured,
+    textured_start as textured_start,
 )
 from .factor import (
     Factor as Factor,
@@ -122,7 +129,7 @@ from .staging import (
 )
 
 
-# The programs a textured fit keeps on disk (`fitting._cache.Program`): staging's, the start
-# grid, the outer solve and the analysis's normal matrix.
+# The programs a textured fit keeps on disk (`fitting._cache.Program`) besides the driver's:
+# staging's, the start grid and the analysis's normal matrix.
 PROGRAMS = (staging._texture_taps, staging._view_arrays, staging._still_arrays, best_start,
-            driver._lm, normal_at)
+            normal_at)

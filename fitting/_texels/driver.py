@@ -1,8 +1,11 @@
-"""The outer solve over the free log-shininess values: the start grid (`best_start`),
-Levenberg-Marquardt stepped here with warm-started projections (`_lm`), its stopping test
+"""The outer solve over the free log-shininess values: the start grid (`best_start`), the
+strategy `fitting._solve.solve` runs (`TexelProjection`), the Gauss-Newton-family solver it
+makes warm-start each projection (`ProjectedGaussNewton`) and its stopping test
 (`newton_finished`), and the Jacobians at the solution (`solve_textured`).
 """
 
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -13,7 +16,8 @@ from jaxtyping import Array, Bool, Float
 
 from .._cache import Program
 from .._params import LOG_SHININESS_LIMIT
-from .._solvers import use_block_normal
+from .._solve import AbstractStrategy, solve
+from .._solvers import History, use_block_normal
 from .normal import normal_entries, normal_product
 from .operator import TexturedProblem, _moves, _pulled, apply, light_bases, shininess_at
 from .precondition import _spd_inverse
@@ -21,7 +25,8 @@ from .projection import CGSettings, _jacobians, _solve_unknowns, linearized, pro
 
 
 __all__ = ["COLD_DISTANCE", "JACOBIAN_ERROR", "NEWTON_FINISH", "START_STEPS", "START_TOLERANCE",
-    "best_start", "material_losses", "newton_finished", "solve_textured"]
+    "ProjectedGaussNewton", "TexelProjection", "TexelSolve", "best_start", "material_losses",
+    "newton_finished", "solve_textured", "textured_start"]
 
 
 # A cold start counts as this far (log shininess) from a warm one: its first projection is
@@ -92,74 +97,65 @@ def best_start(problem: TexturedProblem) -> Float[Array, " S"]:
     return jnp.where(inner, start + offset * step, start)
 
 
-def _outer_fn(solver, settings: CGSettings):
-    """The outer solver's function of the log-shininess and `(problem, warm)`: the projected
-    residual (a minimiser's: half its sum of squares), the point, the projection and the
-    residual as aux."""
-    def residual(y, args):
-        problem, warm = args
-        x, r, jac_x, jac_r, steps = linearized(y, problem, warm, settings)
-        return r, (y, x, jac_x, jac_r, r, steps)
+class ProjectedGaussNewton(optx.AbstractGaussNewton):
+    """A Gauss-Newton-family solver (the descent and search of the one it is made from:
+    Levenberg-Marquardt's, Gauss-Newton's, Dogleg's) for a projected residual whose solves
+    start warm: `fn(y, (data, warm))` returns `(residual, aux)`, `aux = (y, x, jac_x, jac_r,
+    residual, cg_steps)`, and this solver fills `warm = (y, x, jac_x)` from the last
+    accepted point's aux, so that near convergence each projection takes a few CG steps
+    instead of a hundred. The first point starts cold, as if `COLD_DISTANCE` from a warm
+    start (solved roughly: `CGSettings.tolerances`).
 
-    if isinstance(solver, optx.AbstractLeastSquaresSolver):
-        return residual
-    return lambda y, args: (lambda r, aux: (0.5 * jnp.sum(r ** 2), aux))(*residual(y, args))
+    It stops where the Gauss-Newton step from the last accepted point is within tolerance
+    (`newton_finished`: optimistix's own test also wants every residual entry to settle,
+    which the projections' noise can keep from happening), or where a projection ran out
+    of CG steps (its noise no further point removes); and returns that point with its
+    step taken to first order (the point, its unknowns and residual along their
+    Jacobians), at no further projection."""
 
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.AbstractDescent
+    search: optx.AbstractSearch
+    verbose: Callable
+    cg_max_steps: int = eqx.field(static=True)
 
-@Program
-def _lm(problem: TexturedProblem, y0, solver, max_steps: int, settings: CGSettings):
-    """The outer solve, stepped here with optimistix's `init`, `step` and `terminate` (as
-    `optx.least_squares` steps it) so that each point's projection and Jacobians start from
-    those at the last accepted point (`warm`): near convergence they are nearly the
-    solution, and the last steps take a few CG steps instead of a hundred. The aux a step
-    returns is the one before the last accepted point (optimistix's Gauss-Newton family
-    returns its previous state's), so the warm start is read from the state's `aux` where
-    the solver keeps one. **Returns:** `(y, result, steps, (y, x, jac_x, jac_r, residual,
-    cg_steps))`: the last accepted point (its Gauss-Newton step taken to first order where
-    `newton_finished`) and the projection at `y` itself."""
-    fn = _outer_fn(solver, settings)
-    options, tags = {}, frozenset()
-    # The first point starts cold, as if `COLD_DISTANCE` from a warm start: solved roughly.
-    cold = (y0 - COLD_DISTANCE, problem.start,
-            jnp.zeros((y0.shape[0], *problem.start.shape), y0.dtype))
-    f_struct, aux_struct = jax.eval_shape(lambda: fn(y0, (problem, cold)))
-    state = solver.init(fn, y0, (problem, cold), options, f_struct, aux_struct, tags)
-    aux = (*cold, *jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct[3:]))
-    # The loop carries the state's arrays; the rest (its Jacobian's program) stays fixed.
-    dynamic, static = eqx.partition(state, eqx.is_array)
+    def __init__(self, solver: optx.AbstractGaussNewton, cg_max_steps: int):
+        self.rtol, self.atol, self.norm = solver.rtol, solver.atol, solver.norm
+        self.descent, self.search, self.verbose = solver.descent, solver.search, solver.verbose
+        self.cg_max_steps = cg_max_steps
 
-    def cond(carry):
-        _, steps, _, _, terminate, result = carry
-        return ~terminate & (result == optx.RESULTS.successful) & (steps < max_steps)
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        state = super().init(fn, y, args, options, f_struct, aux_struct, tags)
+        data, _ = args
+        cold = (y - COLD_DISTANCE, data.start,
+                jnp.zeros((y.shape[0], *data.start.shape), y.dtype))
+        aux = (*cold, *state.aux[3:])
+        return eqx.tree_at(lambda s: s.aux, state, aux)
 
-    def body(carry):
-        y, steps, dynamic, aux, _, _ = carry
-        args = (problem, aux[:3])
-        new_y, state, returned = solver.step(fn, y, args, options,
-                                             eqx.combine(static, dynamic), tags)
-        terminate, result = solver.terminate(fn, y, args, options, state, tags)
-        result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
-        if hasattr(state, "aux"):  # the last accepted point's, from the first step on
-            aux = state.aux
-            # A projection whose CG ran out of steps leaves noise no further point removes:
-            # the result then says the CG solve did not converge, at once.
-            terminate = (terminate | newton_finished(solver, aux)[0]
-                         | (aux[5] >= settings.max_steps))
-        else:
-            aux = returned
-        return new_y, steps + 1, eqx.filter(state, eqx.is_array), aux, terminate, result
+    def step(self, fn, y, args, options, state, tags):
+        data, _ = args
+        return super().step(fn, y, (data, state.aux[:3]), options, state, tags)
 
-    carry = (y0, jnp.array(0), dynamic, aux, jnp.array(False), optx.RESULTS.successful)
-    y, steps, _, aux, terminate, result = jax.lax.while_loop(cond, body, carry)
-    result = optx.RESULTS.where((result == optx.RESULTS.successful) & ~terminate,
-                                optx.RESULTS.nonlinear_max_steps_reached, result)
-    if hasattr(state, "aux"):  # the returned point is the last accepted one, or its step
-        finished, step = newton_finished(solver, aux)
-        step = jnp.where(finished & (aux[5] < settings.max_steps) & (steps > 0), step, 0.0)
-        y = jnp.where(steps > 0, aux[0] + step, y)
+    def terminate(self, fn, y, args, options, state, tags):
+        terminate, result = super().terminate(fn, y, args, options, state, tags)
+        # From the first step on, `state.aux` is the last accepted point's.
+        accepted = ~state.first_step
+        terminate = terminate | (accepted & (newton_finished(self, state.aux)[0]
+                                             | (state.aux[5] >= self.cg_max_steps)))
+        return terminate, optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result,
+                                             optx.RESULTS.nonfinite)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        aux = state.aux
+        finished, step = newton_finished(self, aux)
+        step = jnp.where(finished & (aux[5] < self.cg_max_steps) & ~state.first_step,
+                         step, 0.0)
+        y = jnp.where(state.first_step, y, aux[0] + step)
         aux = (y, aux[1] + jnp.tensordot(step, aux[2], axes=1), aux[2], aux[3],
                aux[4] + step @ aux[3], aux[5])
-    return y, result, steps, aux
+        return y, aux, {}
 
 
 def newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
@@ -180,9 +176,52 @@ def newton_finished(solver, aux) -> tuple[Bool[Array, ""], Float[Array, " S"]]:
     return jnp.all(jnp.abs(step) <= bound), step
 
 
-@Program
-def _final(problem: TexturedProblem, y):
-    return project(y, problem)
+class TexelProjection(AbstractStrategy):
+    """The solver's unknowns are the free log-shininess values; every texel and constant
+    colour is projected in closed form at each of them (`linearized`), its solves started
+    warm where the solver is a `ProjectedGaussNewton` (which `adapt` makes of a
+    Gauss-Newton-family one) and solved alone, to `settings.tolerance`, otherwise."""
+
+    name = "varpro"
+    has_aux = True
+    settings: CGSettings = eqx.field(static=True)
+
+    def prepare(self, problem: TexturedProblem):
+        """`(problem, warm)`: no warm start (its point at infinity; `ProjectedGaussNewton`
+        fills one in)."""
+        count = len(problem.shininess_free)
+        dtype = problem.start.dtype
+        return problem, (jnp.full((count,), jnp.inf, dtype), problem.start,
+                         jnp.zeros((count, *problem.start.shape), dtype))
+
+    def residual(self, y, args):
+        problem, (warm_y, warm_x, warm_jac) = args
+        if y.shape[0] == 0:  # no free shininess: the projection alone, nothing to derive
+            x, r, steps = project(y, problem, self.settings)
+            return r, (y, x, warm_jac, jnp.zeros((0, r.shape[0]), r.dtype), r, steps)
+        # No warm start: the point is solved on its own, from the start values, at the
+        # tolerance (as at no distance).
+        warm_y = jnp.where(jnp.isfinite(warm_y), warm_y, y)
+        x, r, jac_x, jac_r, steps = linearized(y, problem, (warm_y, warm_x, warm_jac),
+                                               self.settings)
+        return r, (y, x, jac_x, jac_r, r, steps)
+
+    def theta(self, y, args):
+        return jnp.exp(y)
+
+    def start(self, problem, y):
+        return y
+
+    def adapt(self, solver, problem):
+        """Levenberg-Marquardt's steps solve its normal equations as a diagonal: materials
+        own disjoint pixels and unknowns, so each shininess's column of the projected
+        residual's Jacobian has its own rows and `J^T J` is diagonal. optimistix's default
+        QR of the whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on a CPU it gave
+        different steps for the same Jacobian from run to run (some far too long)."""
+        solver = use_block_normal(solver, range(len(problem.shininess_free)))
+        if isinstance(solver, optx.AbstractGaussNewton):
+            return ProjectedGaussNewton(solver, self.settings.max_steps)
+        return solver
 
 
 # A derivative solve to a tolerance `t` leaves each column of the projected residual's
@@ -229,33 +268,49 @@ def _settled(problem: TexturedProblem, y, x, jacobians, settings: CGSettings):
     return _jacobians_at(problem, y, x, jac_x, settings)
 
 
+class TexelSolve(NamedTuple):
+    """`solve_textured`'s outcome: the unknowns `x` `(3, U)` and free log-shininess `y` at
+    the solution, optimistix's `result`, the outer steps, the last projection's CG steps,
+    the weighted residual there, the Jacobians of the unknowns and the residual by `y`
+    (`None` with no free shininess), and the solve's run and compile seconds."""
+
+    x: Float[Array, "3 U"]
+    y: Float[Array, " S"]
+    result: optx.RESULTS
+    steps: int
+    cg_steps: int
+    residual: Float[Array, " R"]
+    jacobians: tuple | None
+    seconds: float
+    compile_seconds: float
+
+
+def textured_start(problem: TexturedProblem, multistart: bool = True) -> Float[Array, " S"]:
+    """The outer solve's start: the free log-shininess values given, or (`multistart`) the
+    best of them and a grid (`best_start`), within `LOG_SHININESS_LIMIT`."""
+    if not problem.shininess_free:
+        return jnp.zeros((0,), problem.start.dtype)
+    y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
+        problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
+    return jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
+
+
 def solve_textured(problem: TexturedProblem, solver, *, max_steps: int,
-                   multistart: bool = True,
-                   settings: CGSettings = CGSettings(loosest=1e-6, derivative_tolerance=1e-4)):
+                   multistart: bool = True, y0: Float[Array, " S"] | None = None,
+                   settings: CGSettings = CGSettings(loosest=1e-6, derivative_tolerance=1e-4),
+                   history: History | None = None) -> TexelSolve:
     """The outer solve over the free log-shininess (`solver`, Levenberg-Marquardt by default,
-    on the projected residual), then the closed-form unknowns there; the projections' CG
-    solves as `settings` says (by default the points far from the last accepted one to as
-    little as 1e-6: `CGSettings.tolerances`; the derivatives to 1e-4, where `J^T J` is
-    within 6e-5: fewer CG steps for as many points).
-    **Returns:** `(x, y, result, steps, cg_steps, residual, jacobians)`, `jacobians` the
-    unknowns' and the residual's by the free log-shininess (`_jacobians`; `None` with no
-    free shininess)."""
-    # Levenberg-Marquardt's steps solve its normal equations as a diagonal: materials own
-    # disjoint pixels and unknowns, so each shininess's column of the projected residual's
-    # Jacobian has its own rows and `J^T J` is diagonal. optimistix's default QR of the
-    # whole `(R + S) x S` damped Jacobian costs `R x S^2`, and on a CPU it gave different
-    # steps for the same Jacobian from run to run (some far too long).
-    solver = use_block_normal(solver, range(len(problem.shininess_free)))
-    if problem.shininess_free:
-        y0 = (best_start(problem) if multistart else jnp.log(jnp.maximum(
-            problem.shininess[jnp.asarray(problem.shininess_free)], 1e-3)))
-        y0 = jnp.clip(y0, -LOG_SHININESS_LIMIT, LOG_SHININESS_LIMIT)
-        y, result, steps, (_, x, jac_x, jac_r, residual, cg_steps) = _lm(problem, y0, solver,
-                                                                          max_steps, settings)
-        jacobians = _settled(problem, y, x, (jac_x, jac_r), settings)
-    else:
-        y = jnp.zeros((0,), problem.start.dtype)
-        result, steps = optx.RESULTS.successful, jnp.array(0)
-        x, residual, cg_steps = _final(problem, y)
-        jacobians = None
-    return x, y, result, int(steps), int(cg_steps), residual, jacobians
+    on the projected residual: `TexelProjection` through `fitting._solve.solve`, the one
+    driver) from `y0` (default: `textured_start`), then the closed-form unknowns there; the
+    projections' CG solves as `settings` says (by default the points far from the last
+    accepted one to as little as 1e-6: `CGSettings.tolerances`; the derivatives to 1e-4,
+    where `J^T J` is within 6e-5: fewer CG steps for as many points)."""
+    if y0 is None:
+        y0 = textured_start(problem, multistart)
+    solved = solve(TexelProjection(settings), solver, y0, problem, max_steps=max_steps,
+                   history=history)
+    y, x, jac_x, jac_r, residual, cg_steps = solved.aux
+    jacobians = (_settled(problem, y, x, (jac_x, jac_r), settings)
+                 if problem.shininess_free else None)
+    return TexelSolve(x, y, solved.result, solved.steps, int(cg_steps), residual, jacobians,
+                      solved.seconds, solved.compile_seconds)

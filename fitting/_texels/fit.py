@@ -3,7 +3,6 @@ reported as a `FitResult`.
 """
 
 import math
-import time
 
 import jax
 import jax.numpy as jnp
@@ -11,13 +10,14 @@ import numpy as np
 
 import difflight as dl
 
-from .._analysis import STEP_ADVICE, FitResult, solver_reason
+from .._analysis import STEP_ADVICE, FitResult, TextureFit, solver_reason
 from .._identify import THRESHOLD
 from .._params import MATERIAL_FIELDS, resolve_free
 from .._problem import build_problem
+from .._solvers import History
 from . import analysis
 from .analysis import _coarse_textures, _fine_blocks, analyse_textured
-from .driver import solve_textured
+from .driver import solve_textured, textured_start
 from .factor import RIDGE
 from .normal import FAINT
 from .projection import CGSettings
@@ -40,7 +40,7 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
     if shape is None:
         what = f"its colour (channel{'s' if len(channels) > 1 else ''} {channels})"
     else:
-        # Texels as `FitResult.observed_texels` counts them: observed in every channel.
+        # Texels as `TextureFit.observed` counts them: observed in every channel.
         what = (f"{int((unsure.any(axis=0) & observed.all(axis=0)).sum())} of its "
                 f"{int(observed.all(axis=0).sum())} observed texels (read only in "
                 "combinations with others)")
@@ -52,7 +52,7 @@ def _undetermined_entry(parameter: str, unsure: np.ndarray, observed: np.ndarray
 def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, solver,
                  solver_name: str, max_steps: int, multistart: bool | None,
                  noise_sigma: float | None, smoothness: float, gbuffers, budget, report,
-                 clock) -> FitResult:
+                 clock, history: History | None = None) -> FitResult:
     """`fitting.fit` for a scene with textures (in float64; see the module): stages, solves
     and analyses, and returns the `FitResult` with the fitted textures, their standard
     errors and observed texels."""
@@ -62,11 +62,11 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         clip_level=clip_level, gbuffers=gbuffers, budget=budget, report=report))
     staged = clock.time("staging", lambda: stage_textured(scene, problem, user, gbuffers,
                                                           smoothness, budget=budget))
-    start = time.perf_counter()
-    x, y, result, steps, cg_steps, residual, jacobians = solve_textured(
-        staged, solver, max_steps=max_steps, multistart=multistart is not False)
-    seconds = time.perf_counter() - start
-    clock.add(solve=seconds)
+    y0 = clock.time("multistart", lambda: jax.block_until_ready(
+        textured_start(staged, multistart is not False)))
+    x, y, result, steps, cg_steps, residual, jacobians, seconds, compile_seconds = (
+        solve_textured(staged, solver, max_steps=max_steps, y0=y0, history=history))
+    clock.add(compile=compile_seconds, solve=seconds)
     if staged.factors is not None:  # the analysis factors a block of its own
         staged.factors.release()
     observed, std_errors, shininess_se, unsure, shininess_unsure = clock.time(
@@ -82,7 +82,7 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     values = {f: np.array(getattr(fixed, f), np.float64) for f in dl.TEXTURE_FIELDS}
     shininess = np.array(fixed.shininess, np.float64)
     shininess[list(staged.shininess_free)] = np.exp(np.asarray(y))
-    textures, texture_se, observed_texels, std = {}, {}, {}, {}
+    textures, std = {}, {}
     undetermined, notes = [], list(report.notes)
     for b in staged.blocks:
         rows = slice(b.offset, b.offset + b.size)
@@ -109,15 +109,15 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
             continue
         h, w = b.shape
         texels = x[:, rows].T.reshape(h, w, 3)
-        textures.setdefault(name, {})[b.field] = scene.textures.get(
-            b.material, b.field).with_texels(texels)
+        texture = scene.textures.get(b.material, b.field).with_texels(texels)
+        textures.setdefault(name, {})[b.field] = TextureFit(texture)
         # The colour a report shows for the field (as a scene file's): the texture's mean,
         # at least 0 (texels a few pixels barely read can come out far negative).
         values[b.field][b.material] = np.maximum(texels.reshape(-1, 3).mean(axis=0), 0.0)
         if b.free:
             seen = observed[:, rows].all(axis=0).reshape(h, w)
-            observed_texels.setdefault(name, {})[b.field] = seen
-            texture_se.setdefault(name, {})[b.field] = std_errors[:, rows].T.reshape(h, w, 3)
+            textures[name][b.field] = TextureFit(
+                texture, std_errors=std_errors[:, rows].T.reshape(h, w, 3), observed=seen)
             if not seen.all():
                 undetermined.append(_undetermined(
                     f"{name}.{b.field}", f"{int((~seen).sum())} of {h * w} texels of "
@@ -166,8 +166,8 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                     for n in names if n in std},
         undetermined=undetermined,
         converged=not reason, reason=reason, loss=0.5 * rss, rmse=rmse, iterations=steps,
-        result=result, solver=solver_name, seconds=seconds, compile_seconds=math.nan,
+        result=result, solver=solver_name, seconds=seconds,
+        compile_seconds=compile_seconds,
         dtype="float64", notes=notes, pixels=list(report.pixels),
-        pixel_use=list(report.pixel_use), textures=textures, texture_std_errors=texture_se,
-        observed_texels=observed_texels,
+        pixel_use=list(report.pixel_use), textures=textures,
     )
