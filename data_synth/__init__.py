@@ -12,6 +12,7 @@ from ._dataset import (
 )
 from ._presets import (
     PRESETS as PRESETS,
+    more_views as more_views,
     preset_capture as preset_capture,
     preset_files as preset_files,
     preset_scene as preset_scene,

@@ -542,3 +542,33 @@ def preset_capture(name: str, *, capture: Capture = Capture()) -> Capture:
     if _get(name).clipped:
         return dataclasses.replace(capture, clip=True, bits=capture.bits or 8)
     return capture
+
+
+def more_views(scene: dict, count: int) -> dict:
+    """A copy of a scene dict with `count` views: its own views first, then copies of them in
+    turn seen from other places (turned about the vertical axis by 7°, 14°, ... alternately
+    left and right, and raised or lowered), each keeping its lights.
+
+    **Arguments:**
+
+    - `scene`: a scene file's JSON dict with `views` (each with a `camera`).
+    - `count`: the views wanted, at least as many as `scene` has.
+
+    **Returns:**
+
+    A new dict; `scene` is not modified.
+    """
+    scene = copy.deepcopy(scene)
+    views = scene.get("views", [])
+    if not views or count < len(views):
+        raise dl.InputError(f"more_views: wants at least the scene's {len(views)} views "
+                            f"(and one), got {count}")
+    own = len(views)
+    for k in range(count - own):
+        moved = copy.deepcopy(views[k % own])
+        x, y, z = moved["camera"]["eye"]
+        turn = math.radians(7.0 * (1 + k // own) * (-1) ** k)
+        moved["camera"]["eye"] = [x * math.cos(turn) - z * math.sin(turn), y * (0.6 + 0.1 * k),
+                                  x * math.sin(turn) + z * math.cos(turn)]
+        views.append(moved)
+    return scene

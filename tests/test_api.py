@@ -244,6 +244,8 @@ SMOKE = {
         fitting.Joint(), fitting.make_solver("lm"), y, w["problem"], 2)[0])(
         w["problem"].start()),
     # data_synth
+    "data_synth.more_views": lambda w: len(data_synth.more_views(
+        data_synth.preset_scene("textured"), 6)["views"]) == 6,
     "data_synth.Capture": lambda w: data_synth.Capture(noise_sigma=0.01),
     "data_synth.load_truth": lambda w: data_synth.load_truth([w["scene"].views[0].target]),
     "data_synth.load_truth_textures": lambda w: data_synth.load_truth_textures(

@@ -530,7 +530,7 @@ def test_inverse_diagonal_matches_the_dense_inverse(size, smoothness, colored, t
             columns = columns + np.asarray(jax.lax.map(
                 lambda e: prior(jnp.broadcast_to(e, (3, staged.size))) * staged.free_mask,
                 jnp.eye(staged.size), batch_size=256))
-        diagonal = tex.inverse_diagonal(staged, tex.normal_at(staged, y))
+        diagonal, _ = tex.inverse_diagonal(staged, tex.normal_at(staged, y))
     for c in range(3):
         normal = columns[:, c, :]
         seen = np.diag(normal) > 0
@@ -795,3 +795,27 @@ def test_a_fit_whose_solves_ran_off_is_not_converged(monkeypatch):
     result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)
     assert not result.converged
     assert "ran off" in result.reason
+
+
+@pytest.mark.slow
+def test_texels_reported_determined_are_right_along_the_seam(tmp_path):
+    """On exact targets every texel reported determined is within 1e-6 relative, along the
+    seam a repeat wrap joins too (texels few pixels read, near the factorizations' ridge:
+    120 of them were reported determined and off by up to 277% before the solution's
+    refinement and the tighter ridge share); a 128² texture from eight 64² views."""
+    # The preset's sheet and its files for 128² views (a 128² colour texture), seen from
+    # eight 64² views.
+    scene = data_synth.more_views(data_synth.preset_scene("textured", size=(64, 64)), 8)
+    folder = data_synth.write_dataset(
+        scene, tmp_path / "eight", preset="textured",
+        extra_files=data_synth.preset_files("textured", size=(128, 128)))
+    truth, exact = _exact(folder)
+    result = fitting.fit(data_synth.neutral_scene(folder / "scene.json"), exact)
+    assert result.converged, result.reason
+    true = data_synth.load_truth_textures([folder / "view0.exr"])["print"]
+    for field, fitted in result.textures["print"].items():
+        determined = np.isfinite(fitted.std_errors)
+        assert determined.mean() > 0.99, (field, determined.mean())
+        error = np.abs(np.asarray(fitted.texture.texels) - true[field]) / np.abs(true[field])
+        assert error[determined].max() < 1e-6, (field, error[determined].max())
+        assert np.all(fitted.std_errors[determined] > 0), field

@@ -1,7 +1,11 @@
 """The texel standard errors: the diagonal of the inverse normal matrix by probing and exact
-elimination of the coarse unknowns (`inverse_diagonal`), and `analyse_textured`.
+elimination of the coarse unknowns (`inverse_diagonal`), the solution's refinement on the
+exact normal matrix (`Refine`), and `analyse_textured`, which reports an unknown determined
+only where both bound it.
 """
 
+
+import dataclasses
 
 import jax.numpy as jnp
 import numpy as np
@@ -10,15 +14,19 @@ import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.linalg
 
+from .._cache import Program
 from .._identify import NOISE_FLOOR, THRESHOLD
 from .factor import RIDGE, Factor, positions, sparse_normal
 from .normal import determined, normal_at, normal_diagonal
 from .operator import Block, TexturedProblem
 from .prior import prior_diagonal
+from .projection import pull_and_residual
 
 
-__all__ = ["COARSE_LIMIT", "COARSE_RATIO", "PROBE_SPACING", "REACH_MARGIN", "RIDGE_SHARE",
-    "analyse_textured", "inverse_diagonal", "reach", "symmetric_inverse"]
+__all__ = ["COARSE_LIMIT", "COARSE_RATIO", "DEFINITE_SLACK", "EXACT_LIMIT", "PERTURBATION",
+    "PROBE_AGREEMENT", "PROBE_SPACING", "REACH_MARGIN", "REFINE_STEPS", "REFINE_TOLERANCE",
+    "RIDGE_SHARE", "SCALE_FLOOR", "UNSETTLED", "Refine", "analyse_textured", "inverse_diagonal",
+    "reach", "symmetric_inverse"]
 
 
 # Texels this far apart in both directions share one probing solve of the standard errors.
@@ -32,9 +40,31 @@ COARSE_LIMIT = 4096
 # A coarse unknown's column solved through the fine texels is kept this many texels beyond
 # the texels its column couples to: the fine inverse's couplings decay within it.
 REACH_MARGIN = 4
+# A Schur complement with an eigenvalue below -DEFINITE_SLACK of its largest diagonal entry
+# is indefinite beyond rounding: its columns' reaches were too short.
+DEFINITE_SLACK = 1e-10
 # An unknown whose variance is above this share of the ridge's bound (`factor.RIDGE`) is held
-# by the ridge, not the targets: undetermined.
-RIDGE_SHARE = 1e-2
+# by the ridge, not the targets: undetermined. Its solve is as near the ridge as its
+# rounding: above 1e-5, texels along a repeat seam came out up to 277% off on exact targets
+# after the solution's refinement (`analyse_textured`); below it, every one within 1e-6.
+RIDGE_SHARE = 1e-5
+# Probed variances whose two probings differ by more than this share, or at or below zero,
+# are solved for exactly, at most EXACT_LIMIT of them per channel.
+PROBE_AGREEMENT = 0.5
+EXACT_LIMIT = 256
+# An unknown its solution's last refinement still moves by more than this share of its value
+# (at least `SCALE_FLOOR` of its block's largest, for one near zero) is as unsettled as
+# that: undetermined.
+UNSETTLED = 1e-7
+SCALE_FLOOR = 1e-3
+# The refinement's CG (`Refine`) stops after this many steps or once the residual's energy
+# `r^T M^-1 r` is down by this factor's square.
+REFINE_STEPS = 60
+REFINE_TOLERANCE = 1e-12
+# How far the unknowns are moved off (times their scale) to find those the targets do not
+# pin (`analyse_textured`): an unknown with a share `s` in a singular direction moves by
+# about `s` times this, and is left off the solution by `s` times the direction's drift.
+PERTURBATION = 1e3
 
 
 def _coarse_textures(problem: TexturedProblem) -> tuple[int, ...]:
@@ -92,22 +122,34 @@ def _solved(factor, rhs: np.ndarray, batch: int = 16) -> np.ndarray:
     return out
 
 
+def _unit_diagonal(factor, size: int, index: np.ndarray, batch: int = 16) -> np.ndarray:
+    """The entries `(M^-1)_ii` at `index` of `factor`'s `(size, size)` matrix `M`, by
+    solves of unit vectors, `batch` at a time."""
+    out = np.empty(index.size)
+    for start in range(0, index.size, batch):
+        part = index[start:start + batch]
+        units = np.zeros((size, part.size))
+        units[part, np.arange(part.size)] = 1.0
+        out[start:start + part.size] = factor.solve(units)[part, np.arange(part.size)]
+    return out
+
+
 def _equal(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
     """Whether two sparse matrices in canonical CSR form (sorted, summed) are equal."""
     return (np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
             and np.array_equal(a.data, b.data))
 
 
-def reach(textures: list[Block], support: np.ndarray) -> np.ndarray:
-    """The unknowns `support` (sorted indices) and those within `REACH_MARGIN` texels of them
-    in each of these texture blocks (across the edge where it repeats), sorted. A maximum
+def reach(textures: list[Block], support: np.ndarray, margin: int = REACH_MARGIN) -> np.ndarray:
+    """The unknowns `support` (sorted indices) and those within `margin` texels of them in
+    each of these texture blocks (across the edge where it repeats), sorted. A maximum
     filter over the box the support spans, not the whole texture (one per coarse unknown)."""
     out = [support]
     for b in textures:
         low, high = np.searchsorted(support, [b.offset, b.offset + b.size])
         if low == high:
             continue
-        (h, w), margin = b.shape, REACH_MARGIN
+        h, w = b.shape
         rows, columns = np.divmod(support[low:high] - b.offset, w)
         if b.wrap == "repeat":  # from the first texel the short way round (a smaller box)
             rows = rows[0] + (rows - rows[0] + h // 2) % h - h // 2
@@ -186,8 +228,7 @@ def symmetric_inverse(matrix: np.ndarray) -> np.ndarray:
     return inverse
 
 
-def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING
-                     ) -> np.ndarray:
+def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPACING):
     """The diagonal of `N^-1`, `N = A^T A + lambda L` over the free unknowns it determines,
     per channel `(3, U)` (zero elsewhere), `normal` its entries (`normal_at`). With the
     fine unknowns `F` (`_fine_blocks`) and the coarse ones `C`,
@@ -202,7 +243,10 @@ def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPAC
     widened by `REACH_MARGIN`) are disjoint sharing a solve. Probing the whole `N` at once
     would count the couplings through a coarse texture (a fine texel's variance shares the
     coarse texel's over its whole footprint, several spacings wide) as part of the
-    diagonal, much too high."""
+    diagonal, much too high.
+
+    **Returns:** the diagonal `(3, U)` and a `Refine` of `N^-1` over the same unknowns,
+    preconditioned by the same factorization and Schur complement."""
     free = np.asarray(problem.free_mask[0]) > 0
     seen = np.asarray(determined(problem, prior_diagonal(problem, normal)))
     fine_blocks = _fine_blocks(problem)
@@ -214,21 +258,9 @@ def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPAC
     coarse = np.flatnonzero(free & ~fine & seen.any(axis=0))
     matrices = sparse_normal(problem, normal)
     probes = _probes(problem, fine_blocks, spacing)
-    groups, reaches = [], []
-    if coarse.size:
-        # The coarse unknowns' reaches among the fine texels (in any channel), coloured.
-        pattern = sum(abs(m[:, coarse]) for m in matrices).tocsc()
-        textures = [problem.blocks[k] for k in fine_blocks]
-        for k in range(coarse.size):
-            support = np.sort(pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]])
-            reaches.append(reach(textures, support[fine[support]]))
-        groups = _color(reaches, problem.size)
-    group_of = np.zeros(coarse.size, np.int64)
-    for g, group in enumerate(groups):
-        group_of[group] = g
-    column_of = np.repeat(np.arange(coarse.size), [r.size for r in reaches])
-    row_of = np.concatenate(reaches) if reaches else np.zeros(0, np.int64)
+    columns = _CoarseColumns(problem, fine_blocks, fine, coarse, matrices)
     out = np.zeros((3, problem.size))
+    preconditioners, unknowns = [], []
     for c, matrix in enumerate(matrices):
         # A channel whose matrix (and observed unknowns) another's equals (grey lights)
         # shares its factorization and solves.
@@ -236,73 +268,289 @@ def inverse_diagonal(problem: TexturedProblem, normal, spacing: int = PROBE_SPAC
                      and _equal(matrix, matrices[d])), None)
         if twin is not None:
             out[c] = out[twin]
+            preconditioners.append(preconditioners[twin])
+            unknowns.append(unknowns[twin])
             continue
         f = np.flatnonzero(fine & seen[c])
         keep = seen[c, coarse]
         fine_rows = matrix[f]
         n_fc = fine_rows[:, coarse].tocsc()
-        place = np.full(problem.size, -1)
+        factor = Factor(fine_rows[:, f], positions(problem, f)) if f.size else None
+        if factor is not None and len(probes):
+            lattice = probes[:, f].T
+            out[c, f] = np.sum(_solved(factor, lattice) * lattice, axis=1)
+            # A probe's far couplings can outweigh the diagonal it sums them with (along
+            # the seam a repeat wrap joins, where the inverse's couplings decay slowly):
+            # the same probes with random signs sum them with other signs, and a variance
+            # the two do not agree on within `PROBE_AGREEMENT` (or at or below zero) is
+            # solved for on its own, up to `EXACT_LIMIT` of them; beyond, it is unknown
+            # (undetermined).
+            signs = np.random.default_rng(c).choice([-1.0, 1.0], size=(f.size, 1))
+            signed = np.sum(_solved(factor, lattice * signs) * lattice * signs, axis=1)
+            wrong = np.flatnonzero((np.minimum(out[c, f], signed) <= 0)
+                                   | (np.abs(out[c, f] - signed)
+                                      > PROBE_AGREEMENT * np.abs(out[c, f])))
+            out[c, f[wrong[EXACT_LIMIT:]]] = np.inf
+            out[c, f[wrong[:EXACT_LIMIT]]] = _unit_diagonal(factor, f.size,
+                                                         wrong[:EXACT_LIMIT])
+        inverse = np.zeros((0, 0))
+        if keep.any():
+            y_c, inverse = columns.schur_inverse(matrix, f, factor, n_fc, keep)
+            out[c, coarse[keep]] = np.diag(inverse)
+            out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
+        preconditioners.append(_block_elimination(problem.size, f, factor, coarse[keep],
+                                                  n_fc[:, keep].tocsr(), inverse))
+        unknowns.append(np.sort(np.concatenate([f, coarse[keep]])))
+    out = np.where(seen, out, 0.0)
+    return out, Refine(tuple(preconditioners), tuple(unknowns))
+
+
+class _CoarseColumns:
+    """The coarse unknowns' columns `Y = N_FF^-1 N_FC` kept within their reaches, and the
+    Schur complement's inverse from them (`schur_inverse`), per channel."""
+
+    def __init__(self, problem: TexturedProblem, fine_blocks, fine: np.ndarray,
+                 coarse: np.ndarray, matrices):
+        self.size, self.fine, self.coarse = problem.size, fine, coarse
+        self.textures = [problem.blocks[k] for k in fine_blocks]
+        # Each coarse unknown's support among the fine texels (in any channel).
+        pattern = sum(abs(m[:, coarse]) for m in matrices).tocsc()
+        self.supports = []
+        for k in range(coarse.size):
+            support = np.sort(pattern.indices[pattern.indptr[k]:pattern.indptr[k + 1]])
+            self.supports.append(support[fine[support]])
+        self.layouts = {}
+
+    def _layout(self, margin: int):
+        """Per coarse unknown its reach at this margin, and the groups (disjoint reaches)
+        that share a solve."""
+        if margin not in self.layouts:
+            reaches = [reach(self.textures, support, margin) for support in self.supports]
+            self.layouts[margin] = reaches, _color(reaches, self.size)
+        return self.layouts[margin]
+
+    def schur_inverse(self, matrix, f: np.ndarray, factor, n_fc, keep: np.ndarray):
+        """`(Y, S^-1)` for one channel: `Y` `(F, C)` sparse and `S^-1` over the coarse
+        unknowns `keep`. The reach's margin doubles (from `REACH_MARGIN`) while the Schur
+        complement the truncated columns give is indefinite beyond rounding: along the seam
+        a repeat wrap joins, the couplings of `N_FF^-1` decay over more texels."""
+        place = np.full(self.size, -1)
         place[f] = np.arange(f.size)
-        y_c = scipy.sparse.csc_matrix((f.size, coarse.size))
-        if f.size:
-            factor = Factor(fine_rows[:, f], positions(problem, f))
-            if len(probes):
-                out[c, f] = np.sum(_solved(factor, probes[:, f].T) * probes[:, f].T, axis=1)
-            if coarse.size:
-                rhs = np.stack([np.asarray(n_fc[:, group].sum(axis=1)).ravel()
-                                for group in groups], axis=1)
-                solved = _solved(factor, rhs)
+        widest = max((max(b.shape) for b in self.textures), default=0)
+        margin = REACH_MARGIN
+        while True:
+            reaches, groups = self._layout(margin)
+            y_c = scipy.sparse.csc_matrix((f.size, self.coarse.size))
+            if factor is not None and groups:
+                group_of = np.zeros(self.coarse.size, np.int64)
+                for g, group in enumerate(groups):
+                    group_of[group] = g
+                column_of = np.repeat(np.arange(self.coarse.size), [r.size for r in reaches])
+                row_of = np.concatenate(reaches)
+                solved = _solved(factor, np.stack(
+                    [np.asarray(n_fc[:, group].sum(axis=1)).ravel() for group in groups],
+                    axis=1))
                 inside = place[row_of] >= 0
+                rows = place[row_of[inside]]
                 y_c = scipy.sparse.csc_matrix(
-                    (solved[place[row_of[inside]], group_of[column_of[inside]]],
-                     (place[row_of[inside]], column_of[inside])), (f.size, coarse.size))
-        if not keep.any():
-            continue
-        schur = matrix[coarse][:, coarse].toarray() - (n_fc.T @ y_c).toarray()
-        schur = 0.5 * (schur + schur.T)[np.ix_(keep, keep)]
-        # The ridge the fine factorization holds, on the coarse unknowns too: the Schur
-        # complement of `N + RIDGE diag(N)`, so every variance has the bound `RIDGE_SHARE`
-        # compares against (a coarse unknown the fine texels make up for, an ambient
-        # colour, then shows at it instead of being dropped by `pinv`).
-        schur[np.diag_indices_from(schur)] += RIDGE * matrix.diagonal()[coarse[keep]]
-        inverse = symmetric_inverse(schur)
-        out[c, coarse[keep]] = np.diag(inverse)
-        out[c, f] += _quadratic_diagonal(y_c.tocsr()[:, keep], inverse)
-    return np.where(seen, out, 0.0)
+                    (solved[rows, group_of[column_of[inside]]], (rows, column_of[inside])),
+                    (f.size, self.coarse.size))
+            widths = np.array([r.size for r in reaches])[keep]
+            schur, definite = _schur(matrix, self.coarse[keep], n_fc[:, keep], y_c[:, keep],
+                                     widths)
+            if definite or margin >= widest:
+                return y_c, symmetric_inverse(schur)
+            margin *= 2
 
 
-def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
+def _schur(matrix, coarse: np.ndarray, n_fc, y_c, widths: np.ndarray):
+    """The Schur complement `S = N_CC - N_FC^T Y` over these coarse unknowns (plus the
+    ridge, below), and whether it is positive definite beyond rounding. Entry `(i, j)`
+    is `N_ij - N_Fi . Y_j` from the column of the two with the wider reach (`widths`): the
+    one truncated less (a constant's column spans every texel, a texel's a few)."""
+    raw = matrix[coarse][:, coarse].toarray() - (n_fc.T @ y_c).toarray()
+    wider = widths[None, :] > widths[:, None]
+    schur = np.where(wider, raw, np.where(wider.T, raw.T, 0.5 * (raw + raw.T)))
+    # The ridge the fine factorization holds, on the coarse unknowns too: the Schur
+    # complement of `N + RIDGE diag(N)`, so every variance has the bound `RIDGE_SHARE`
+    # compares against (a coarse unknown the fine texels make up for, an ambient colour,
+    # then shows at it instead of being dropped by `pinv`).
+    schur[np.diag_indices_from(schur)] += RIDGE * matrix.diagonal()[coarse]
+    # No eigenvalue below `-DEFINITE_SLACK` of the largest diagonal entry: Cholesky of
+    # `S` with that added to its diagonal holds.
+    slack = DEFINITE_SLACK * np.max(np.diag(schur), initial=0.0)
+    info = scipy.linalg.lapack.dpotrf(schur + slack * np.eye(len(schur)), lower=True)[1]
+    return schur, info == 0
+
+
+def _block_elimination(size: int, fine: np.ndarray, factor, coarse: np.ndarray, n_fc,
+                       inverse):
+    """`v -> M^-1 v` over one channel's fine and coarse unknowns (zero elsewhere), `M` the
+    normal matrix as the standard errors approximate it: block elimination, `t = N_FF^-1
+    v_F`, `x_C = S^-1 (v_C - N_FC^T t)`, `x_F = t - N_FF^-1 N_FC x_C`, with the
+    factorization's ridge and the Schur complement from `Y` kept within its reach. `M` is
+    symmetric positive definite (a block `L D L^T` with the Schur block replaced)."""
+
+    def solve(v):
+        t = factor.solve(v[fine][:, None])[:, 0] if fine.size else np.zeros(0)
+        out = np.zeros(size)
+        if coarse.size:
+            out[coarse] = inverse @ (v[coarse] - n_fc.T @ t)
+            if fine.size:
+                t = t - factor.solve((n_fc @ out[coarse])[:, None])[:, 0]
+        out[fine] = t
+        return out
+
+    return solve
+
+
+@dataclasses.dataclass(frozen=True)
+class Refine:
+    """`N^-1 v` per channel by conjugate gradients on the exact normal matrix `N`,
+    preconditioned by the standard errors' approximation `M` (`_block_elimination`): the
+    Schur complement's reach and the factorization's ridge make `M^-1` alone leave errors
+    far above rounding along the seam a repeat wrap joins (there, repeated `x += M^-1 (v -
+    N x)` diverges). `M^-1 N - I` is small but for a rank up to the coarse unknowns', so
+    CG settles in a few dozen steps."""
+
+    preconditioners: tuple
+    unknowns: tuple[np.ndarray, ...]
+
+    def __call__(self, matrices, rhs: np.ndarray, steps: int = REFINE_STEPS):
+        """`(x, energy)`: `x ~ N^-1 rhs` `(3, U)` for the channels' matrices `N`, and per
+        channel `r^T M^-1 r` at it (`r = rhs - N x`), after at most `steps` CG steps
+        (none: `x = 0`, the energy `rhs^T M^-1 rhs`)."""
+        x = np.zeros_like(rhs)
+        energy = np.zeros(len(rhs))
+        for c, (matrix, apply, index) in enumerate(zip(matrices, self.preconditioners,
+                                                       self.unknowns)):
+            r = np.zeros(rhs.shape[1])
+            r[index] = rhs[c, index]
+            z = apply(r)
+            p, rz = z, float(r @ z)
+            start = best = rz
+            current = np.zeros(rhs.shape[1])
+            for _ in range(steps):
+                if not rz > REFINE_TOLERANCE ** 2 * start:
+                    break
+                q = np.zeros_like(r)
+                q[index] = (matrix @ p)[index]
+                curvature = float(p @ q)
+                if not curvature > 0:  # down to rounding
+                    break
+                alpha = rz / curvature
+                current += alpha * p
+                r -= alpha * q
+                z = apply(r)
+                rz, previous = float(r @ z), rz
+                if not rz >= 0:
+                    break
+                # Near rounding the residual's energy rises again: the lowest one's iterate.
+                if rz < best:
+                    best, x[c] = rz, current
+                p = z + (rz / previous) * p
+            energy[c] = best
+        return x, energy
+
+
+def _scale(problem: TexturedProblem, x: np.ndarray) -> np.ndarray:
+    """Each unknown's size `(3, U)`: its magnitude, at least `SCALE_FLOOR` of its block's
+    largest in that channel."""
+    out = np.abs(x)
+    for b in problem.blocks:
+        part = out[:, b.offset:b.offset + b.size]
+        np.maximum(part, SCALE_FLOOR * part.max(axis=1, keepdims=True), out=part)
+    return out
+
+
+_pull_at = Program(pull_and_residual)
+
+
+def analyse_textured(problem: TexturedProblem, x, y, jacobians, *,
                      spacing: int = PROBE_SPACING):
-    """`(observed, std_errors, shininess_std_errors, undetermined, shininess_undetermined)`
-    at a solution (`jacobians` there, as `solve_textured` returns them): per channel and
-    unknown `(3, U)` whether a usable pixel reads it (free ones only, `determined`), its standard
-    error (NaN where not observed or undetermined) and whether the targets leave it
-    undetermined; the free shininess values' standard errors and whether each is
-    undetermined (see the module). An unknown or a shininess is undetermined, as
-    `identify` calls a combination, where its standard error exceeds `THRESHOLD` (colour
-    units; log shininess) with the noise level floored at `NOISE_FLOOR` of the targets'
-    RMS, so that noise-free data still tell a combination they never see apart (texels
-    only their sum is read of, an ambient colour the textures can make up for, a shininess
-    whose highlight no pixel shows); an unknown also where the factorizations' ridge holds
-    its variance (`RIDGE_SHARE`), which caps a standard error at the floor below
-    `THRESHOLD` for a texel a few pixels read."""
+    """`(x, y, residual, observed, std_errors, shininess_std_errors, undetermined,
+    shininess_undetermined)` at a solution (`jacobians` there, as `solve_textured` returns
+    them): the unknowns `x` and shininess values `y` refined (below) and the weighted
+    residual they leave; per channel and unknown `(3, U)` whether a usable pixel reads it
+    (free ones only, `determined`), its standard error (NaN where not observed or
+    undetermined) and whether the targets leave it undetermined; the free shininess values'
+    standard errors and whether each is undetermined. An unknown or a shininess is
+    undetermined, as `identify` calls a combination, where its standard error exceeds
+    `THRESHOLD` (colour units; log shininess) with the noise level floored at `NOISE_FLOOR`
+    of the targets' RMS, so that noise-free data still tell a combination they never see
+    apart (texels only their sum is read of, an ambient colour the textures can make up
+    for, a shininess whose highlight no pixel shows); an unknown also where the
+    factorizations' ridge holds its variance (`RIDGE_SHARE`), which caps a standard error
+    at the floor below `THRESHOLD` for a texel a few pixels read; and one whose error bound
+    exceeds `UNSETTLED` of its value (`_scale`).
+
+    The refinement: `x += N^-1 (A^T (b - A x) - lambda L x)`, `b - A x` formed per pixel
+    (`pull_and_residual`; corrected semi-normal equations, Bjorck's: about the accuracy of
+    a factorization of `A` rather than of `A^T A`), by CG on the exact `N` (`Refine`),
+    which also removes the bias of the solves' ridge (`RIDGE diag(N)`); with free shininess
+    values, a Gauss-Newton step of them from the refined residual and the unknowns refined
+    again there. The error bound per unknown: `sqrt((N^-1)_ii r^T N^-1 r)` of the residual
+    `r` left (Cauchy-Schwarz), the next shininess step carried into it, and how far it
+    stays moved when every unknown is moved off and refined again (`PERTURBATION`): on
+    exact targets the texels along a repeat seam few pixels read were otherwise up to 94%
+    off and reported determined."""
     normal = normal_at(problem, jnp.asarray(y))
     observed = np.asarray(determined(problem, normal_diagonal(problem, normal)))
-    residual = np.asarray(residual)
+    inverse, refine = inverse_diagonal(problem, normal, spacing)
+    matrices = sparse_normal(problem, normal)
+    # The pixel passes need no factorization (and, without one, the program is kept).
+    pixels = dataclasses.replace(problem, factors=None)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+
+    def pull(x):
+        pull, residual = _pull_at(pixels, jnp.asarray(y), jnp.asarray(x, problem.start.dtype))
+        return np.asarray(pull, np.float64), np.asarray(residual)
+
+    x = x + refine(matrices, pull(x)[0])[0]
+    jac_x = jac_r = None
+    if problem.shininess_free:
+        jac_x, jac_r = (np.asarray(j) for j in jacobians)  # (S, 3, U), (S, R)
+        # A Gauss-Newton step of the shininess from the refined unknowns' residual (the
+        # solve's was as far off as its CG left the unknowns), the unknowns carried along
+        # to first order, then refined at the new shininess.
+        shift = _gauss_newton(jac_r, pull(x)[1])
+        y, x = y + shift, x + np.tensordot(shift, jac_x, axes=1)
+        matrices = sparse_normal(problem, normal_at(problem, jnp.asarray(y)))
+        x = x + refine(matrices, pull(x)[0])[0]
+    left, residual = pull(x)
+    # The unknowns' error `N^-1 r`, bounded per unknown by Cauchy-Schwarz in the `N^-1`
+    # inner product, `|e_i| <= sqrt((N^-1)_ii r^T N^-1 r)`, plus the next shininess step's
+    # carried into it.
+    energy = refine(matrices, left, steps=0)[1][:, None]
+    error = np.sqrt(inverse * np.where(energy > 0, energy, 0.0))
+    if problem.shininess_free:
+        error = error + np.abs(np.tensordot(_gauss_newton(jac_r, residual), jac_x, axes=1))
+    # Along a direction the normal matrix is singular in to rounding (texels along a repeat
+    # seam: a pattern no pixel tells from zero), neither the solve nor the refinement
+    # moves the unknowns back, and an unknown with a share in it is off by that share of
+    # how far the solve left the direction (up to 94% on exact targets). The share: how
+    # far an unknown stays moved when every unknown is moved by `PERTURBATION` times its
+    # scale (random signs) and solved back; the direction's drift: at most the largest
+    # value of its material's unknowns.
+    scale = _scale(problem, x)
+    kick = (PERTURBATION * scale * observed
+            * np.random.default_rng(0).choice([-1.0, 1.0], size=x.shape))
+    pull_back = -np.stack([m @ k for m, k in zip(matrices, kick)]) * observed
+    share = np.abs(kick + refine(matrices, pull_back)[0]) / (PERTURBATION * scale)
+    error = np.maximum(error, share * _material_extent(problem, x))
     data_rows = sum(v.target.size for v in problem.views)
     usable = np.concatenate([np.asarray(v.sqrt_weight).reshape(-1) > 0 for v in problem.views])
     targets = np.concatenate([np.asarray(v.target).reshape(-1) for v in problem.views])
     unknowns = int(observed.sum()) + len(problem.shininess_free)
     sigma2 = float(np.sum(residual[:data_rows] ** 2)) / max(int(usable.sum()) - unknowns, 1)
     floored = max(sigma2, (NOISE_FLOOR * float(np.sqrt(np.mean(targets[usable] ** 2)))) ** 2)
-    inverse = inverse_diagonal(problem, normal, spacing)
     held = inverse * RIDGE * np.asarray(prior_diagonal(problem, normal)) > RIDGE_SHARE
-    undetermined = observed & ((floored * inverse > THRESHOLD ** 2) | held)
+    unsettled = error > UNSETTLED * scale
+    undetermined = observed & ((floored * inverse > THRESHOLD ** 2) | held | unsettled)
     variance = sigma2 * inverse
     shininess_se = np.zeros(0)
     shininess_undetermined = np.zeros(0, bool)
     if problem.shininess_free:
-        jac_x, jac_r = (np.asarray(j) for j in jacobians)  # (S, 3, U), (S, R)
         jac_r = jac_r[:, :data_rows].T
         # Materials own disjoint pixels, so `J^T J` is diagonal (`solve_textured`): its
         # pseudo-inverse is each column's own, and a shininess that moves no pixel
@@ -316,4 +564,23 @@ def analyse_textured(problem: TexturedProblem, x, y, residual, jacobians, *,
         # The shininess's uncertainty carried into the unknowns: diag(J_x cov_y J_x^T).
         variance = variance + np.einsum("scu,s,scu->cu", jac_x, variance_y, jac_x)
     std_errors = np.where(observed & ~undetermined, np.sqrt(np.maximum(variance, 0.0)), np.nan)
-    return observed, std_errors, shininess_se, undetermined, shininess_undetermined
+    return (x, y, residual, observed, std_errors, shininess_se, undetermined,
+            shininess_undetermined)
+
+
+def _material_extent(problem: TexturedProblem, x: np.ndarray) -> np.ndarray:
+    """Per channel and unknown `(3, U)` the largest magnitude of its material's unknowns in
+    that channel."""
+    out = np.zeros_like(x)
+    for material in {b.material for b in problem.blocks}:
+        blocks = [b for b in problem.blocks if b.material == material]
+        largest = np.max([np.abs(x[:, b.offset:b.offset + b.size]).max(axis=1)
+                          for b in blocks], axis=0)
+        for b in blocks:
+            out[:, b.offset:b.offset + b.size] = largest[:, None]
+    return out
+
+
+def _gauss_newton(jac_r: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton step `-(J J^T)^+ J r` of the shininess values, `J` `(S, R)`."""
+    return -np.linalg.pinv(jac_r @ jac_r.T, hermitian=True) @ (jac_r @ residual)

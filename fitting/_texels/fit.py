@@ -64,17 +64,18 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
                                                           smoothness, budget=budget))
     y0 = clock.time("multistart", lambda: jax.block_until_ready(
         textured_start(staged, multistart is not False)))
-    x, y, result, steps, cg_steps, residual, jacobians, seconds, compile_seconds = (
+    x, y, result, steps, cg_steps, solved_residual, jacobians, seconds, compile_seconds = (
         solve_textured(staged, solver, max_steps=max_steps, y0=y0, history=history))
     clock.add(compile=compile_seconds, solve=seconds)
     if staged.factors is not None:  # the analysis factors a block of its own
         staged.factors.release()
-    observed, std_errors, shininess_se, unsure, shininess_unsure = clock.time(
-        "analysis", lambda: analyse_textured(staged, x, y, residual, jacobians))
-    x = np.asarray(x)
-    residual = np.asarray(residual)
+    # The analysis refines the unknowns and the shininess: its `x`, `y` and residual are the
+    # result's.
+    x, y, residual, observed, std_errors, shininess_se, unsure, shininess_unsure = clock.time(
+        "analysis", lambda: analyse_textured(staged, x, y, jacobians))
     data_rows = sum(v.target.size for v in staged.views)
     rss = float(np.sum(residual[:data_rows] ** 2))
+    solved_rss = float(np.sum(np.asarray(solved_residual)[:data_rows] ** 2))
     usable = int(sum(np.count_nonzero(np.asarray(v.sqrt_weight)) for v in staged.views))
     rmse = math.sqrt(rss / max(usable, 1))
     names = scene.material_names
@@ -138,11 +139,12 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
     if not reason and not (math.isfinite(rss) and np.all(np.isfinite(x))):
         reason = "the loss or the parameters are not finite"
     # A least-squares solution leaves no more than every free colour at zero would: with
-    # every unknown block free, the (weighted) targets less the fixed light. More is a
-    # solve that ran off, which would otherwise be reported converged.
+    # every unknown block free, the (weighted) targets less the fixed light. More, before
+    # the analysis's refinement (which makes it so at any shininess), is a solve that ran
+    # off, which would otherwise be reported converged.
     if (not reason and all(b.free for b in staged.blocks)
-            and rss > 1.01 * sum(float(np.sum(np.asarray(v.target) ** 2))
-                                 for v in staged.views)):
+            and solved_rss > 1.01 * sum(float(np.sum(np.asarray(v.target) ** 2))
+                                        for v in staged.views)):
         reason = ("the texel solves ran off: the residual exceeds that of every free colour "
                   "at zero (texels or a highlight seen too little to be determined: add "
                   "views, or a texture_smoothness prior)")

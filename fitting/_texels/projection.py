@@ -28,7 +28,8 @@ from .precondition import _precondition, _tile_inverses
 from .prior import laplacian, prior_diagonal, prior_rows
 
 
-__all__ = ["DISTANCE_TOLERANCE", "CGSettings", "linearized", "project", "solve"]
+__all__ = ["DISTANCE_TOLERANCE", "CGSettings", "linearized", "project", "pull_and_residual",
+    "solve"]
 
 
 # The outer solve's projections: a point `d` (log shininess) from the warm start's is solved
@@ -147,6 +148,18 @@ def _residual_at(problem: TexturedProblem, bases, x, images=None) -> Float[Array
     if problem.smoothness:  # the prior's rows, so LM minimises the same objective
         residual.append(prior_rows(problem, x))
     return jnp.concatenate(residual)
+
+
+def pull_and_residual(problem: TexturedProblem, log_shininess, x):
+    """At these shininess values and unknowns, the normal equations' residual formed from
+    the pixels' own, `A^T (b - A x) - lambda L x` over the free unknowns `(3, U)` (zero
+    elsewhere), and the weighted residual (`_residual_at`)."""
+    bases = light_bases(problem, shininess_at(problem, log_shininess))
+    images = apply(problem, bases, x)
+    pull = apply_transpose(problem, bases, [v.target - a for v, a in zip(problem.views, images)])
+    if problem.smoothness:
+        pull = pull - problem.smoothness * laplacian(problem, x * problem.free_mask)
+    return pull * problem.free_mask, _residual_at(problem, bases, x, images)
 
 
 def project(log_shininess, problem: TexturedProblem, settings: CGSettings = CGSettings()):
