@@ -2,6 +2,7 @@
 
 import importlib.metadata
 
+from . import limits as limits, staging as staging
 from ._camera import Camera as Camera
 from ._color import (
     apply_exposure as apply_exposure,
@@ -25,12 +26,6 @@ from ._light import (
     PointLight as PointLight,
     SpotLight as SpotLight,
 )
-from ._limits import (
-    MAX_MEMORY_ENV as MAX_MEMORY_ENV,
-    Budget as Budget,
-    memory_limit as memory_limit,
-    parse_size as parse_size,
-)
 from ._material import (
     Material as Material,
     stack_materials as stack_materials,
@@ -49,15 +44,9 @@ from ._normals import (
     vertex_normals as vertex_normals,
 )
 from ._phong import (
-    LightTerms as LightTerms,
     Samples as Samples,
-    combine as combine,
-    incoming_light as incoming_light,
-    incoming_specular as incoming_specular,
-    light_colors as light_colors,
     shade_components as shade_components,
     shade_samples as shade_samples,
-    stage as stage,
 )
 from ._raster import (
     LoadedMesh as LoadedMesh,
@@ -83,15 +72,7 @@ from ._scene import (
     parse_materials as parse_materials,
     parse_scene as parse_scene,
 )
-from ._shade import (
-    Fragments as Fragments,
-    blend as blend,
-    fragments as fragments,
-    shade_fragments as shade_fragments,
-    shade_gbuffer as shade_gbuffer,
-    to_image as to_image,
-    vertex_colors as vertex_colors,
-)
+from ._shade import shade_gbuffer as shade_gbuffer
 from ._texture import (
     FILTERS as FILTERS,
     TEXTURE_FIELDS as TEXTURE_FIELDS,
@@ -99,7 +80,6 @@ from ._texture import (
     MaterialTextures as MaterialTextures,
     Texture as Texture,
     sample_texture as sample_texture,
-    texture_taps as texture_taps,
 )
 
 

@@ -169,7 +169,7 @@ def fit_many(
     with jax.enable_x64(dtype == "float64"):
         start = time.perf_counter()
         loaded = {i: read_targets(scenes[i], targets[i], max_memory) for i in plain}
-        budget = dl.Budget(max_memory)
+        budget = dl.limits.Budget(max_memory)
         reports = {i: Report() for i in plain}
         problems = {i: build_problem(scenes[i], loaded[i], free=free, budget=budget,
                                      report=reports[i]) for i in plain}

@@ -522,8 +522,8 @@ def _run(args) -> int:
     try:
         if getattr(args, "max_memory", None) is not None:
             # Every check of this process (scene, meshes, images, fits) reads it there.
-            limit = dl.parse_size(args.max_memory, what="--max-memory")
-            os.environ[dl.MAX_MEMORY_ENV] = str(limit)
+            limit = dl.limits.parse_size(args.max_memory, what="--max-memory")
+            os.environ[dl.limits.MAX_MEMORY_ENV] = str(limit)
         return args.run(args)
     except dl.InputError as e:
         print(f"difflight: error: {e}", file=sys.stderr)

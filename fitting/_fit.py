@@ -140,7 +140,8 @@ def fit(
       device.
     - `max_memory`: keyword only; the memory limit the targets and the staged problem are
       checked against before they are allocated (bytes or a size like `"8G"`; default:
-      `DIFFLIGHT_MAX_MEMORY`, else a share of the memory available; `difflight.memory_limit`).
+      `DIFFLIGHT_MAX_MEMORY`, else a share of the memory available;
+      `difflight.limits.memory_limit`).
 
     - `texture_smoothness`: keyword only; for a scene with textures, the weight `lambda` of
       a Laplacian prior over neighbouring texels (default 0: the data alone). A prior: it
@@ -176,7 +177,7 @@ def fit(
         gbuffers = clock.time("geometry", scene.gbuffers)
         problem = clock.time("staging", lambda: build_problem(
             scene, targets, free=free, free_lights=free_lights, init=init, weights=weights,
-            clip_level=clip_level, gbuffers=gbuffers, budget=dl.Budget(max_memory),
+            clip_level=clip_level, gbuffers=gbuffers, budget=dl.limits.Budget(max_memory),
             report=report,
         ))
         if method == "auto":  # variable projection is faster wherever it applies (BENCHMARKS)
@@ -262,7 +263,7 @@ def _fit_textured(scene: dl.Scene, targets, *, free, free_lights, init, weights,
             scene, targets, free=free, init=init, weights=weights, clip_level=clip_level,
             solver=solver, solver_name="varpro" if label == "lm" else f"varpro({label})",
             max_steps=steps, multistart=multistart, noise_sigma=noise_sigma,
-            smoothness=smoothness, gbuffers=gbuffers, budget=dl.Budget(max_memory),
+            smoothness=smoothness, gbuffers=gbuffers, budget=dl.limits.Budget(max_memory),
             report=Report(), clock=clock, history=recorder)
     history = {} if recorder is None else {"history": list(recorder.rows)}
     return dataclasses.replace(result, timings=clock.seconds, **history)

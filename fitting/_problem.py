@@ -52,7 +52,7 @@ class Plan:
       folded: the full `combine` runs.
     - `clamp`, `separate`: vertex colours are clamped before they are blended
       (`LightingModel.clamps_vertices`), the secondary apart (`separate_specular`); see
-      `difflight.vertex_colors`.
+      `difflight.staging.vertex_colors`.
 
     Lights without a specular colour are dropped from the specular terms, and a specular colour
     fixed at zero (or no specular light) drops the specular term altogether.
@@ -81,7 +81,7 @@ class ViewData(eqx.Module):
     """One view's staged data: `N` covered pixels, `K` samples per pixel, `L` lights (only the
     specular ones when the light colours are fixed)."""
 
-    terms: dl.LightTerms
+    terms: dl.staging.LightTerms
     blend: Float[Array, "N K"]
     target: Float[Array, "N 3"]
     sqrt_weight: Float[Array, "N 3"]
@@ -137,15 +137,15 @@ def render_view(view: ViewData, materials: dl.Material, colors) -> Float[Array, 
     """The covered pixels' linear colours from staged terms, computing what `view.plan` says."""
     plan, terms = view.plan, view.terms
     if plan.general:
-        primary, secondary = dl.combine(terms, materials, colors, view.global_ambient)
-        return dl.vertex_colors(view.blend, primary, secondary, clamp=plan.clamp,
+        primary, secondary = dl.staging.combine(terms, materials, colors, view.global_ambient)
+        return dl.staging.vertex_colors(view.blend, primary, secondary, clamp=plan.clamp,
                                 separate=plan.separate)
     else:
         m = terms.material
         color = jnp.zeros_like(view.constant)
         for field in plan.fields:
             light = (
-                dl.incoming_specular(terms, materials.shininess[m], colors[2])
+                dl.staging.incoming_specular(terms, materials.shininess[m], colors[2])
                 if field == "specular" and plan.lobe
                 else _light_of_field(field, view.light_in, view.specular_in)
             )
@@ -178,7 +178,7 @@ def _saturated(theta: Float[Array | np.ndarray, " P"], problem: Problem) -> Int[
     for view, c in zip(problem.views, colors):
         if not view.plan.clamp:
             continue
-        primary, secondary = dl.combine(view.terms, materials, c, view.global_ambient)
+        primary, secondary = dl.staging.combine(view.terms, materials, c, view.global_ambient)
         parts = (primary, secondary) if view.plan.separate else (primary + secondary,)
         outside = functools.reduce(jnp.logical_or, [jnp.any((x < 0) | (x > 1), axis=-1)
                                                     for x in parts])
@@ -298,11 +298,11 @@ def _decide_plan(colors, fixed, free: FreeSet, skips) -> tuple[Plan, tuple[int, 
 
 # One light's columns at a time: compiled once per padded size, light type and model, so
 # scenes that mix light types in any order and number share the compiled staging.
-_stage_lights = Program(dl.stage)
+_stage_lights = Program(dl.staging.stage)
 
 
-def _stage_padded(samples, lights, model, corners: int) -> dl.LightTerms:
-    """`dl.stage` of a view's pixel-major samples (`corners` per pixel), padded at the end
+def _stage_padded(samples, lights, model, corners: int) -> dl.staging.LightTerms:
+    """`dl.staging.stage` of a view's pixel-major samples (`corners` per pixel), padded at the end
     to `bucket(N)` pixels with copies of the last sample so views of similar size share the
     compiled staging; one light per compiled call, columns joined in numpy (no compile per
     light count)."""
@@ -322,7 +322,7 @@ def _stage_padded(samples, lights, model, corners: int) -> dl.LightTerms:
 def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
           has_specular: bool):
     """The staged arrays of one view under `plan` (see `_plan_view`)."""
-    light_in = dl.incoming_light(terms, colors, ambient)
+    light_in = dl.staging.incoming_light(terms, colors, ambient)
     zeros = jnp.zeros_like(light_in[0])
     if plan.general:
         return terms, colors, light_in, zeros, zeros
@@ -331,7 +331,7 @@ def _fold(terms, colors, ambient, fixed, plan: Plan, keep: tuple[int, ...],
     colors = tuple(c[keep_array] for c in colors)
     m = terms.material
     specular_in = (
-        dl.incoming_specular(terms, fixed.shininess[m], colors[2])
+        dl.staging.incoming_specular(terms, fixed.shininess[m], colors[2])
         if has_specular and not plan.lobe else zeros
     )
     constant = zeros
@@ -347,7 +347,7 @@ def _plan_view(terms, lights, model, fixed, free: FreeSet, skips, **data) -> Vie
     end, dropped here) into what the plan needs."""
     n, k = data["blend"].shape
     dtype = terms.factor.dtype
-    colors = dl.light_colors(lights, dtype)
+    colors = dl.staging.light_colors(lights, dtype)
     ambient = jnp.asarray(model.global_ambient, dtype)
     plan, keep, has_specular = _decide_plan(tuple(map(np.asarray, colors)),
                                             jax.tree.map(np.asarray, fixed), free, skips)
@@ -376,7 +376,7 @@ def build_problem(
     clip_level: float | None = None,
     gbuffers: Sequence[dl.GBuffer] | None = None,
     skips: Collection[str] = SKIPS,
-    budget: dl.Budget | None = None,
+    budget: dl.limits.Budget | None = None,
     report: "Report | None" = None,
 ) -> Problem:
     """Stage a scene's views against their targets (in the current default float dtype).
@@ -399,7 +399,7 @@ def build_problem(
     - `gbuffers`: keyword only; precomputed `scene.gbuffers()` to reuse.
     - `skips`: keyword only; the static skips to apply (all by default; see `Plan` and
       `SKIPS`). Fewer skips give the same residual with more work: for checks and the benchmark.
-    - `budget`: keyword only; the `difflight.Budget` the staged problem's memory is counted
+    - `budget`: keyword only; the `difflight.limits.Budget` the staged problem's memory is counted
       against before it is built (default: one at the default limit; `fit_many` shares one
       over its batch).
     - `report`: keyword only; a `Report` to which what the user should know about the data
@@ -416,7 +416,7 @@ def build_problem(
             f"{scene.path or 'scene'}: {len(scene.views)} view(s) but {len(targets)} target(s)"
         )
     gbuffers = scene.gbuffers() if gbuffers is None else gbuffers
-    budget = dl.Budget() if budget is None else budget
+    budget = dl.limits.Budget() if budget is None else budget
     for i, (g, view) in enumerate(zip(gbuffers, scene.views)):
         covered = int(np.count_nonzero(g.mask))
         if not covered:
@@ -502,7 +502,7 @@ def build_problem(
                 "as front ones without two_sided (a mesh wound clockwise? counter-clockwise "
                 "faces are front: flip its faces, or set two_sided: true)")
         sqrt_weight = np.sqrt(weight) * usable_flat
-        frags = dl.fragments(g, view.camera, view.model)
+        frags = dl.staging.fragments(g, view.camera, view.model)
         dtype = frags.samples.position.dtype
         # Lights built under another x64 mode carry another float dtype: match the samples'.
         lights = jax.tree.map(

@@ -120,7 +120,7 @@ def project(log_shininess, problem: Problem, static: _Static):
     specular = []
     for view, basis, target in zip(problem.views, static.bases, static.targets):
         terms = view.terms
-        spec = blend_weights(view.blend, dl.incoming_specular(
+        spec = blend_weights(view.blend, dl.staging.incoming_specular(
             terms, shininess[terms.material], view.light_colors[2]
         )) * view.sqrt_weight
         cross = cross + _per_material(view, count, jnp.einsum("nfc,nc->ncf", basis, spec))

@@ -17,7 +17,7 @@ import difflight as dl
 import fitting
 
 
-PACKAGES = (dl, fitting, data_synth)
+PACKAGES = (dl, dl.staging, dl.limits, fitting, data_synth)
 # Data arguments that have a default (a default target, no truth to compare with): everything
 # else with a default is an option, and options are keyword only.
 DATA_WITH_DEFAULT = {"fit": {"targets"}, "fit_many": {"targets"},
@@ -63,9 +63,9 @@ def world():
         materials = dl.stack_materials([material])
         lights = (dl.DirectionalLight(direction=(-1.0, -1.0, -1.0)),)
         model = dl.LightingModel()
-        frags = dl.fragments(gbuffer, camera, model)
-        terms = dl.stage(frags.samples, lights, model)
-        colors = dl.light_colors(lights, jnp.float64)
+        frags = dl.staging.fragments(gbuffer, camera, model)
+        terms = dl.staging.stage(frags.samples, lights, model)
+        colors = dl.staging.light_colors(lights, jnp.float64)
         folder = dataset("default", (16, 16))
         scene = data_synth.neutral_scene(folder / "scene.json")
         targets = [dl.read_image(v.target) for v in scene.views]
@@ -116,9 +116,9 @@ SMOKE = {
                                           for f in w["gbuffer"].__dataclass_fields__}),
     "dl.Samples": lambda w: dl.Samples(**{f: getattr(w["frags"].samples, f) for f in (
         "position", "normal", "view", "front_facing", "material", "back_material")}),
-    "dl.Fragments": lambda w: dl.Fragments(w["frags"].samples, w["frags"].weights,
+    "dl.staging.Fragments": lambda w: dl.staging.Fragments(w["frags"].samples, w["frags"].weights,
                                            w["frags"].pixel_index, w["frags"].shape),
-    "dl.LightTerms": lambda w: isinstance(w["terms"], dl.LightTerms),
+    "dl.staging.LightTerms": lambda w: isinstance(w["terms"], dl.staging.LightTerms),
     "dl.Image": lambda w: isinstance(w["targets"][0], dl.Image),
     "dl.InputError": lambda w: issubclass(dl.InputError, ValueError),
     "dl.InputNote": lambda w: issubclass(dl.InputNote, UserWarning),
@@ -131,18 +131,20 @@ SMOKE = {
         (dl.Texture(np.ones((2, 2, 3))),), (0,), ("diffuse",))) == 1,
     # difflight: functions
     "dl.apply_exposure": lambda w: dl.apply_exposure(jnp.ones(3), 1.0),
-    "dl.blend": lambda w: dl.blend(w["frags"], jnp.ones((w["frags"].weights.size, 3))),
+    "dl.staging.blend": lambda w: dl.staging.blend(w["frags"],
+                                                   jnp.ones((w["frags"].weights.size, 3))),
     "dl.clamp_unit": lambda w: dl.clamp_unit(jnp.ones(3)),
-    "dl.combine": lambda w: dl.combine(w["terms"], w["materials"], w["colors"],
+    "dl.staging.combine": lambda w: dl.staging.combine(w["terms"], w["materials"], w["colors"],
                                        jnp.full(3, 0.2)),
     "dl.face_normals": lambda w: dl.face_normals(np.eye(3), np.array([[0, 1, 2]])),
-    "dl.fragments": lambda w: dl.fragments(w["gbuffer"], w["camera"], w["model"]),
+    "dl.staging.fragments": lambda w: dl.staging.fragments(w["gbuffer"], w["camera"], w["model"]),
     "dl.implicit_normal": lambda w: dl.implicit_normal(lambda p: jnp.sum(p * p),
                                                        np.ones((2, 3))),
-    "dl.incoming_light": lambda w: dl.incoming_light(w["terms"], w["colors"], jnp.full(3, 0.2)),
-    "dl.incoming_specular": lambda w: dl.incoming_specular(
+    "dl.staging.incoming_light": lambda w: dl.staging.incoming_light(w["terms"], w["colors"],
+                                                                     jnp.full(3, 0.2)),
+    "dl.staging.incoming_specular": lambda w: dl.staging.incoming_specular(
         w["terms"], jnp.full(w["terms"].material.shape, 10.0), w["colors"][2]),
-    "dl.light_colors": lambda w: dl.light_colors(w["lights"], jnp.float64),
+    "dl.staging.light_colors": lambda w: dl.staging.light_colors(w["lights"], jnp.float64),
     "dl.load_mesh": lambda w: dl.load_mesh(_box_file(w)),
     "dl.mesh_uv": lambda w: dl.mesh_uv(trimesh.creation.box()) is None,
     "dl.load_mesh_groups": lambda w: dl.load_mesh_groups(_box_file(w)).groups is None,
@@ -160,14 +162,15 @@ SMOKE = {
         np.eye(3), np.array([[0, 1, 2]])).shape == (3, 3),
     "dl.sample_texture": lambda w: dl.sample_texture(
         dl.Texture(np.ones((2, 2, 3))), np.full((4, 2), 0.3)).shape == (4, 3),
-    "dl.texture_taps": lambda w: dl.texture_taps((2, 2), np.full((4, 2), 0.3))[0].shape
+    "dl.staging.texture_taps": lambda w: dl.staging.texture_taps(
+        (2, 2), np.full((4, 2), 0.3))[0].shape
     == (4, 4),
-    "dl.Budget": lambda w: dl.Budget("1M").limit == 2**20,
-    "dl.vertex_colors": lambda w: abs(float(dl.vertex_colors(
+    "dl.limits.Budget": lambda w: dl.limits.Budget("1M").limit == 2**20,
+    "dl.staging.vertex_colors": lambda w: abs(float(dl.staging.vertex_colors(
         jnp.ones((1, 1)), jnp.full((1, 3), 1.8), jnp.full((1, 3), 0.5), clamp=True,
         separate=True)[0, 0]) - 1.5) < 1e-6,
-    "dl.memory_limit": lambda w: dl.memory_limit() > 0,
-    "dl.parse_size": lambda w: dl.parse_size("2K") == 2048,
+    "dl.limits.memory_limit": lambda w: dl.limits.memory_limit() > 0,
+    "dl.limits.parse_size": lambda w: dl.limits.parse_size("2K") == 2048,
     "dl.load_scene": lambda w: dl.load_scene(w["folder"] / "scene.json"),
     "dl.material_to_dict": lambda w: dl.material_to_dict(w["material"]),
     "dl.parse_materials": lambda w: dl.parse_materials({"clay": {"diffuse": [0.5, 0.4, 0.3]}}),
@@ -184,7 +187,8 @@ SMOKE = {
     "dl.safe_normalize": lambda w: dl.safe_normalize(jnp.zeros(3)),
     "dl.shade_components": lambda w: dl.shade_components(w["frags"].samples, w["materials"],
                                                          w["lights"], w["model"]),
-    "dl.shade_fragments": lambda w: dl.shade_fragments(w["frags"], w["materials"], w["lights"],
+    "dl.staging.shade_fragments": lambda w: dl.staging.shade_fragments(
+        w["frags"], w["materials"], w["lights"],
                                                        w["model"]),
     "dl.shade_gbuffer": lambda w: dl.shade_gbuffer(w["gbuffer"], w["camera"], w["materials"],
                                                    w["lights"], w["model"]),
@@ -194,8 +198,9 @@ SMOKE = {
     "dl.srgb_decode": lambda w: dl.srgb_decode(jnp.full(3, 0.5)),
     "dl.srgb_encode": lambda w: dl.srgb_encode(jnp.full(3, 0.5)),
     "dl.stack_materials": lambda w: dl.stack_materials([w["material"], w["material"]]),
-    "dl.stage": lambda w: dl.stage(w["frags"].samples, w["lights"], w["model"]),
-    "dl.to_image": lambda w: dl.to_image(w["frags"], jnp.ones((w["frags"].weights.shape[0], 3))),
+    "dl.staging.stage": lambda w: dl.staging.stage(w["frags"].samples, w["lights"], w["model"]),
+    "dl.staging.to_image": lambda w: dl.staging.to_image(
+        w["frags"], jnp.ones((w["frags"].weights.shape[0], 3))),
     "dl.transform_mesh": lambda w: dl.transform_mesh(trimesh.creation.box(), scale=2.0),
     "dl.transform_normals": lambda w: dl.transform_normals(np.eye(3), scale=(1, 2, 3)).shape
     == (3, 3),
@@ -268,7 +273,8 @@ SMOKE = {
     "data_synth.add_textures": lambda w: data_synth.add_textures(
         data_synth.random_scene(seed=0, size=(8, 8)), seed=0),
 }
-_SHORT = {"difflight": "dl", "fitting": "fitting", "data_synth": "data_synth"}
+_SHORT = {"difflight": "dl", "difflight.staging": "dl.staging", "difflight.limits": "dl.limits",
+          "fitting": "fitting", "data_synth": "data_synth"}
 NAMES = [f"{_SHORT[p]}.{n}" for p, n, _ in CALLABLES]
 
 

@@ -135,13 +135,13 @@ def test_honest_mesh_files_load_and_count_against_the_limit(tmp_path):
     mesh = trimesh.creation.icosphere(subdivisions=3)
     for ext in ("ply", "off", "stl", "obj"):
         mesh.export(tmp_path / f"ball.{ext}")
-        budget = dl.Budget("1G")
+        budget = dl.limits.Budget("1G")
         loaded = dl.load_mesh(tmp_path / f"ball.{ext}", budget=budget)
         assert len(loaded.faces) == 1280
         # The estimate covers what is loaded (and for a text format, its parsing).
         assert budget.total >= 1280 * BYTES_PER_FACE
         with pytest.raises(dl.InputError, match=f"ball.{ext}: .* over the memory limit"):
-            dl.load_mesh(tmp_path / f"ball.{ext}", budget=dl.Budget(budget.total // 2))
+            dl.load_mesh(tmp_path / f"ball.{ext}", budget=dl.limits.Budget(budget.total // 2))
 
 
 @pytest.mark.parametrize("name,params", [
@@ -189,7 +189,7 @@ def test_a_textured_fit_counts_its_free_texels():
     scene = data_synth.neutral_scene(folder / "scene.json")
     with jax.enable_x64(True):
         targets = [np.asarray(t) for t in dl.load_scene(folder / "scene.json").render()]
-    pixels = dl.Budget("1T")
+    pixels = dl.limits.Budget("1T")
     build_problem(scene, targets, free=textured_free(scene, fitting.DEFAULT_FREE),
                   budget=pixels)
     texels = 40 * 40 * BYTES_PER_TEXEL
@@ -214,22 +214,22 @@ def test_an_image_is_checked_from_its_header(tmp_path):
     (12345, 12345), ("100", 100),
 ])
 def test_sizes(text, expected):
-    assert dl.parse_size(text) == expected
+    assert dl.limits.parse_size(text) == expected
 
 
 @pytest.mark.parametrize("bad", ["lots", "-1G", "0", "1e3G", True])
 def test_bad_sizes_name_the_option(bad):
     with pytest.raises(dl.InputError, match="max_memory"):
-        dl.parse_size(bad)
+        dl.limits.parse_size(bad)
 
 
 def test_the_environment_sets_the_default_limit(monkeypatch):
-    monkeypatch.setenv(dl.MAX_MEMORY_ENV, "3G")
-    assert dl.memory_limit() == 3 * 2**30
-    assert dl.memory_limit("1G") == 2**30
-    monkeypatch.setenv(dl.MAX_MEMORY_ENV, "nonsense")
-    with pytest.raises(dl.InputError, match=dl.MAX_MEMORY_ENV):
-        dl.memory_limit()
+    monkeypatch.setenv(dl.limits.MAX_MEMORY_ENV, "3G")
+    assert dl.limits.memory_limit() == 3 * 2**30
+    assert dl.limits.memory_limit("1G") == 2**30
+    monkeypatch.setenv(dl.limits.MAX_MEMORY_ENV, "nonsense")
+    with pytest.raises(dl.InputError, match=dl.limits.MAX_MEMORY_ENV):
+        dl.limits.memory_limit()
 
 
 @pytest.mark.slow

@@ -330,9 +330,9 @@ def test_stage_combine_equals_shade_samples():
     """`combine(stage(...))` is `shade_components`, and primary + secondary is shade_samples."""
     scene = random_scene(11)
     samples, materials, lights, model = scene.library(local_viewer=True, specular_model="blinn")
-    terms = dl.stage(samples, lights, model)
-    colors = dl.light_colors(lights, terms.factor.dtype)
-    primary, secondary = dl.combine(terms, materials, colors, model.global_ambient)
+    terms = dl.staging.stage(samples, lights, model)
+    colors = dl.staging.light_colors(lights, terms.factor.dtype)
+    primary, secondary = dl.staging.combine(terms, materials, colors, model.global_ambient)
     p2, s2 = dl.shade_components(samples, materials, lights, model)
     total = dl.shade_samples(samples, materials, lights, model)
     _close(primary, p2, atol=0.0, rtol=0.0)

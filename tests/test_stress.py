@@ -565,7 +565,7 @@ def test_lobe_at_signed_zero(dtype, log_cos, visible, shininess):
     with jax.enable_x64(dtype == "float64"):
         f = lambda x: jnp.asarray(x, dtype)
         one = jnp.ones((1, 1), dtype)
-        terms = dl.LightTerms(jnp.zeros(1, jnp.int32), one, one, one,
+        terms = dl.staging.LightTerms(jnp.zeros(1, jnp.int32), one, one, one,
                               jnp.full((1, 1), log_cos, dtype), jnp.full((1, 1), visible))
         lobe = lambda s: specular_lobe(terms, s[None])[0, 0]
         value, slope = lobe(f(shininess)), jax.grad(lobe)(f(shininess))

@@ -721,7 +721,7 @@ def _bilinear_rows(shape: tuple[int, int], uv: np.ndarray, light: np.ndarray
                    ) -> scipy.sparse.csr_matrix:
     """`A`'s rows for a texture of `shape` read by bilinear lookups at `uv` (the texture
     repeating), each pixel's under its own `light`."""
-    taps, weights = (np.asarray(a) for a in dl.texture_taps(shape, uv))
+    taps, weights = (np.asarray(a) for a in dl.staging.texture_taps(shape, uv))
     return scipy.sparse.csr_matrix(((weights * light[:, None]).ravel(), (
         np.repeat(np.arange(len(uv)), 4), taps.ravel())), (len(uv), shape[0] * shape[1]))
 

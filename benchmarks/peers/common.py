@@ -23,7 +23,7 @@ def load(scene_file: str):
     scene = dl.load_scene(scene_file)
     view = scene.views[0]
     target = dl.read_image(view.target).pixels.astype(np.float64)
-    frags = dl.fragments(scene.gbuffers()[0], view.camera, view.model)
+    frags = dl.staging.fragments(scene.gbuffers()[0], view.camera, view.model)
     covered = jnp.asarray(target.reshape(-1, 3)[np.asarray(frags.pixel_index)])
     count = scene.materials.shininess.shape[0]
     fixed = scene.materials
@@ -34,7 +34,7 @@ def load(scene_file: str):
                            emission=fixed.emission, shininess=jnp.exp(t[:, 9]))
 
     def residual(theta):
-        image = dl.shade_fragments(frags, materials(theta), view.lights, view.model)
+        image = dl.staging.shade_fragments(frags, materials(theta), view.lights, view.model)
         return (image - covered).reshape(-1)
 
     theta0 = np.concatenate([np.asarray(fixed.ambient), np.asarray(fixed.diffuse),

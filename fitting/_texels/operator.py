@@ -60,7 +60,7 @@ class TexturedView(eqx.Module):
     # Each block's taps are over its own material's pixels: as many as those (`_n`).
     corner: tuple[Int[Array, " _n"] | None, ...]
     weight: tuple[Float[Array, "4 _n"] | None, ...]
-    terms: dl.LightTerms
+    terms: dl.staging.LightTerms
     blend: Float[Array, "N K"]
     specular_colors: Float[Array, "L 3"]
     ranges: tuple[tuple[int, int], ...] = eqx.field(static=True)
@@ -254,7 +254,7 @@ def light_bases(problem: TexturedProblem, shininess: Float[Array, " M"]) -> list
         basis = view.basis
         if view.lobe:
             terms = view.terms
-            specular = blend_weights(view.blend, dl.incoming_specular(
+            specular = blend_weights(view.blend, dl.staging.incoming_specular(
                 terms, shininess[terms.material], view.specular_colors)).T * view.sqrt_weight
             basis = basis.at[problem.fields.index("specular")].set(specular)
         out.append(basis)

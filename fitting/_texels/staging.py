@@ -87,7 +87,7 @@ def _start_values(scene: dl.Scene, blocks, fixed: dl.Material) -> np.ndarray:
 
 def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
                    smoothness: float = 0.0, factor_texels: int = FACTOR_TEXELS,
-                   budget: dl.Budget | None = None) -> TexturedProblem:
+                   budget: dl.limits.Budget | None = None) -> TexturedProblem:
     """Stage a textured fit from `build_problem`'s `problem` (built with `textured_free`'s
     fields, so no textured field is folded into the fixed light) and the user's free set;
     the textures whose entries do not move are factored if they hold at least
@@ -178,9 +178,9 @@ def stage_textured(scene: dl.Scene, problem: Problem, user_free, gbuffers,
 
 @Program
 def _texture_taps(shape: tuple[int, int], uv: Float[Array, "N 2"], wrap: str, filter: str):
-    """`dl.texture_taps`, compiled (and kept on disk: staging calls it per view and texture,
+    """`dl.staging.texture_taps`, compiled (and kept on disk: staging calls it per view and texture,
     and its two dozen operations one by one cost a fresh process more)."""
-    return dl.texture_taps(shape, uv, wrap=wrap, filter=filter)
+    return dl.staging.texture_taps(shape, uv, wrap=wrap, filter=filter)
 
 
 @Program
