@@ -556,7 +556,7 @@ def test_too_many_coarse_unknowns_are_probed_and_noted(monkeypatch):
     _, exact = _exact(folder)
     scene = data_synth.neutral_scene(folder / "scene.json")
     # The 2x2 specular texture and the ambient colour.
-    monkeypatch.setattr(fitting._texels.analysis, "COARSE_LIMIT", 2)
+    monkeypatch.setattr(fitting._texels.inverse, "COARSE_LIMIT", 2)
     result = fitting.fit(scene, exact)
     assert result.converged, result.reason
     assert any("print.specular" in n and "probed with the fine ones" in n

@@ -36,14 +36,17 @@ The modules, in the order a fit runs them:
   materials), made a `ProjectedGaussNewton` so that each point's solves start from the last
   accepted point's unknowns moved along their Jacobian; a point far from it is solved only
   as finely as its distance warrants (`CGSettings.tolerances`).
-- `analysis`: standard errors, `sigma^2 (A^T A)^-1` on the diagonal plus the shininess
-  uncertainty carried into the texels (`dx/ds cov(s) dx/ds^T`). The diagonal splits the
-  unknowns into fine ones (per material its largest texture and those near its size) and
-  coarse ones (constants, much coarser textures) and uses the block inverse: the coarse
-  variances from the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine ones
+- `inverse`: the diagonal of `N^-1` for the standard errors, `sigma^2 (A^T A)^-1`. It
+  splits the unknowns into fine ones (per material its largest texture and those near its
+  size) and coarse ones (constants, much coarser textures) and uses the block inverse: the
+  coarse variances from the Schur complement `S = N_CC - N_CF N_FF^-1 N_FC`, the fine ones
   `diag(N_FF^-1)` (probed: texels `PROBE_SPACING` apart share a solve, as the inverse's
-  couplings decay with distance) plus the coarse ones carried through `N_FF^-1 N_FC`.
-  Unknowns no pixel sees keep their start values and are reported as unobserved.
+  couplings decay with distance) plus the coarse ones carried through `N_FF^-1 N_FC`; and
+  `Refine`, CG on the exact `N` preconditioned by that block elimination.
+- `analysis`: at the solution, the unknowns refined (and the shininess by a Gauss-Newton
+  step), an error bound per unknown, the standard errors with the shininess uncertainty
+  carried into the texels (`dx/ds cov(s) dx/ds^T`), and the verdicts. Unknowns no pixel
+  sees keep their start values and are reported as unobserved.
 - `fit`: `fit_textured`, what `fitting.fit` runs for a scene with textures.
 
 **Internal interface.** The names below (each module's `__all__`) are what the tests and the
@@ -63,19 +66,13 @@ benchmark use; everything with a leading underscore is private to its module's n
 - The outer solve: `best_start`, `material_losses`, `TexelProjection`,
   `ProjectedGaussNewton`, `newton_finished`, `textured_start`, `solve_textured` (a
   `TexelSolve`).
-- The analysis: `inverse_diagonal`, `symmetric_inverse`, `reach`, `analyse_textured`;
+- The analysis: `inverse_diagonal`, `symmetric_inverse`, `reach` (`inverse`),
+  `analyse_textured`;
   `fit_textured`.
 """
 
 from . import staging  # noqa: E402 (the module, for its programs)
-from .analysis import (
-    COARSE_LIMIT as COARSE_LIMIT,
-    REACH_MARGIN as REACH_MARGIN,
-    analyse_textured as analyse_textured,
-    inverse_diagonal as inverse_diagonal,
-    reach as reach,
-    symmetric_inverse as symmetric_inverse,
-)
+from .analysis import analyse_textured as analyse_textured
 from .driver import (
     ProjectedGaussNewton as ProjectedGaussNewton,
     TexelProjection as TexelProjection,
@@ -94,6 +91,13 @@ from .factor import (
     sparse_normal as sparse_normal,
 )
 from .fit import fit_textured as fit_textured
+from .inverse import (
+    COARSE_LIMIT as COARSE_LIMIT,
+    REACH_MARGIN as REACH_MARGIN,
+    inverse_diagonal as inverse_diagonal,
+    reach as reach,
+    symmetric_inverse as symmetric_inverse,
+)
 from .normal import (
     determined as determined,
     normal_at as normal_at,

@@ -15,10 +15,11 @@ from .._identify import THRESHOLD
 from .._params import MATERIAL_FIELDS, resolve_free
 from .._problem import build_problem
 from .._solvers import History
-from . import analysis
-from .analysis import _coarse_textures, _fine_blocks, analyse_textured
+from . import inverse
+from .analysis import analyse_textured
 from .driver import solve_textured, textured_start
 from .factor import RIDGE
+from .inverse import coarse_textures, fine_blocks
 from .normal import FAINT
 from .projection import CGSettings
 from .staging import stage_textured, textured_free
@@ -154,11 +155,11 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
         reason = (f"the texels' conjugate-gradient solve did not converge in {cg_steps} steps "
                   "(texels seen too little to be determined: add views, or a "
                   "texture_smoothness prior)")
-    probed = sorted(set(_coarse_textures(staged)) & set(_fine_blocks(staged)))
+    probed = sorted(set(coarse_textures(staged)) & set(fine_blocks(staged)))
     if probed:
         fields = ", ".join(f"{names[staged.blocks[k].material]}.{staged.blocks[k].field}"
                            for k in probed)
-        notes.append(f"texel standard errors: more than {analysis.COARSE_LIMIT} coarse "
+        notes.append(f"texel standard errors: more than {inverse.COARSE_LIMIT} coarse "
                      f"unknowns, so the coarse textures ({fields}) are probed with the fine "
                      "ones: the fine texels' standard errors can be too high (on the "
                      "textured preset by 13% median)")
