@@ -3,8 +3,9 @@ targets of the textured preset's sheet, per case the texel values reported with 
 error, how many of them are off by more than 1e-6 relative, the worst of them, and the fit's
 seconds. Prints a Markdown table (BENCHMARKS.md's "Determined texels").
 
-Run: `python benchmarks/determined_texels.py [--large]` (`--large` adds 1024² from eight
-512² views: some 15 minutes and 12 GB on two cores).
+Run: `python benchmarks/determined_texels.py [--cases small|large|all]` (`small`, the
+default: the first three; `large`: 1024² from eight 512² views, some 15 to 30 minutes and
+12 GB on two cores).
 """
 
 import argparse
@@ -64,11 +65,13 @@ def render(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--large", action="store_true", help="add 1024² from eight 512² views")
+    parser.add_argument("--cases", choices=("small", "large", "all"), default="small",
+                        help="small: 256² to 512² (default); large: 1024² from eight 512² views")
     args = parser.parse_args(argv)
+    cases = {"small": CASES, "large": (LARGE,), "all": CASES + (LARGE,)}[args.cases]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for k, case in enumerate(CASES + ((LARGE,) if args.large else ())):
+        for k, case in enumerate(cases):
             rows.append(run_case(*case, Path(tmp) / f"case{k}"))
             print(f"{rows[-1]['case']}: {rows[-1]['seconds']:.0f} s", file=sys.stderr)
     print(render(rows))

@@ -64,8 +64,11 @@ class FitResult:
     - `identifiability`: the full analysis (parameter names, singular values, ...).
     - `notes`, `pixels`: what staging found in the data (`fitting._problem.Report`): notes
       (target values left out as clipped, materials no pixel shows, mostly back faces), and
-      per view the pixels covered, used, clipped, masked and back-facing; `pixel_use` per
-      view an `(H, W)` map: 0 no object, 1 in the fit, 2 left out (not in `to_dict`).
+      per view the pixels in the frame, covered and back-facing (`frame`, `covered`,
+      `back_facing`) and the covered values (a pixel's channels: `values`), each one used,
+      clipped or masked (`used_values` + `clipped_values` + `masked_values` = `values`);
+      `pixel_use` per view an `(H, W)` map: 0 no object, 1 in the fit, 2 left out (not in
+      `to_dict`).
     - `textures`: per material and textured field, a `TextureFit`: the fitted (or fixed)
       `difflight.Texture`, and for a free field its standard errors and observed texels;
       the field's colour in `materials` is the texture's mean. `save` writes them as EXR
@@ -125,8 +128,11 @@ class FitResult:
                     np.prod(texture.shape)), **texture_files.get(name, {}).get(field, {})}
                 if observed is not None:
                     entry["observed_texels"] = int(observed.sum())
-                if errors is not None and np.isfinite(errors).any():
-                    entry["median_std_error"] = float(np.nanmedian(errors))
+                if errors is not None:
+                    determined = np.isfinite(errors).all(axis=-1)
+                    entry["determined_texels"] = int(determined.sum())
+                    if determined.any():  # over the texels with a standard error
+                        entry["median_std_error"] = float(np.median(errors[determined]))
                 textures[f"{name}.{field}"] = entry
         return {
             "converged": self.converged,
@@ -153,8 +159,8 @@ class FitResult:
     def save(self, path: str | os.PathLike) -> None:
         """Write `to_dict()` as JSON, atomically (a temporary file renamed at the end); the
         textures beside it as linear EXR, `STEM.MATERIAL.FIELD.exr`, with their standard
-        errors (`....std_error.exr`) and observed texels (`....observed.png`, white where
-        observed)."""
+        errors (`....std_error.exr`, NaN where none) and observed texels
+        (`....observed.png`, white where observed)."""
         path = Path(path)
         if not path.parent.is_dir():
             raise dl.InputError(f"{path}: output folder {path.parent} does not exist")
@@ -167,8 +173,9 @@ class FitResult:
                 errors, observed = fitted.std_errors, fitted.observed
                 if errors is not None:
                     entry["std_error"] = f"{stem}.std_error.exr"
-                    dl.write_image(path.parent / entry["std_error"],
-                                   np.nan_to_num(errors, nan=0.0))
+                    # NaN where a texel is unobserved or undetermined (EXR keeps NaN;
+                    # `read_image(..., allow_nonfinite=True)` reads it back).
+                    dl.write_image(path.parent / entry["std_error"], errors)
                 if observed is not None:
                     entry["observed"] = f"{stem}.observed.png"
                     dl.write_image(path.parent / entry["observed"],

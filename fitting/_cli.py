@@ -244,9 +244,10 @@ def _fit(args) -> int:
         f"(+{result.compile_seconds:.2f} s compile)"
     )
     for counts in result.pixels:
-        print(f"views[{counts['view']}]: {counts['used']} of {counts['covered']} covered pixels "
-              f"used ({counts['clipped']} clipped, {counts['masked']} masked, "
-              f"{counts['back_facing']} back-facing; {counts['frame']} in the frame)")
+        print(f"views[{counts['view']}]: {counts['used_values']} of {counts['values']} covered "
+              f"values used ({counts['clipped_values']} clipped, {counts['masked_values']} "
+              f"masked); {counts['covered']} of {counts['frame']} pixels covered, "
+              f"{counts['back_facing']} of them back-facing")
     for note in result.notes:
         print(f"note: {note}")
     if result.saturated_pixels:

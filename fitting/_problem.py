@@ -489,12 +489,15 @@ def build_problem(
         use = np.zeros(g.mask.shape, np.uint8)
         use.reshape(-1)[index] = np.where(usable_flat.any(axis=1), 1, 2)
         report.pixel_use.append(use)
+        # The fit uses values (a pixel's channels), so values are counted; each covered value
+        # is used, masked or clipped (masked first), and the three add up to `values`.
+        masked_values = np.broadcast_to(masked_flat, clipped_flat.shape)
         report.pixels.append({
             "view": i, "frame": int(g.mask.size), "covered": int(index.size),
-            "used": int(np.count_nonzero(usable_flat.any(axis=1))),
-            "clipped": int(np.count_nonzero(clipped_flat.any(axis=1))),
-            "masked": int(np.count_nonzero(masked_flat.all(axis=1))),
-            "back_facing": int(np.count_nonzero(back)),
+            "back_facing": int(np.count_nonzero(back)), "values": int(clipped_flat.size),
+            "used_values": int(np.count_nonzero(usable_flat)),
+            "clipped_values": int(np.count_nonzero(clipped_flat & ~masked_values)),
+            "masked_values": int(np.count_nonzero(masked_values)),
         })
         if not view.model.two_sided and back.mean() > 0.5:
             report.notes.append(

@@ -84,9 +84,12 @@ def parameter_table(result: FitResult, truth: dict | None = None, *,
             if seen is None:  # a field not free
                 continue
             h, w = seen.shape
+            # The median is over the texels with a standard error, which it counts: an
+            # observed texel the targets do not determine has none.
+            determined = np.isfinite(se).all(axis=-1)
             line = (f"{name}.{field}: {w}x{h} texture, {int(seen.sum())} of {h * w} texels "
-                    f"observed, median std err "
-                    f"{_fmt(float(np.nanmedian(se)) if np.isfinite(se).any() else None)}")
+                    f"observed, {int(determined.sum())} determined, median std err "
+                    f"{_fmt(float(np.median(se[determined])) if determined.any() else None)}")
             if f"{name}.{field}" in errors:
                 e = errors[f"{name}.{field}"]
                 line += (f"; relative error max {e['max']:.2e}, 99% {e['p99']:.2e}, median "

@@ -117,9 +117,10 @@ def test_pixels_used_and_left_out_are_counted_per_view():
     result = fitting.fit(scene, targets, weights=[weights], max_steps=2)
     (counts,) = result.pixels
     assert counts["frame"] == 24 * 24 and counts["covered"] == int(mask.sum())
-    assert counts["masked"] == int(mask[:, :12].sum()) > 0
-    assert counts["used"] == counts["covered"] - counts["masked"]
-    assert counts["clipped"] == 0 and counts["back_facing"] == 0
+    assert counts["values"] == 3 * counts["covered"]
+    assert counts["masked_values"] == 3 * int(mask[:, :12].sum()) > 0
+    assert counts["used_values"] == counts["values"] - counts["masked_values"]
+    assert counts["clipped_values"] == 0 and counts["back_facing"] == 0
     assert result.to_dict()["pixels"] == result.pixels
 
 
@@ -189,7 +190,8 @@ def test_cli_options_match_the_api(tmp_path, capsys):
     assert main(["fit", str(scene), "-o", str(out), "--mask", str(tmp_path / "mask.png"),
                  "--max-steps", "2"]) in (0, 1)
     (counts,) = json.loads(out.read_text())["pixels"]
-    assert counts["masked"] == int(dl.load_scene(scene).gbuffers()[0].mask[:12].sum()) > 0
+    covered_top = int(dl.load_scene(scene).gbuffers()[0].mask[:12].sum())
+    assert counts["masked_values"] == 3 * covered_top > 0
     # A JPEG photo (written by OpenImageIO from the 8-bit preview) is read as a target.
     import OpenImageIO as oiio
     preview = oiio.ImageBuf(str(folder / "view0.png"))
@@ -293,6 +295,10 @@ def test_fit_picture_marks_the_pixels_left_out(tmp_path):
                "--convergence", str(tmp_path / "c.png")])
     assert rc in (0, 1)
     saved = json.loads(out.read_text())
-    assert saved["pixels"][0]["clipped"] > 50
+    (counts,) = saved["pixels"]
+    assert counts["clipped_values"] > 50
+    # Each covered value is counted once: used, clipped or masked.
+    assert (counts["used_values"] + counts["clipped_values"] + counts["masked_values"]
+            == counts["values"] == 3 * counts["covered"])
     assert _magenta(dl.read_image(tmp_path / "fit.png", encoding="linear").pixels) > 50
     assert (tmp_path / "c.png").stat().st_size > 10_000

@@ -59,6 +59,10 @@ def test_fit_recovers_a_known_texture(fitted):
     np.testing.assert_allclose(result.materials["print"].ambient, 0.05, rtol=1e-6)
     table = fitting.parameter_table(result, None, truth_textures=truth_textures)
     assert "print.diffuse: 40x40 texture" in table and "relative error max" in table
+    fitted_diffuse = result.textures["print"]["diffuse"]
+    counts = (f"{int(fitted_diffuse.observed.sum())} of 1600 texels observed, "
+              f"{int(np.isfinite(fitted_diffuse.std_errors).all(axis=-1).sum())} determined")
+    assert counts in table
 
 
 def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
@@ -69,9 +73,16 @@ def test_result_files_round_trip_into_a_scene(fitted, tmp_path):
     saved = json.loads((tmp_path / "result.json").read_text())
     diffuse = saved["materials"]["print"]["diffuse"]
     assert diffuse["texture"] == "result.print.diffuse.exr"
-    assert (tmp_path / "result.print.diffuse.std_error.exr").is_file()
+    saved_errors = dl.read_image(tmp_path / "result.print.diffuse.std_error.exr",
+                                 allow_nonfinite=True).pixels
+    # Bit for bit as float32, NaN (no standard error) included.
+    np.testing.assert_array_equal(
+        saved_errors, result.textures["print"]["diffuse"].std_errors.astype(np.float32))
     assert (tmp_path / "result.print.specular.observed.png").is_file()
     assert saved["textures"]["print.diffuse"]["observed_texels"] > 0
+    se = result.textures["print"]["diffuse"].std_errors
+    assert (saved["textures"]["print.diffuse"]["determined_texels"]
+            == int(np.isfinite(se).all(axis=-1).sum()))
     data = json.loads((folder / "scene.json").read_text())
     data["materials"] = saved["materials"]
     for view in data["views"]:
@@ -624,6 +635,9 @@ def test_unseen_texels_keep_their_start_and_a_prior_fills_them():
     smooth = fitting.fit(scene, exact, free=free, weights=weights, texture_smoothness=1e-3)
     filled = np.asarray(smooth.textures["print"]["diffuse"].texture.texels)
     assert np.all(np.isfinite(filled)) and not np.allclose(filled[~seen], 0.5)
+    (said,) = [u["description"] for u in smooth.undetermined
+               if "texels of print's diffuse texture" in u["description"]]
+    assert "set by the texture_smoothness prior" in said and "start values" not in said
 
 
 @pytest.mark.parametrize("options, match", [

@@ -46,7 +46,7 @@ The modules, in the order a fit runs them:
 - `analysis`: at the solution, the unknowns refined (and the shininess by a Gauss-Newton
   step), an error bound per unknown, the standard errors with the shininess uncertainty
   carried into the texels (`dx/ds cov(s) dx/ds^T`), and the verdicts. Unknowns no pixel
-  sees keep their start values and are reported as unobserved.
+  sees keep their start values (a prior sets them) and are reported as unobserved.
 - `fit`: `fit_textured`, what `fitting.fit` runs for a scene with textures.
 
 **Internal interface.** The names below (each module's `__all__`) are what the tests and the

@@ -121,11 +121,14 @@ def fit_textured(scene: dl.Scene, targets, *, free, init, weights, clip_level, s
             textures[name][b.field] = TextureFit(
                 texture, std_errors=std_errors[:, rows].T.reshape(h, w, 3), observed=seen)
             if not seen.all():
+                # With a prior, the solve sets the texels no pixel reads from their neighbours.
+                fate = ("set by the texture_smoothness prior from their neighbours, not "
+                        "measured" if smoothness > 0 else "left at their start values")
                 undetermined.append(_undetermined(
                     f"{name}.{b.field}", f"{int((~seen).sum())} of {h * w} texels of "
                                          f"{name}'s {b.field} texture are read by no usable "
                                          f"pixel (or below {FAINT:g} of the material's "
-                                         "strongest): left at their start values"))
+                                         f"strongest): {fate}"))
     for k, m in enumerate(staged.shininess_free):
         std.setdefault(names[m], {})["shininess"] = float(shininess_se[k])
         if shininess_unsure[k]:
