@@ -3,7 +3,8 @@ solver, the cost floor, and `fit_many` throughput; public names of difflight, fi
 data_synth only (and, for the Adam baseline on texels, the textured fit's documented internal
 interface, `fitting._texels`).
 
-Run: `python benchmarks/bench.py [--quick] [--out bench_out] [--runs 5]`.
+Run: `python benchmarks/bench.py [--quick] [--out bench_out] [--runs 5]`; one section alone:
+`python benchmarks/bench.py ttr|textures|textured-process|many-materials`.
 
 Each (preset, size) runs in its own process so its peak memory is its own. Per solver the fit
 is compiled once and run `runs` times (the median is reported); a separate run with the
@@ -470,6 +471,21 @@ def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
         "peer: tuned optax Adam on the unstaged model": lambda i: _whole_process(
             [sys.executable, str(PEERS / "optax_adam.py"), "neutral.json"], folder),
     }
+    rows = _alternated(cases, repeats)
+    rows += _child(["ttr-inprocess", str(folder)], "time to result, in process",
+                   env={"DIFFLIGHT_CACHE": "off"})
+    large = _ttr_case(1024)
+    for label in ("cold (empty cache)", "warm"):  # the same cache folder: filled, then read
+        rows.append({"case": f"1024²: first fitting.fit in a fresh process, {label}"}
+                    | _child(["ttr-first-fit", str(large)], "time to result, 1024²",
+                             env={"DIFFLIGHT_CACHE": str(large / "cache")}))
+    return rows
+
+
+def _alternated(cases: dict, repeats: int) -> list[dict]:
+    """Each of `cases` (name -> `case(i)` giving `(wall seconds, report)`) run `repeats`
+    times, in alternation so that the machine's drifting load falls on all alike: a row
+    per case with the median wall time and the report of its median run."""
     samples: dict[str, list] = {name: [] for name in cases}
     for i in range(repeats):
         for name, case in cases.items():
@@ -479,14 +495,25 @@ def run_time_to_result(*, size: int = 256, repeats: int = 3) -> list[dict]:
         walls = [w for w, _ in runs]
         median = runs[int(np.argsort(walls)[len(walls) // 2])][1]
         rows.append({"case": name, "wall_s": float(np.median(walls)), "runs": walls} | median)
-    rows += _child(["ttr-inprocess", str(folder)], "time to result, in process",
-                   env={"DIFFLIGHT_CACHE": "off"})
-    large = _ttr_case(1024)
-    for label in ("cold (empty cache)", "warm"):  # the same cache folder: filled, then read
-        rows.append({"case": f"1024²: first fitting.fit in a fresh process, {label}"}
-                    | _child(["ttr-first-fit", str(large)], "time to result, 1024²",
-                             env={"DIFFLIGHT_CACHE": str(large / "cache")}))
     return rows
+
+
+def run_textured_process(*, size: int = 256, repeats: int = 3) -> list[dict]:
+    """What a user of textures waits for: the whole `difflight fit` process on the textured
+    preset at `size`² from flat grey (`--init neutral`), cold (an empty cache each round)
+    and warm (the cache an earlier run filled), medians of `repeats` rounds in alternation."""
+    folder = data_synth.write_preset("textured", Path(tempfile.mkdtemp()) / "textured",
+                                     size=(size, size))
+    fit = [str(Path(sys.executable).parent / "difflight"), "fit", "scene.json", "--init",
+           "neutral", "-o", "r.json"]
+    warm_cache = folder / "cache-warm"
+    _whole_process(fit, folder, {"DIFFLIGHT_CACHE": str(warm_cache)})  # fill it (not timed)
+    return _alternated({
+        "difflight fit --init neutral, cold (empty cache)": lambda i: _whole_process(
+            fit, folder, {"DIFFLIGHT_CACHE": str(folder / f"cache-cold-{i}")}),
+        "difflight fit --init neutral, warm": lambda i: _whole_process(
+            fit, folder, {"DIFFLIGHT_CACHE": str(warm_cache)}),
+    }, repeats)
 
 
 def _ttr_first_fit(folder: Path) -> dict:
@@ -548,8 +575,8 @@ def _ttr_inprocess(folder: Path, repeats: int = 5) -> list[dict]:
     return rows
 
 
-def render_time_to_result(rows: list[dict], size: int) -> str:
-    lines = [f"| what the user runs ({size}², default preset, neutral start) | wall s (median) | "
+def render_time_to_result(rows: list[dict], size: int, scene: str = "default preset") -> str:
+    lines = [f"| what the user runs ({size}², {scene}, neutral start) | wall s (median) | "
              "worst rel. error | steps | seconds by stage (median run) |", "|---|---|---|---|---|"]
     for r in rows:
         stages = ", ".join(f"{k} {v:.2f}" for k, v in r.get("timings", {}).items())
@@ -896,6 +923,8 @@ if __name__ == "__main__":
         print(json.dumps(_textured_one(int(sys.argv[2]), rates)))
     elif sys.argv[1:2] == ["textures"]:  # this section alone
         print(render_textured(run_textured()))
+    elif sys.argv[1:2] == ["textured-process"]:  # this section alone
+        print(render_time_to_result(run_textured_process(), 256, "textured preset"))
     elif sys.argv[1:2] == ["many-materials"]:  # this section alone
         print(render_many_materials(run_many_materials()))
     elif sys.argv[1:2] == ["ttr"]:  # this section alone: `python benchmarks/bench.py ttr`
