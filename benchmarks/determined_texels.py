@@ -41,7 +41,7 @@ def run_case(side: int, views: int, view: int, folder: Path) -> dict:
     seconds = time.perf_counter() - start
     truth = data_synth.load_truth_textures([folder / "view0.exr"])["print"]
     row = {"case": f"{side}² from {views} views at {view}²", "seconds": seconds,
-           "converged": result.converged}
+           "converged": result.converged, "timings": result.timings}
     for field, fitted in result.textures["print"].items():
         determined = np.isfinite(fitted.std_errors)
         error = (np.abs(np.asarray(fitted.texture.texels) - truth[field])
@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for k, case in enumerate(cases):
             rows.append(run_case(*case, Path(tmp) / f"case{k}"))
-            print(f"{rows[-1]['case']}: {rows[-1]['seconds']:.0f} s", file=sys.stderr)
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in rows[-1]["timings"].items())
+            print(f"{rows[-1]['case']}: {rows[-1]['seconds']:.0f} s ({stages})", file=sys.stderr)
     print(render(rows))
     return 0
 
