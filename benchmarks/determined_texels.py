@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for k, case in enumerate(cases):
             rows.append(run_case(*case, Path(tmp) / f"case{k}"))
-            stages = ", ".join(f"{k} {v:.1f}" for k, v in rows[-1]["timings"].items())
+            stages = ", ".join(f"{stage} {seconds:.1f}"
+                               for stage, seconds in rows[-1]["timings"].items())
             print(f"{rows[-1]['case']}: {rows[-1]['seconds']:.0f} s ({stages})", file=sys.stderr)
     print(render(rows))
     return 0

@@ -35,6 +35,12 @@ class TextureFit:
     std_errors: np.ndarray | None = dataclasses.field(default=None, repr=False)
     observed: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
+    @property
+    def determined(self) -> np.ndarray | None:
+        """`(H, W)`: the texels with a standard error in every channel (`None` for a field
+        not free)."""
+        return None if self.std_errors is None else np.isfinite(self.std_errors).all(axis=-1)
+
 
 @dataclasses.dataclass(frozen=True)
 class FitResult:
@@ -129,7 +135,7 @@ class FitResult:
                 if observed is not None:
                     entry["observed_texels"] = int(observed.sum())
                 if errors is not None:
-                    determined = np.isfinite(errors).all(axis=-1)
+                    determined = fitted.determined
                     entry["determined_texels"] = int(determined.sum())
                     if determined.any():  # over the texels with a standard error
                         entry["median_std_error"] = float(np.median(errors[determined]))

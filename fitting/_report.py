@@ -86,7 +86,7 @@ def parameter_table(result: FitResult, truth: dict | None = None, *,
             h, w = seen.shape
             # The median is over the texels with a standard error, which it counts: an
             # observed texel the targets do not determine has none.
-            determined = np.isfinite(se).all(axis=-1)
+            determined = texture_fit.determined
             line = (f"{name}.{field}: {w}x{h} texture, {int(seen.sum())} of {h * w} texels "
                     f"observed, {int(determined.sum())} determined, median std err "
                     f"{_fmt(float(np.median(se[determined])) if determined.any() else None)}")

@@ -18,7 +18,7 @@ _ROOT = Path(tempfile.mkdtemp(prefix="difflight-tests-"))
 
 @functools.cache
 def dataset(name: str, size: tuple[int, int] = SMALL, **capture) -> Path:
-    """A preset's folder written once per test session."""
+    """A preset's folder, written once per pytest process (the cache lives as long as it)."""
     tag = "-".join(f"{k}{v}" for k, v in sorted(capture.items()))
     return data_synth.write_preset(
         name, _ROOT / f"{name}-{size[0]}x{size[1]}-{tag}", size=size,
